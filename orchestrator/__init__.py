@@ -1,0 +1,1 @@
+"""The fmpy master algorithm and the `memwing` command."""

@@ -1,0 +1,1 @@
+"""memwing: membrane wing aeroelasticity after Smith & Shyy."""

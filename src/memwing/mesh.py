@@ -1,0 +1,172 @@
+"""Structured quadrilateral lattices shared by the membrane and the vortex lattice.
+
+An ``nc`` x ``ns`` lattice (chordwise x spanwise panels) has ``(nc+1)*(ns+1)`` nodes.
+Node (i, j), i = 0..nc from the leading to the trailing edge and j = 0..ns along the
+span, has the flat index ``k = j*(nc+1) + i``; panel (i, j) has ``p = j*nc + i`` and the
+corner nodes (i, j), (i+1, j), (i+1, j+1), (i, j+1), which are the nodes 1..4 of the
+bilinear element (paper Eq. A1e-h: r runs along i, s along j).
+
+The x axis points chordwise toward the trailing edge, y along the span, z up.
+Planforms whose chord vanishes at an edge (ellipse tips, the sail's head) have
+coincident nodes there; :attr:`Mesh.representative` ties each node to the first node at
+the same position so the structure moves them as one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+SPACINGS = ("uniform", "cosine", "cosine-le", "cosine-te")
+
+
+def spacing(n: int, kind: str = "uniform") -> np.ndarray:
+    """Fractions 0 = t_0 < ... < t_n = 1 of ``n`` intervals.
+
+    ``cosine`` clusters toward both ends, ``cosine-te`` toward t = 1 (the trailing edge,
+    as the paper suggests in Sec. III.B), ``cosine-le`` toward t = 0.
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"number of intervals must be a positive integer, got {n!r}")
+    t = np.linspace(0.0, 1.0, int(n) + 1)
+    if kind == "uniform":
+        return t
+    if kind == "cosine":
+        s = 0.5 * (1.0 - np.cos(np.pi * t))
+    elif kind == "cosine-te":
+        s = np.sin(0.5 * np.pi * t)
+    elif kind == "cosine-le":
+        s = 1.0 - np.cos(0.5 * np.pi * t)
+    else:
+        raise ValueError(f"unknown spacing {kind!r}; choose one of {SPACINGS}")
+    s[0], s[-1] = 0.0, 1.0
+    return s
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Node positions of a structured lattice and its named node sets."""
+
+    nodes: np.ndarray
+    nc: int
+    ns: int
+    node_sets: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        nodes = np.asarray(self.nodes, dtype=float)
+        if nodes.shape != ((self.nc + 1) * (self.ns + 1), 3):
+            raise ValueError(
+                f"a {self.nc}x{self.ns} lattice needs {(self.nc + 1) * (self.ns + 1)} x 3 "
+                f"node coordinates, got shape {nodes.shape}"
+            )
+        if not np.all(np.isfinite(nodes)):
+            raise ValueError("node coordinates must be finite")
+        object.__setattr__(self, "nodes", nodes)
+
+    @property
+    def n_nodes(self) -> int:
+        return (self.nc + 1) * (self.ns + 1)
+
+    @property
+    def n_panels(self) -> int:
+        return self.nc * self.ns
+
+    def node(self, i, j):
+        """Flat index of node (i, j)."""
+        return np.asarray(j) * (self.nc + 1) + np.asarray(i)
+
+    @property
+    def quads(self) -> np.ndarray:
+        """(n_panels, 4) corner nodes of each panel in element order h1..h4."""
+        i, j = np.meshgrid(np.arange(self.nc), np.arange(self.ns))
+        i, j = i.ravel(), j.ravel()
+        return np.stack(
+            [self.node(i, j), self.node(i + 1, j), self.node(i + 1, j + 1), self.node(i, j + 1)],
+            axis=1,
+        )
+
+    @property
+    def representative(self) -> np.ndarray:
+        """For every node, the lowest-numbered node at the same initial position."""
+        scale = max(np.ptp(self.nodes, axis=0).max(), 1e-300)
+        key = np.round(self.nodes / (scale * 1e-10)).astype(np.int64)
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        return first[inverse.ravel()]
+
+    def grid(self, positions=None) -> np.ndarray:
+        """Positions (default: the initial nodes) as an (ns+1, nc+1, 3) array."""
+        x = self.nodes if positions is None else np.asarray(positions, dtype=float)
+        return x.reshape(self.ns + 1, self.nc + 1, 3)
+
+    def with_nodes(self, nodes) -> "Mesh":
+        """The same lattice and node sets at other positions."""
+        return Mesh(np.asarray(nodes, dtype=float), self.nc, self.ns, dict(self.node_sets))
+
+
+def _edge_sets(nc: int, ns: int, aliases: dict) -> dict:
+    k = lambda i, j: np.asarray(j) * (nc + 1) + np.asarray(i)  # noqa: E731
+    i_all, j_all = np.arange(nc + 1), np.arange(ns + 1)
+    sets = {
+        "leading_edge": k(0, j_all),
+        "trailing_edge": k(nc, j_all),
+        "root": k(i_all, 0),
+        "tip": k(i_all, ns),
+        "le_root": k(np.array([0]), 0),
+        "te_root": k(np.array([nc]), 0),
+        "le_tip": k(np.array([0]), ns),
+        "te_tip": k(np.array([nc]), ns),
+    }
+    sets["perimeter"] = np.unique(np.concatenate([sets[n] for n in ("leading_edge", "trailing_edge", "root", "tip")]))
+    sets["side_edges"] = np.unique(np.concatenate([sets["root"], sets["tip"]]))
+    sets.update({alias: sets[name] for alias, name in aliases.items()})
+    return sets
+
+
+def _lattice(nc, ns, x_le, chord, y, chordwise, camber, aliases) -> Mesh:
+    """Nodes x = x_le(y) + t_i c(y) at span stations y_j, with optional camber z(t, y)."""
+    t = spacing(nc, chordwise)
+    T, Y = np.meshgrid(t, y)  # (ns+1, nc+1)
+    X = x_le(Y) + T * chord(Y)
+    Z = np.zeros_like(X) if camber is None else np.broadcast_to(camber(T, Y), X.shape).astype(float)
+    nodes = np.stack([X, Y, Z], axis=-1).reshape(-1, 3)
+    return Mesh(nodes, nc, ns, _edge_sets(nc, ns, aliases))
+
+
+def _check_sizes(**sizes):
+    for name, value in sizes.items():
+        if not np.isfinite(value) or value <= 0:
+            raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+
+def rectangle(chord: float, span: float, nc: int, ns: int, chordwise="uniform",
+              spanwise="uniform", camber: Callable | None = None, y0: float | None = None) -> Mesh:
+    """Rectangle x in [0, chord], y in [y0, y0 + span] (default centred on y = 0)."""
+    _check_sizes(chord=chord, span=span)
+    y0 = -0.5 * span if y0 is None else y0
+    y = y0 + span * spacing(ns, spanwise)
+    return _lattice(nc, ns, lambda Y: 0.0 * Y, lambda Y: chord + 0.0 * Y, y, chordwise, camber, {})
+
+
+def ellipse(root_chord: float, span: float, nc: int, ns: int, chordwise="uniform",
+            spanwise="cosine", camber: Callable | None = None) -> Mesh:
+    """Elliptic planform c(y) = c0 sqrt(1 - (2y/b)^2) with a straight quarter-chord line
+    at x = c0/4, y in [-b/2, b/2]; the chord vanishes at both tips."""
+    _check_sizes(root_chord=root_chord, span=span)
+    y = span * (spacing(ns, spanwise) - 0.5)
+    c = lambda Y: root_chord * np.sqrt(np.clip(1.0 - (2.0 * Y / span) ** 2, 0.0, None))  # noqa: E731
+    return _lattice(nc, ns, lambda Y: 0.25 * (root_chord - c(Y)), c, y, chordwise, camber, {})
+
+
+def triangle(foot: float, luff: float, nc: int, ns: int, chordwise="uniform",
+             spanwise="uniform", camber: Callable | None = None) -> Mesh:
+    """Right-triangle sail: luff along the y axis from the tack (0, 0) to the head
+    (0, luff), foot along x to the clew (foot, 0); chord c(y) = foot (1 - y/luff), so the
+    top row of elements degenerates to triangles at the head."""
+    _check_sizes(foot=foot, luff=luff)
+    y = luff * spacing(ns, spanwise)
+    aliases = {"luff": "leading_edge", "leech": "trailing_edge", "foot": "root",
+               "head": "tip", "tack": "le_root", "clew": "te_root"}
+    return _lattice(nc, ns, lambda Y: 0.0 * Y, lambda Y: foot * (1.0 - Y / luff), y,
+                    chordwise, camber, aliases)
