@@ -1,0 +1,454 @@
+"""Total-Lagrangian bilinear membrane element, assembly and Newton iteration.
+
+Paper Sec. II.A and Appendix (after Bathe). Each element has a local orthonormal frame
+(e1, e2, n) from its initial geometry; shape-function derivatives are taken with respect
+to the initial local coordinates (X1, X2) at 3 x 3 Gauss points (Eq. A5). Displacement
+components are kept in global axes: the deformation gradient F = dx/dX (3 x 2) then
+carries the direction cosines of the local frame, which is the transformation of Eq. (7)
+applied once, so element arrays come out in global axes with no further rotation.
+
+All element routines are vectorized over elements and Gauss points: arrays are shaped
+(elements, gauss, ...), and assembly is one scatter into a fixed sparse pattern.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from . import wrinkle
+from .mesh import Mesh
+
+_G = np.sqrt(0.6)
+_GAUSS_1D = np.array([-_G, 0.0, _G]), np.array([5.0, 8.0, 5.0]) / 9.0
+_R, _S = np.meshgrid(_GAUSS_1D[0], _GAUSS_1D[0], indexing="ij")
+GAUSS_RS = np.stack([_R.ravel(), _S.ravel()], axis=1)                       # (9, 2)
+GAUSS_W = np.outer(_GAUSS_1D[1], _GAUSS_1D[1]).ravel()                       # (9,)
+_CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+def shape_functions(rs: np.ndarray):
+    """h_k (Eq. A1e-h) and dh_k/d(r, s) at points rs (n, 2): shapes (n, 4), (n, 4, 2)."""
+    r, s = rs[:, :1], rs[:, 1:]
+    cr, cs = _CORNERS[:, 0], _CORNERS[:, 1]
+    h = 0.25 * (1 + cr * r) * (1 + cs * s)
+    dh = np.stack([0.25 * cr * (1 + cs * s), 0.25 * cs * (1 + cr * r)], axis=-1)
+    return h, dh
+
+
+H_GAUSS, DH_GAUSS = shape_functions(GAUSS_RS)
+
+
+class ConvergenceError(RuntimeError):
+    """A Newton iteration that diverged or did not converge; ``history`` holds R_U."""
+
+    def __init__(self, message: str, history=()):
+        super().__init__(message)
+        self.history = list(history)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Initial (t = 0) element geometry at the Gauss points."""
+
+    dN: np.ndarray     # (ne, 9, 4, 2) dh_k / dX_a in the initial local frame
+    dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
+    C0: np.ndarray     # (ne, 9, 2, 2) initial metric F0^T F0 (identity for flat elements)
+    frame: np.ndarray  # (ne, 3, 3) rows e1, e2, n of each element's local frame
+
+
+def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
+    """Local frames, Jacobians (Eq. A5a-b) and volume weights from initial nodes X (ne, 4, 3)."""
+    n = np.cross(X[:, 2] - X[:, 0], X[:, 3] - X[:, 1])
+    n_len = np.linalg.norm(n, axis=1)
+    gr = 0.5 * (X[:, 1] - X[:, 0] + X[:, 2] - X[:, 3])
+    bad = np.flatnonzero(n_len <= 1e-14 * np.maximum(np.einsum("ei,ei->e", gr, gr), 1e-300))
+    if bad.size:
+        raise ValueError(f"degenerate element(s) with zero area: {bad[:10].tolist()}")
+    n = n / n_len[:, None]
+    e1 = gr - np.einsum("ei,ei->e", gr, n)[:, None] * n
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    frame = np.stack([e1, np.cross(n, e1), n], axis=1)
+    Xl = np.einsum("eki,eai->eka", X - X.mean(axis=1, keepdims=True), frame[:, :2])  # (ne, 4, 2)
+    J = np.einsum("eka,gkb->egab", Xl, DH_GAUSS)                                    # dX_a/dxi_b
+    detJ = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    bad = np.flatnonzero((detJ <= 0).any(axis=1))
+    if bad.size:
+        raise ValueError(
+            f"degenerate or inverted element(s), Jacobian <= 0 at a Gauss point: {bad[:10].tolist()}"
+        )
+    dN = np.einsum("gkb,egba->egka", DH_GAUSS, np.linalg.inv(J))
+    F0 = np.einsum("eki,egka->egia", X, dN)
+    return Geometry(dN, GAUSS_W * detJ * thickness, np.einsum("egia,egib->egab", F0, F0), frame)
+
+
+def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:
+    """F_ia = dx_i/dX_a (ne, 9, 3, 2) from current nodes x (ne, 4, 3)."""
+    return np.einsum("eki,egka->egia", x, geo.dN)
+
+
+def green_strain(F: np.ndarray, geo: Geometry) -> np.ndarray:
+    """Green strain (E11, E22, 2 E12) = (C - C0)/2 in Voigt form (Eq. 2a, 5)."""
+    dC = np.einsum("egia,egib->egab", F, F) - geo.C0
+    return np.stack([0.5 * dC[..., 0, 0], 0.5 * dC[..., 1, 1], dC[..., 0, 1]], axis=-1)
+
+
+def strain_matrix(F: np.ndarray, geo: Geometry) -> np.ndarray:
+    """B_L = B_L0 + B_L1 (Eq. A4a-d): d(Voigt strain)/d(nodal displacement), (ne, 9, 3, 12)."""
+    d1, d2 = geo.dN[..., 0], geo.dN[..., 1]
+    F1, F2 = F[..., 0], F[..., 1]
+    rows = [
+        d1[..., :, None] * F1[..., None, :],
+        d2[..., :, None] * F2[..., None, :],
+        d1[..., :, None] * F2[..., None, :] + d2[..., :, None] * F1[..., None, :],
+    ]
+    return np.stack([r.reshape(r.shape[:2] + (12,)) for r in rows], axis=2)
+
+
+def internal_force(B: np.ndarray, S: np.ndarray, geo: Geometry) -> np.ndarray:
+    """F = int B_L^T S dV (Eq. A2c), (ne, 12)."""
+    return np.einsum("egvn,egv->en", B, S * geo.dV[..., None])
+
+
+def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarray:
+    """K_L = int B_L^T C B_L dV (Eq. A2a), (ne, 12, 12)."""
+    ne = B.shape[0]
+    DB = (D @ B) * geo.dV[..., None, None]
+    return np.swapaxes(B.reshape(ne, -1, 12), 1, 2) @ DB.reshape(ne, -1, 12)
+
+
+def geometric_stiffness(S: np.ndarray, geo: Geometry) -> np.ndarray:
+    """K_NL = int B_NL^T S B_NL dV (Eq. A2b, A3a, A4e), (ne, 12, 12)."""
+    ne = S.shape[0]
+    Smat = np.stack([S[..., 0], S[..., 2], S[..., 2], S[..., 1]], axis=-1).reshape(S.shape[:2] + (2, 2))
+    G = np.einsum("egka,egla->ekl", (geo.dN @ Smat) * geo.dV[..., None, None], geo.dN, optimize=True)
+    K = np.zeros((ne, 4, 3, 4, 3))
+    for i in range(3):  # B_NL^T S B_NL repeats G on each displacement component
+        K[:, :, i, :, i] = G
+    return K.reshape(ne, 12, 12)
+
+
+def _surface_tangents(x: np.ndarray):
+    """dx/dr and dx/ds of the current surface at the Gauss points, (ne, 9, 3) each."""
+    t = np.einsum("eki,gkb->egbi", x, DH_GAUSS)
+    return t[:, :, 0], t[:, :, 1]
+
+
+def pressure_load(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
+    """Follower pressure load R = int H^T dp n da (Eq. A2d, A4f), (ne, 12).
+
+    The integral runs over the current (deformed) element area, with the normal of the
+    current surface at each Gauss point: n da = (dx/dr x dx/ds) dr ds, exact for the
+    bilinear surface under 3 x 3 quadrature. dp > 0 pushes along the normal.
+    """
+    xr, xs = _surface_tangents(x)
+    nda = np.cross(xr, xs) * GAUSS_W[:, None]
+    return (dp[:, None, None] * np.einsum("gk,egi->eki", H_GAUSS, nda)).reshape(-1, 12)
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """[a]x with [a]x b = a x b."""
+    z = np.zeros(a.shape[:-1])
+    return np.stack([z, -a[..., 2], a[..., 1], a[..., 2], z, -a[..., 0], -a[..., 1], a[..., 0], z],
+                    axis=-1).reshape(a.shape + (3,))
+
+
+def pressure_stiffness(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
+    """Load stiffness dR/dx of the follower pressure (non-symmetric), (ne, 12, 12)."""
+    xr, xs = _surface_tangents(x)
+    skews = np.stack([-_skew(xs), _skew(xr)], axis=2)      # d(xr x xs) = dxr x xs + xr x dxs
+    M = np.einsum("glb,egbij->eglij", DH_GAUSS, skews)
+    Kp = np.einsum("g,gk,eglij->ekilj", GAUSS_W, H_GAUSS, M)
+    return dp[:, None, None] * Kp.reshape(-1, 12, 12)
+
+
+_COMPONENTS = {"x": 0, "y": 1, "z": 2, "1": 0, "2": 1, "3": 2}
+
+
+@dataclass
+class GaussState:
+    """Per-Gauss-point results, arrays shaped (elements, 9, ...)."""
+
+    state: np.ndarray              # wrinkle.TAUT / WRINKLED / SLACK
+    strain: np.ndarray             # Green strain, Voigt, local initial frame
+    stress: np.ndarray             # second Piola–Kirchhoff stress, Voigt, local initial frame
+    principal_stress: np.ndarray   # (.., 2) sigma1 >= sigma2
+    direction: np.ndarray          # (.., 3) unit vector of sigma1, pushed to the current shape
+    position: np.ndarray           # (.., 3) current position of the Gauss point
+
+    def counts(self) -> tuple[int, int, int]:
+        """Numbers of taut, wrinkled and slack Gauss points."""
+        c = np.bincount(self.state.ravel(), minlength=3)
+        return int(c[0]), int(c[1]), int(c[2])
+
+
+@dataclass
+class Membrane:
+    """An elastic membrane on a :class:`~memwing.mesh.Mesh` with its boundary conditions.
+
+    ``constraints`` maps node-set names of the mesh (or integer node arrays given as
+    ``(nodes, components)`` pairs in ``extra_constraints``) to the fixed displacement
+    components, e.g. ``{"perimeter": "xyz"}`` or ``{"luff": "xz", "head": "xyz"}``.
+    Constrained DOFs are eliminated; coincident nodes share their DOFs.
+    ``span`` is the length b of Eq. (8) (default: the mesh's extent along y).
+    ``consistent`` selects the exact wrinkled tangent (default) or the paper's C_W;
+    ``load_stiffness`` adds the follower-pressure stiffness (non-symmetric) to the tangent.
+    """
+
+    mesh: Mesh
+    E: float
+    nu: float
+    thickness: float
+    constraints: dict = field(default_factory=dict)
+    extra_constraints: tuple = ()
+    span: float | None = None
+    consistent: bool = True
+    load_stiffness: bool = True
+
+    def __post_init__(self):
+        wrinkle.check_material(self.E, self.nu)
+        if not np.isfinite(self.thickness) or self.thickness <= 0:
+            raise ValueError(f"thickness must be positive and finite, got {self.thickness!r}")
+        quads = self.mesh.quads
+        self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
+        if self.span is None:
+            self.span = float(np.ptp(self.mesh.nodes[:, 1]))
+        if not self.span > 0:
+            raise ValueError(f"span b must be positive, got {self.span!r}")
+        self._number_equations(quads)
+        self._build_pattern()
+        self.u = np.zeros((self.mesh.n_nodes, 3))
+        self.iteration = 0
+        self.residual = np.inf
+
+    # -- DOF numbering and sparse pattern ---------------------------------------------
+    def _number_equations(self, quads):
+        fixed = np.zeros((self.mesh.n_nodes, 3), dtype=bool)
+        items = [(self.mesh.node_sets[name] if isinstance(name, str) else name, comps)
+                 for name, comps in self.constraints.items()] + list(self.extra_constraints)
+        for nodes, comps in items:
+            comps = "xyz" if comps == "all" else comps
+            bad = set(comps) - set(_COMPONENTS)
+            if bad:
+                raise ValueError(f"unknown displacement component(s) {sorted(bad)}; use x, y, z")
+            fixed[np.asarray(nodes, dtype=int)[:, None], [_COMPONENTS[c] for c in comps]] = True
+        rep = self.mesh.representative
+        group_fixed = np.zeros_like(fixed)
+        np.logical_or.at(group_fixed, rep, fixed)
+        fixed = group_fixed[rep]
+        for c, name in enumerate("xyz"):
+            if not fixed[:, c].any():
+                raise ValueError(
+                    f"unconstrained system: no displacement in {name} is fixed, so the membrane "
+                    "has a free rigid-body translation; add constraints"
+                )
+        eq_rep = -np.ones((self.mesh.n_nodes, 3), dtype=np.int64)
+        free_rep = ~fixed & (rep == np.arange(self.mesh.n_nodes))[:, None]
+        eq_rep[free_rep] = np.arange(free_rep.sum())
+        self.dof_eq = eq_rep[rep]                     # (n_nodes, 3) equation or -1
+        self.n_eq = int(free_rep.sum())
+        self.free_dofs = np.flatnonzero(free_rep.ravel())   # independent unconstrained DOFs
+        self.edof = self.dof_eq[quads].reshape(-1, 12)
+
+    def _build_pattern(self):
+        rows = np.broadcast_to(self.edof[:, :, None], (len(self.edof), 12, 12)).ravel()
+        cols = np.broadcast_to(self.edof[:, None, :], (len(self.edof), 12, 12)).ravel()
+        keep = (rows >= 0) & (cols >= 0)
+        self._k_keep = np.flatnonzero(keep)
+        key = rows[keep] * self.n_eq + cols[keep]
+        unique, self._k_slot = np.unique(key, return_inverse=True)
+        self._k_indices = (unique % self.n_eq).astype(np.int32)
+        self._k_indptr = np.concatenate(
+            [[0], np.cumsum(np.bincount(unique // self.n_eq, minlength=self.n_eq))]).astype(np.int32)
+        self._f_keep = np.flatnonzero(self.edof.ravel() >= 0)
+        self._f_slot = self.edof.ravel()[self._f_keep]
+
+    def assemble_matrix(self, Ke: np.ndarray) -> sp.csr_matrix:
+        """Direct-stiffness assembly of element matrices (ne, 12, 12) on the free DOFs."""
+        data = np.bincount(self._k_slot, weights=Ke.reshape(-1)[self._k_keep],
+                           minlength=len(self._k_indices))
+        return sp.csr_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
+
+    def assemble_vector(self, Fe: np.ndarray) -> np.ndarray:
+        """Direct-stiffness assembly of element vectors (ne, 12) on the free DOFs."""
+        return np.bincount(self._f_slot, weights=Fe.reshape(-1)[self._f_keep], minlength=self.n_eq)
+
+    def expand(self, U_free: np.ndarray) -> np.ndarray:
+        """Nodal (n_nodes, 3) array from free-DOF values; constrained DOFs get 0."""
+        return np.where(self.dof_eq >= 0, np.append(U_free, 0.0)[self.dof_eq], 0.0)
+
+    # -- element evaluation ----------------------------------------------------------
+    @property
+    def positions(self) -> np.ndarray:
+        """Current node positions ^t x = ^0 x + ^t u (Eq. 2d)."""
+        return self.mesh.nodes + self.u
+
+    def _element_positions(self, u=None):
+        u = self.u if u is None else u
+        return (self.mesh.nodes + u)[self.mesh.quads]
+
+    def _check_pressure(self, dp):
+        dp = np.broadcast_to(np.asarray(dp, dtype=float), (self.mesh.n_panels,))
+        if not np.all(np.isfinite(dp)):
+            raise ValueError("pressures dp must be finite (got NaN or infinity)")
+        return dp
+
+    def internal_force(self, u=None) -> np.ndarray:
+        """Assembled internal force F on the free DOFs at displacement u (Eq. A2c)."""
+        x = self._element_positions(u)
+        F = deformation_gradient(x, self.geometry)
+        S = wrinkle.respond(green_strain(F, self.geometry), self.E, self.nu, self.consistent).stress
+        return self.assemble_vector(internal_force(strain_matrix(F, self.geometry), S, self.geometry))
+
+    def load(self, dp, u=None) -> np.ndarray:
+        """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
+        return self.assemble_vector(pressure_load(self._element_positions(u), self._check_pressure(dp)))
+
+    def system(self, dp, u=None, prestrain: float = 0.0):
+        """Tangent K = K_L + K_NL (- dR/du) and out-of-balance force R - F at u (Eq. 6).
+
+        ``prestrain`` adds an equal biaxial strain to the state from which the tangent is
+        assembled (not to F): the artificial prestrain that lets a flat, unstressed
+        membrane take its first step (Sec. III.A).
+        """
+        dp = self._check_pressure(dp)
+        x = self._element_positions(u)
+        F = deformation_gradient(x, self.geometry)
+        e = green_strain(F, self.geometry)
+        B = strain_matrix(F, self.geometry)
+        resp = wrinkle.respond(e, self.E, self.nu, self.consistent)
+        if prestrain:
+            resp_k = wrinkle.respond(e + prestrain * np.array([1.0, 1.0, 0.0]), self.E, self.nu,
+                                     self.consistent)
+        else:
+            resp_k = resp
+        Ke = material_stiffness(B, resp_k.tangent, self.geometry) + geometric_stiffness(resp_k.stress, self.geometry)
+        if self.load_stiffness:
+            Ke -= pressure_stiffness(x, dp)
+        rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(B, resp.stress, self.geometry))
+        return self.assemble_matrix(Ke), rhs
+
+    def _solve(self, K: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
+        diag = np.abs(K.diagonal())
+        dead = np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
+        if dead.size:
+            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} "
+                             "(a flat, unstressed membrane needs the artificial prestrain)")
+        try:
+            U = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A" if not self.load_stiffness else "COLAMD",
+                          diag_pivot_thresh=0.0 if not self.load_stiffness else 1.0).solve(rhs)
+        except RuntimeError as exc:
+            raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
+        return U
+
+    def _describe(self, eqs: np.ndarray) -> str:
+        node, comp = np.nonzero(np.isin(self.dof_eq, eqs))
+        items = [f"node {n} {'xyz'[c]}" for n, c in zip(node[:8], comp[:8])]
+        more = f" and {len(node) - 8} more" if len(node) > 8 else ""
+        return ", ".join(items) + more
+
+    def newton_iteration(self, dp, prestrain: float = 0.0, relaxation: float = 1.0) -> float:
+        """One modified Newton–Raphson iteration (Eq. 6) with under-relaxation (Eq. 2c).
+
+        Solves K U = R - F, sets ^{t+dt}u = ^t u + relaxation * U and returns
+        R_U = sum |U / b| over the unconstrained DOFs (Eq. 8) of the unrelaxed increment.
+        The displacement is left unchanged if the increment is not finite.
+        """
+        if not 0.0 < relaxation <= 1.0 or not np.isfinite(relaxation):
+            raise ValueError(f"relaxation must lie in (0, 1], got {relaxation!r}")
+        if prestrain < 0 or not np.isfinite(prestrain):
+            raise ValueError(f"prestrain must be finite and >= 0, got {prestrain!r}")
+        K, rhs = self.system(dp, prestrain=prestrain)
+        U = self._solve(K, rhs)
+        residual = float(np.abs(U).sum() / self.span)
+        if not np.isfinite(residual):
+            raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
+                                   "increment", [self.residual])
+        self.u = self.u + relaxation * self.expand(U)
+        self.iteration += 1
+        self.residual = residual
+        return residual
+
+    # -- results and state ------------------------------------------------------------
+    def gauss_state(self) -> GaussState:
+        """Wrinkle state, stresses and principal directions at every Gauss point."""
+        x = self._element_positions()
+        F = deformation_gradient(x, self.geometry)
+        e = green_strain(F, self.geometry)
+        resp = wrinkle.respond(e, self.E, self.nu, self.consistent)
+        s1, s2, theta = wrinkle.principal(resp.stress, shear_factor=1.0)
+        local = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+        d = np.einsum("egia,ega->egi", F, local)
+        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
+        pos = np.einsum("gk,eki->egi", H_GAUSS, x)
+        return GaussState(resp.state, e, resp.stress, np.stack([s1, s2], axis=-1), d, pos)
+
+    def counts(self) -> tuple[int, int, int]:
+        """Numbers of taut, wrinkled and slack Gauss points at the current state."""
+        return self.gauss_state().counts()
+
+    def get_state(self) -> dict:
+        """Everything the membrane's future depends on (stresses follow from u)."""
+        return {"u": self.u.copy(), "iteration": self.iteration, "residual": self.residual}
+
+    def set_state(self, state: dict) -> None:
+        u = np.asarray(state["u"], dtype=float)
+        if u.shape != self.u.shape:
+            raise ValueError(f"state has displacements of shape {u.shape}, expected {self.u.shape}")
+        self.u = u.copy()
+        self.iteration = int(state["iteration"])
+        self.residual = float(state["residual"])
+
+
+@dataclass
+class LoadStepResult:
+    """Convergence history of :func:`load_stepping`: one row per Newton iteration."""
+
+    step: list = field(default_factory=list)
+    iteration: list = field(default_factory=list)
+    residual: list = field(default_factory=list)
+
+    def record(self, step, iteration, residual):
+        self.step.append(step)
+        self.iteration.append(iteration)
+        self.residual.append(residual)
+
+
+def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 1e-3,
+                  relaxation: float = 1.0, tol: float = 1e-10, max_iterations: int = 50,
+                  converge_every_step: bool = False, divergence_factor: float = 1e6) -> LoadStepResult:
+    """Apply pressure dp in n_steps equal increments (Eq. 6, load stepping).
+
+    Each step takes one Newton iteration (explicit) unless ``converge_every_step``; the
+    last step iterates until R_U < tol. The very first iteration uses the artificial
+    prestrain. Raises ConvergenceError (with the history) on divergence or when the last
+    step does not converge in ``max_iterations``.
+    """
+    if int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
+    dp = membrane._check_pressure(dp)
+    history = LoadStepResult()
+    for step in range(1, n_steps + 1):
+        load = dp * (step / n_steps)
+        iterate = step == n_steps or converge_every_step
+        for it in range(1, (max_iterations if iterate else 1) + 1):
+            first = membrane.iteration == 0
+            try:
+                r = membrane.newton_iteration(load, prestrain if first else 0.0, relaxation)
+            except ConvergenceError as exc:
+                raise ConvergenceError(f"load step {step}: {exc}", history.residual) from exc
+            history.record(step, it, r)
+            if it > 1 and r > divergence_factor * min(history.residual[-it:]):
+                raise ConvergenceError(f"Newton iteration diverged at load step {step} "
+                                       f"(R_U = {r:.3g}); take more load steps or under-relax",
+                                       history.residual)
+            if iterate and r < tol:
+                break
+        else:
+            if iterate:
+                raise ConvergenceError(f"load step {step} did not reach R_U < {tol:g} in "
+                                       f"{max_iterations} iterations (last {r:.3g})", history.residual)
+    return history
