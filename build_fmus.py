@@ -1,0 +1,308 @@
+#!/usr/bin/env python
+"""Build the memwing FMUs (MembraneStructure, VortexLattice, UniformPressure) for one case.
+
+    python build_fmus.py --case square --mesh 8x8 --out fmu-build/square-8x8
+    python build_fmus.py --case sail --mesh 10x10 --ssp        # also write SSP files
+
+Each FMU carries the case (name, lattice size, overrides) in
+``resources/memwing_case.json`` and a copy of the ``memwing`` package in
+``resources/memwing_lib`` (used only when the host's Python cannot import memwing), so it
+runs in any Python with numpy and scipy. The FMUs' start values are the case's values.
+
+``--ssp`` also writes, for an independent co-simulation engine such as libcosim,
+``<aero>.ssp`` archives (SystemStructure.ssd + the two FMUs) that couple
+MembraneStructure with VortexLattice or UniformPressure; their parameter bindings set
+``ramp_time`` (the velocity ramp of a master that knows nothing of velocity stepping)
+and ``relaxation``. See docs/fmus.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+import tempfile
+import zipfile
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+ROOT = Path(__file__).resolve().parent
+FMU_SOURCES = ROOT / "fmus"
+SLAVES = {
+    "MembraneStructure": "membrane_structure.py",
+    "VortexLattice": "vortex_lattice.py",
+    "UniformPressure": "uniform_pressure.py",
+}
+AERO_MODELS = ("VortexLattice", "UniformPressure")
+SUPPORT_MODULE = "memwing_fmi.py"
+CASE_FILE = "memwing_case.json"
+LIB_DIR = "memwing_lib"
+DEFAULT_OUT = ROOT / "fmu-build"   # ignored by git
+
+
+def parse_mesh(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 1:
+        raise argparse.ArgumentTypeError(f"mesh must look like NCxNS with positive integers, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"override must look like NAME=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _stage(stage: Path, case: str, nc: int, ns: int, overrides: dict) -> list[Path]:
+    """Files every FMU carries: the case description, the support module, memwing."""
+    import memwing
+
+    from memwing import cases
+
+    cases.get(case, nc=nc, ns=ns, **overrides)  # fail here, not inside the FMU
+    case_file = stage / CASE_FILE
+    case_file.write_text(json.dumps({"case": case, "nc": nc, "ns": ns, "overrides": overrides},
+                                    indent=1))
+    lib = stage / LIB_DIR
+    shutil.copytree(Path(memwing.__file__).parent, lib / "memwing",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    return [case_file, FMU_SOURCES / SUPPORT_MODULE, lib]
+
+
+def build(case: str, nc: int, ns: int, out: Path | str | None = None, overrides: dict | None = None,
+          models=tuple(SLAVES)) -> dict[str, Path]:
+    """Build the FMUs of ``models`` for ``case`` on an nc x ns lattice; returns name -> path."""
+    from pythonfmu import FmuBuilder
+
+    overrides = dict(overrides or {})
+    out = Path(out) if out is not None else DEFAULT_OUT / f"{case}-{nc}x{ns}"
+    out.mkdir(parents=True, exist_ok=True)
+    built = {}
+    with tempfile.TemporaryDirectory(prefix="memwing_fmu_") as tmp:
+        project_files = _stage(Path(tmp), case, nc, ns, overrides)
+        for name in models:
+            path = FmuBuilder.build_FMU(FMU_SOURCES / SLAVES[name], dest=out / f"{name}.fmu",
+                                        project_files=project_files,
+                                        canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+            built[name] = Path(path)
+    return built
+
+
+# ----------------------------------------------------------------------------- SSP
+SSD_NS = ('xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription" '
+          'xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon" '
+          'xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"')
+
+
+def _connectors(names, kind):
+    return "".join(f'<ssd:Connector name={quoteattr(n)} kind="{kind}"><ssc:Real/></ssd:Connector>'
+                   for n in names)
+
+
+def _bindings(values: dict) -> str:
+    if not values:
+        return ""
+    params = "".join(f'<ssv:Parameter name={quoteattr(k)}><ssv:Real value="{float(v)!r}"/></ssv:Parameter>'
+                     for k, v in values.items())
+    return ('<ssd:ParameterBindings><ssd:ParameterBinding><ssd:ParameterValues>'
+            f'<ssv:ParameterSet version="1.0" name="parameters"><ssv:Parameters>{params}'
+            '</ssv:Parameters></ssv:ParameterSet></ssd:ParameterValues></ssd:ParameterBinding>'
+            '</ssd:ParameterBindings>')
+
+
+def system_structure(nc: int, ns: int, aero: str = "VortexLattice", structure_parameters=None,
+                     aero_parameters=None, stop_time=None,
+                     structure_source="resources/MembraneStructure.fmu", aero_source=None) -> str:
+    """SystemStructure.ssd text coupling the structure (instance ``structure``) with an
+    aerodynamic FMU (instance ``aero``): positions structure -> aero, dp aero -> structure."""
+    if aero not in AERO_MODELS:
+        raise ValueError(f"aero must be one of {AERO_MODELS}, got {aero!r}")
+    aero_source = aero_source or f"resources/{aero}.fmu"
+    n_nodes, n_panels = (nc + 1) * (ns + 1), nc * ns
+    xyz = [f"{a}[{k}]" for a in "xyz" for k in range(1, n_nodes + 1)]
+    dp = [f"dp[{p}]" for p in range(1, n_panels + 1)]
+    links = [("structure", n, "aero", n) for n in xyz] + [("aero", n, "structure", n) for n in dp]
+    connections = "".join(
+        f'<ssd:Connection startElement="{a}" startConnector={quoteattr(b)} endElement="{c}" '
+        f'endConnector={quoteattr(d)}/>' for a, b, c, d in links)
+    stop = "" if stop_time is None else f' stopTime="{float(stop_time)!r}"'
+    return (
+        '<?xml version="1.0" encoding="UTF-8"?>\n'
+        f'<ssd:SystemStructureDescription version="1.0" name="memwing" {SSD_NS}>\n'
+        '<ssd:System name="memwing">\n<ssd:Elements>\n'
+        f'<ssd:Component name="structure" source={quoteattr(structure_source)} '
+        'type="application/x-fmu-sharedlibrary">'
+        f'<ssd:Connectors>{_connectors(xyz, "output")}{_connectors(dp, "input")}</ssd:Connectors>'
+        f'{_bindings(structure_parameters or {})}</ssd:Component>\n'
+        f'<ssd:Component name="aero" source={quoteattr(aero_source)} '
+        'type="application/x-fmu-sharedlibrary">'
+        f'<ssd:Connectors>{_connectors(xyz, "input")}{_connectors(dp, "output")}</ssd:Connectors>'
+        f'{_bindings(aero_parameters or {})}</ssd:Component>\n'
+        f'</ssd:Elements>\n<ssd:Connections>{connections}</ssd:Connections>\n</ssd:System>\n'
+        f'<ssd:DefaultExperiment startTime="0.0"{stop}/>\n'
+        '</ssd:SystemStructureDescription>\n'
+    )
+
+
+def write_ssp(fmus: dict, nc: int, ns: int, aero: str = "VortexLattice", path=None,
+              structure_parameters=None, aero_parameters=None, stop_time=None) -> Path:
+    """Write ``<aero>.ssp`` (a zip of SystemStructure.ssd and the two FMUs) next to the FMUs."""
+    path = Path(path) if path is not None else Path(fmus[aero]).parent / f"{aero}.ssp"
+    ssd = system_structure(nc, ns, aero, structure_parameters, aero_parameters, stop_time)
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("SystemStructure.ssd", ssd)
+        z.write(fmus["MembraneStructure"], "resources/MembraneStructure.fmu")
+        z.write(fmus[aero], f"resources/{aero}.fmu")
+    return path
+
+
+# ------------------------------------------------------------------ fmpy driver
+class LoadedFMU:
+    """One instance of a built FMU in this process, driven through fmpy's ``FMU2Slave``.
+
+    Arrays are exchanged by name with one ``fmi2SetReal``/``fmi2GetReal`` call on
+    numpy-backed ctypes buffers (``set("x", values)``, ``get("dp")``); scalars too
+    (``set("V_inf", 3.0)``). Log messages of the FMU are kept in ``messages`` as
+    (status, text) pairs and printed when ``echo`` is true.
+    """
+
+    def __init__(self, path, instance_name=None, echo=False, unzip_dir=None):
+        import ctypes
+
+        import numpy as np
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Real,
+                               fmi2ValueReference)
+        from fmpy import calloc, free
+
+        self._np, self._ct = np, ctypes
+        self._pvr, self._preal = ctypes.POINTER(fmi2ValueReference), ctypes.POINTER(fmi2Real)
+        self.path = Path(path)
+        self.description = read_model_description(str(path))
+        self.unzip_dir = extract(str(path), unzipdir=unzip_dir)
+        self.model_name = self.description.modelName
+        self.messages: list[tuple[int, str]] = []
+        self.echo = echo
+        self.variables = {v.name: v for v in self.description.modelVariables}
+        self._refs: dict[str, object] = {}
+        arrays: dict[str, list] = {}
+        for v in self.description.modelVariables:
+            m = re.fullmatch(r"(\w+)\[(\d+)\]", v.name)
+            if m:
+                arrays.setdefault(m.group(1), []).append((int(m.group(2)), v.valueReference))
+        for name, items in arrays.items():
+            self._refs[name] = np.array([vr for _, vr in sorted(items)], dtype=np.uint32)
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:
+            from fmpy.logging import addLoggerProxy
+
+            addLoggerProxy(ctypes.byref(callbacks))
+        except Exception:  # pragma: no cover - older fmpy
+            pass
+        self._callbacks = callbacks
+        self.fmu = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
+                             modelIdentifier=self.description.coSimulation.modelIdentifier,
+                             instanceName=instance_name or self.model_name)
+        self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
+
+    def _log(self, env, instance, status, category, message):
+        text = message.decode("utf-8", "replace") if message else ""
+        self.messages.append((int(status), text))
+        if self.echo:
+            print(f"[{self.model_name}] {text}")
+
+    def refs(self, name):
+        """Value references of ``name`` (an array's in index order, or a scalar's)."""
+        if name in self._refs:
+            return self._refs[name]
+        return self._np.array([self.variables[name].valueReference], dtype=self._np.uint32)
+
+    def initialize(self, start_time=0.0, parameters=None):
+        """setupExperiment, enterInitializationMode, set ``parameters``, exitInitializationMode."""
+        self.fmu.setupExperiment(startTime=start_time)
+        self.fmu.enterInitializationMode()
+        for name, value in (parameters or {}).items():
+            if self.variables[name].type == "Integer":
+                self.fmu.setInteger([self.variables[name].valueReference], [int(value)])
+            else:
+                self.set(name, value)
+        self.fmu.exitInitializationMode()
+        return self
+
+    def set(self, name, values):
+        vr = self.refs(name)
+        values = self._np.ascontiguousarray(self._np.broadcast_to(values, vr.shape), dtype=self._np.float64)
+        self.fmu.fmi2SetReal(self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
+                             values.ctypes.data_as(self._preal))
+
+    def get(self, name):
+        vr = self.refs(name)
+        out = self._np.empty(vr.size)
+        self.fmu.fmi2GetReal(self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
+                             out.ctypes.data_as(self._preal))
+        return out if name in self._refs else float(out[0])
+
+    def get_integer(self, name):
+        return self.fmu.getInteger([self.variables[name].valueReference])[0]
+
+    def positions(self):
+        return self._np.stack([self.get("x"), self.get("y"), self.get("z")], axis=1)
+
+    def step(self, current_time, step_size):
+        self.fmu.doStep(currentCommunicationPoint=current_time, communicationStepSize=step_size)
+
+    def close(self):
+        try:
+            self.fmu.terminate()
+        finally:
+            self.fmu.freeInstance()
+            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--case", required=True, help="a case of memwing.cases, e.g. square, elliptic, rectangular, sail")
+    parser.add_argument("--mesh", required=True, type=parse_mesh, help="lattice size NCxNS (chordwise x spanwise panels)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"output folder (default {DEFAULT_OUT.relative_to(ROOT)}/CASE-NCxNS)")
+    parser.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
+                        metavar="NAME=VALUE", help="override a case field (repeatable)")
+    parser.add_argument("--ssp", action="store_true", help="also write VortexLattice.ssp and UniformPressure.ssp")
+    parser.add_argument("--ramp-steps", type=float, default=20.0,
+                        help="ramp_time of the aero FMU in the SSP files (steps of size 1; default 20)")
+    parser.add_argument("--relaxation", type=float, default=1.0, help="relaxation of the structure in the SSP files")
+    parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment")
+    args = parser.parse_args(argv)
+    nc, ns = args.mesh
+    try:
+        fmus = build(args.case, nc, ns, args.out, dict(args.overrides))
+    except (KeyError, ValueError, TypeError) as exc:
+        print(f"build_fmus: cannot build case {args.case!r} on {nc}x{ns}: {exc}", file=sys.stderr)
+        return 2
+    for name, path in fmus.items():
+        print(f"{name}: {path}")
+    if args.ssp:
+        for aero in AERO_MODELS:
+            aero_parameters = {"ramp_time": args.ramp_steps}
+            if aero == "UniformPressure":
+                from memwing import cases
+
+                aero_parameters["V_ref"] = cases.get(args.case, nc=nc, ns=ns, **dict(args.overrides)).V_final
+            ssp = write_ssp(fmus, nc, ns, aero, structure_parameters={"relaxation": args.relaxation},
+                            aero_parameters=aero_parameters, stop_time=args.stop_time)
+            print(f"SSP {aero}: {ssp}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""FMU ``MembraneStructure``: the membrane of a memwing case as an FMI 2.0 co-simulation slave.
+
+One ``do_step`` = one modified Newton-Raphson iteration of :class:`memwing.membrane.Membrane`
+with the pressure jumps ``dp`` it holds; the first iteration uses the artificial
+prestrain (parameter ``prestrain``). Outputs are the current node positions, the
+residual R_U of that iteration and the Gauss-point counts of the wrinkle states.
+"""
+
+from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
+
+
+class MembraneStructure(BufferedSlave):
+    description = "memwing membrane structure: one modified Newton iteration per step"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        case = self.case()
+        self.iteration = 0
+        self.n_taut = self.n_wrinkled = self.n_slack = 0
+        par = dict(causality=Fmi2Causality.parameter)
+        self.add_real("E", None, case.E, "Pa", "Young's modulus of the membrane", **par)
+        self.add_real("nu", None, case.nu, "1", "Poisson's ratio", **par)
+        self.add_real("thickness", None, case.thickness, "m", "membrane thickness d", **par)
+        self.add_real("prestrain", None, case.prestrain, "1",
+                      "artificial isotropic prestrain of the first iteration only (Sec. III.A)", **par)
+        self.add_real("relaxation", None, 1.0, "1",
+                      "factor on the Newton increment (Eq. 2c); 1 = full step",
+                      causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        self.add_real("dp", self.n_panels, 0.0, "Pa",
+                      "pressure jump p_lower - p_upper on panel p = j*nc + i + 1",
+                      causality=Fmi2Causality.input)
+        for c, axis in enumerate("xyz"):
+            self.add_real(axis, self.n_nodes, case.mesh.nodes[:, c], "m",
+                          f"current {axis} coordinate of node k = j*(nc+1) + i + 1",
+                          causality=Fmi2Causality.output)
+        self.add_real("residual", None, 1.0, "1",
+                      "R_U of the last Newton iteration (Eq. 8); 1 before the first",
+                      causality=Fmi2Causality.output)
+        self.add_integer("iteration", "Newton iterations done")
+        self.add_integer("n_taut", "Gauss points in the taut state")
+        self.add_integer("n_wrinkled", "Gauss points in the wrinkled state")
+        self.add_integer("n_slack", "Gauss points in the slack state")
+
+    def initialize_model(self):
+        self.model = self.case(E=self.value("E"), nu=self.value("nu"),
+                               thickness=self.value("thickness"),
+                               prestrain=self.value("prestrain")).membrane()
+
+    def step(self, current_time, step_size):
+        dp = self.value("dp")
+        if self.model.iteration == 0 and not dp.any():
+            # Unloaded and undeformed: the iteration would give U = 0 and spend the
+            # prestrain, leaving the next (loaded) tangent singular. Keep it for later.
+            self.log("no load yet: iteration skipped, prestrain kept for the first loaded one")
+            return
+        prestrain = self.value("prestrain") if self.model.iteration == 0 else 0.0
+        residual = self.model.newton_iteration(dp, prestrain=prestrain,
+                                               relaxation=self.value("relaxation"))
+        self.iteration = int(self.model.iteration)
+        positions = self.model.positions
+        for c, axis in enumerate("xyz"):
+            self.put(axis, positions[:, c])
+        self.put("residual", residual)
+        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
+
+    def model_state(self):
+        return self.model.get_state()
+
+    def restore_model(self, state):
+        self.model.set_state(state)

@@ -1,0 +1,393 @@
+"""FMI plumbing shared by the memwing slaves (no physics here).
+
+Every memwing FMU bundles this module next to its slave module, plus the ``memwing``
+package under ``memwing_lib/`` and the build's ``memwing_case.json``. It provides
+
+* :class:`Quantity`, a pythonfmu ``Real`` that carries ``unit`` and ``displayUnit``;
+* :class:`BufferedSlave`, an ``Fmi2Slave`` whose Real variables all live in one numpy
+  buffer indexed by value reference, so ``get_real``/``set_real`` slice it instead of
+  calling one getter per value; whose FMU state holds that buffer, the Integer
+  variables and the library object's own state (``model_state``/``restore_model``);
+  and whose ``do_step`` and initialization log failures through the FMI logger and
+  answer fmi2Discard instead of raising (a Python exception would surface as
+  fmi2Fatal in pythonfmu's C wrapper);
+* :class:`AeroSlave`, the interface every memwing aerodynamic FMU shares (node
+  positions and ``V_inf`` in, panel pressures out, the ``ramp_time`` velocity ramp).
+
+All memwing FMUs of one build carry identical copies of this module; when several are
+loaded into one interpreter the first copy imported serves them all.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sys
+from typing import Any, Dict, List
+from xml.etree.ElementTree import Element, SubElement
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu.enums import Fmi2Status
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+CASE_FILE = "memwing_case.json"
+LIB_DIR = "memwing_lib"
+
+
+def ensure_memwing():
+    """Import ``memwing``, from the host's environment if it has one, else the bundled copy."""
+    try:
+        import memwing  # noqa: F401
+    except ImportError:
+        sys.path.append(os.path.join(_HERE, LIB_DIR))
+        import memwing  # noqa: F401
+    return sys.modules["memwing"]
+
+
+ensure_memwing()
+
+# unit name -> (SI base-unit exponents, display units {name: factor to the unit})
+UNITS = {
+    "m": ({"m": 1}, {}),
+    "m2": ({"m": 2}, {}),
+    "m/s": ({"m": 1, "s": -1}, {}),
+    "s": ({"s": 1}, {}),
+    "Pa": ({"kg": 1, "m": -1, "s": -2}, {}),
+    "kg/m3": ({"kg": 1, "m": -3}, {}),
+    "rad": ({"rad": 1}, {"deg": np.pi / 180.0}),
+    "1": ({}, {}),
+}
+
+
+class Quantity(Real):
+    """A Real variable with a unit (and optional display unit) in modelDescription.xml."""
+
+    def __init__(self, name, unit=None, display_unit=None, **kwargs):
+        super().__init__(name, **kwargs)
+        if unit is not None and unit not in UNITS:
+            raise ValueError(f"unit {unit!r} of {name} is not in memwing_fmi.UNITS")
+        self.unit = unit
+        self.display_unit = display_unit
+
+    def to_xml(self) -> Element:
+        node = super().to_xml()
+        real = node.find("Real")
+        if self.unit is not None:
+            real.set("unit", self.unit)
+        if self.display_unit is not None:
+            real.set("displayUnit", self.display_unit)
+        return node
+
+
+def _flatten(prefix: str, value, out: Dict[str, np.ndarray]):
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _flatten(f"{prefix}/{key}", item, out)
+    elif value is None:
+        out[prefix + "#none"] = np.zeros(0)
+    else:
+        out[prefix] = np.asarray(value)
+
+
+def _unflatten(arrays) -> Dict[str, Any]:
+    state: Dict[str, Any] = {}
+    for key in arrays.files:
+        value = arrays[key]
+        if key.endswith("#none"):
+            key, value = key[: -len("#none")], None
+        elif value.ndim == 0:
+            value = value.item()
+        node = state
+        parts = key.split("/")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return state
+
+
+def _copy_state(value):
+    if isinstance(value, dict):
+        return {k: _copy_state(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    return value
+
+
+class BufferedSlave(Fmi2Slave):
+    """Fmi2Slave with numpy-buffered Real variables, full FMU state and non-fatal errors.
+
+    Subclasses register variables with :meth:`add_real` / :meth:`add_integer` in
+    ``__init__`` (which stays cheap: it also runs at build time), build their library
+    object in :meth:`initialize_model` and do their work in :meth:`step`.
+    """
+
+    author = "memwing"
+    license = "MIT"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._starts: List[float] = []
+        self._slices: Dict[str, slice] = {}
+        self._arrays = set()
+        self._real_of_vr: List[int] = []       # buffer index per value reference, -1 if not Real
+        self._int_names: List[str] = []
+        self.failure: str | None = None
+        self.steps_done = 0
+        self.model = None
+        self.case_info = self._read_case()
+        self.nc = int(self.case_info["nc"])
+        self.ns = int(self.case_info["ns"])
+        self.n_nodes = (self.nc + 1) * (self.ns + 1)
+        self.n_panels = self.nc * self.ns
+        self.add_integer("nc", "chordwise panels of the lattice (fixed when the FMU is built)",
+                         causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed)
+        self.add_integer("ns", "spanwise panels of the lattice (fixed when the FMU is built)",
+                         causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed)
+
+    # ----------------------------------------------------------------- case data
+    def _read_case(self) -> dict:
+        folders = [self.resources] if self.resources else []
+        folders.append(_HERE)
+        for folder in folders:
+            path = os.path.join(folder, CASE_FILE)
+            if os.path.exists(path):
+                with open(path, encoding="utf-8") as f:
+                    return json.load(f)
+        raise FileNotFoundError(f"{CASE_FILE} not found in the FMU resources {folders}")
+
+    def case(self, **overrides):
+        """The memwing case this FMU was built for, with extra overrides."""
+        from memwing import cases
+
+        info = self.case_info
+        kwargs = dict(info.get("overrides", {}))
+        kwargs.update(overrides)
+        return cases.get(info["case"], nc=self.nc, ns=self.ns, **kwargs)
+
+    # ------------------------------------------------------------- registration
+    def add_real(self, name, size=None, start=0.0, unit=None, description=None,
+                 causality=Fmi2Causality.local, variability=None, initial=None,
+                 display_unit=None):
+        """Register a Real scalar (``size`` None) or the array ``name[1..size]``."""
+        if causality == Fmi2Causality.output and initial is None:
+            initial = Fmi2Initial.exact
+        if variability is None:
+            variability = (Fmi2Variability.fixed if causality == Fmi2Causality.parameter
+                           else Fmi2Variability.continuous)
+        count = 1 if size is None else int(size)
+        starts = np.broadcast_to(np.asarray(start, dtype=float), (count,))
+        first = len(self._starts)
+        self._slices[name] = slice(first, first + count)
+        if size is not None:
+            self._arrays.add(name)
+        self._starts.extend(float(s) for s in starts)
+        for k in range(count):
+            index = first + k
+            label = name if size is None else f"{name}[{k + 1}]"
+            text = description if size is None else f"{description} ({k + 1} of {count})"
+            var = Quantity(label, unit=unit, display_unit=display_unit, description=text,
+                           causality=causality, variability=variability, initial=initial,
+                           getter=lambda i=index: self._buf[i],
+                           setter=lambda v, i=index: self._buf.__setitem__(i, v))
+            self._real_of_vr.append(index)
+            self.register_variable(var, nested=False)
+        self._buf = np.array(self._starts, dtype=float)
+
+    def add_integer(self, name, description, causality=Fmi2Causality.output,
+                    variability=Fmi2Variability.discrete):
+        initial = Fmi2Initial.exact if causality == Fmi2Causality.output else None
+        self._int_names.append(name)
+        self._real_of_vr.append(-1)
+        self.register_variable(Integer(name, description=description, causality=causality,
+                                       variability=variability, initial=initial), nested=False)
+
+    def value(self, name):
+        """Current value of a registered Real: a float, or a copy of the array."""
+        sl = self._slices[name]
+        return self._buf[sl].copy() if name in self._arrays else float(self._buf[sl.start])
+
+    def put(self, name, values):
+        self._buf[self._slices[name]] = values
+
+    # ----------------------------------------------------------- fast accessors
+    def _real_index(self, vrs):
+        vrs = np.asarray(vrs, dtype=np.int64)
+        table = self._vr_table
+        if vrs.size and (vrs.min() < 0 or vrs.max() >= table.size):
+            raise IndexError(f"{self.modelName}: value reference out of range in {vrs.tolist()}")
+        idx = table[vrs]
+        if idx.size and idx.min() < 0:
+            bad = vrs[idx < 0].tolist()
+            self.log(f"value references {bad} are not Real variables", Fmi2Status.error)
+            raise TypeError(f"{self.modelName}: value references {bad} are not Real variables")
+        return idx
+
+    @property
+    def _vr_table(self):
+        table = getattr(self, "_vr_table_cache", None)
+        if table is None or table.size != len(self._real_of_vr):
+            table = self._vr_table_cache = np.asarray(self._real_of_vr, dtype=np.int64)
+        return table
+
+    def get_real(self, vrs):
+        return self._buf[self._real_index(vrs)].tolist()
+
+    def set_real(self, vrs, values):
+        self._buf[self._real_index(vrs)] = values
+
+    # ------------------------------------------------------------ life cycle
+    def exit_initialization_mode(self):
+        try:
+            self.check_fixed_integers()
+            self.initialize_model()
+        except Exception as exc:  # reported at once, and again by every do_step
+            self.fail(f"initialization failed: {exc}")
+
+    def check_fixed_integers(self):
+        info = self.case_info
+        for name in ("nc", "ns"):
+            if int(getattr(self, name)) != int(info[name]):
+                raise ValueError(
+                    f"{name} = {getattr(self, name)} but this FMU was built for a "
+                    f"{info['nc']}x{info['ns']} lattice; rebuild it with build_fmus.py --mesh")
+
+    def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
+        # hosts treat the message as a printf format: escape any '%'
+        super().log(str(msg).replace("%", "%%"), status, category)
+
+    def fail(self, reason: str):
+        self.failure = reason
+        self.log(f"{self.modelName} '{self.instance_name}': {reason}", Fmi2Status.error)
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        if self.failure is not None:
+            self.log(f"{self.modelName} '{self.instance_name}' cannot step: {self.failure}",
+                     Fmi2Status.error)
+            return False
+        try:
+            if self.model is None:
+                self.initialize_model()
+            self.step(current_time, step_size)
+        except Exception as exc:
+            self.log(f"{self.modelName} '{self.instance_name}': step at t = {current_time:g} "
+                     f"failed, outputs left unchanged: {type(exc).__name__}: {exc}",
+                     Fmi2Status.error)
+            return False
+        self.steps_done += 1
+        return True
+
+    def initialize_model(self):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def step(self, current_time: float, step_size: float):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def model_state(self):
+        """The library object's state (dict of arrays and scalars), or None."""
+        return None
+
+    def restore_model(self, state):
+        pass
+
+    # ------------------------------------------------------------------ state
+    def _get_fmu_state(self):
+        return {
+            "buf": self._buf.copy(),
+            "ints": {name: int(getattr(self, name)) for name in self._int_names},
+            "steps_done": self.steps_done,
+            "failure": self.failure,
+            "model": _copy_state(self.model_state()) if self.model is not None else None,
+        }
+
+    def _set_fmu_state(self, state):
+        try:
+            self._restore_fmu_state(state)
+        except Exception as exc:
+            self.fail(f"could not restore the FMU state: {type(exc).__name__}: {exc}")
+
+    def _restore_fmu_state(self, state):
+        self._buf = np.array(state["buf"], dtype=float)
+        for name, value in state["ints"].items():
+            setattr(self, name, int(value))
+        self.steps_done = int(state["steps_done"])
+        self.failure = state["failure"]
+        model_state = state.get("model")
+        if model_state is not None:
+            if self.model is None:
+                self.initialize_model()
+            self.restore_model(_copy_state(model_state))
+        elif self.model is not None and self.model_state() is not None:
+            self.model = None  # the state was taken before the model existed: rebuild lazily
+
+    @staticmethod
+    def _fmu_state_to_bytes(state) -> bytes:
+        arrays: Dict[str, np.ndarray] = {}
+        _flatten("s", state, arrays)
+        out = io.BytesIO()
+        np.savez(out, allow_pickle=False, **arrays)
+        return out.getvalue()
+
+    @staticmethod
+    def _fmu_state_from_bytes(data: bytes):
+        with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as arrays:
+            return _unflatten(arrays)["s"]
+
+    # -------------------------------------------------------------------- xml
+    def to_xml(self, model_options: Dict[str, str] = dict()) -> Element:
+        root = super().to_xml(model_options)
+        used = sorted({v.unit for v in self.vars.values() if getattr(v, "unit", None)})
+        if used:
+            defs = Element("UnitDefinitions")
+            for name in used:
+                base, displays = UNITS[name]
+                unit = SubElement(defs, "Unit", name=name)
+                if base:
+                    SubElement(unit, "BaseUnit", {k: str(e) for k, e in base.items()})
+                for display, factor in displays.items():
+                    SubElement(unit, "DisplayUnit", name=display, factor=f"{factor:.17g}")
+            position = list(root).index(root.find("CoSimulation")) + 1
+            root.insert(position, defs)
+        return root
+
+
+class AeroSlave(BufferedSlave):
+    """The interface of every memwing aerodynamic FMU (DESIGN.md section 2).
+
+    Inputs x, y, z (node positions) and V_inf; output dp (panel pressure jumps);
+    parameter ramp_time: when > 0 the speed used in a step ending at pseudo-time t is
+    V_inf * min(1, t / ramp_time), so a master that knows nothing of velocity stepping
+    still ramps the speed up (explicit phase) and then keeps it at V_inf.
+    """
+
+    def register_aero_interface(self, nodes, V_inf):
+        nodes = np.asarray(nodes, dtype=float)
+        for c, axis in enumerate("xyz"):
+            self.add_real(axis, self.n_nodes, nodes[:, c], "m",
+                          f"{axis} coordinate of lattice node k = j*(nc+1) + i + 1",
+                          causality=Fmi2Causality.input)
+        self.add_real("V_inf", None, V_inf, "m/s", "free-stream speed (final speed of the ramp)",
+                      causality=Fmi2Causality.input)
+        self.add_real("ramp_time", None, 0.0, "s",
+                      "pseudo-time over which the speed ramps from 0 to V_inf (0: no ramp)",
+                      causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        self.add_real("dp", self.n_panels, 0.0, "Pa",
+                      "pressure jump p_lower - p_upper on panel p = j*nc + i + 1",
+                      causality=Fmi2Causality.output)
+        self.add_real("V_used", None, 0.0, "m/s",
+                      "free-stream speed used in the last step (after the ramp)",
+                      causality=Fmi2Causality.output)
+
+    def positions(self):
+        return self._buf[self._slices["x"].start:self._slices["z"].stop].reshape(3, -1).T.copy()
+
+    def speed(self, current_time, step_size):
+        V_inf = self.value("V_inf")
+        ramp = self.value("ramp_time")
+        if ramp < 0 or not np.isfinite(ramp):
+            raise ValueError(f"ramp_time must be >= 0, got {ramp}")
+        if ramp > 0:
+            V_inf *= min(1.0, (current_time + step_size) / ramp)
+        self.put("V_used", V_inf)
+        return V_inf

@@ -1,0 +1,38 @@
+"""FMU ``VortexLattice``: the vortex lattice of a memwing case as an FMI 2.0 co-simulation slave.
+
+One ``do_step`` = one lattice solve at the node positions and the speed it holds
+(``V_inf``, ramped over ``ramp_time`` when that is > 0). Outputs are the panel pressure
+jumps and the coefficients CL, CDi and CM_le.
+"""
+
+from memwing_fmi import AeroSlave, Fmi2Causality
+
+
+class VortexLattice(AeroSlave):
+    description = "memwing vortex lattice: one lattice solve per step"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        case = self.case()
+        self.register_aero_interface(case.mesh.nodes, case.V_final)
+        par = dict(causality=Fmi2Causality.parameter)
+        self.add_real("alpha", None, case.alpha, "rad", "angle of attack", display_unit="deg", **par)
+        self.add_real("rho", None, case.rho, "kg/m3", "air density", **par)
+        self.add_real("S_ref", None, case.S_ref, "m2", "reference area of the coefficients", **par)
+        self.add_real("c_ref", None, case.c_ref, "m", "reference chord of CM_le", **par)
+        out = dict(causality=Fmi2Causality.output)
+        self.add_real("CL", None, 0.0, "1", "lift coefficient of the last solve", **out)
+        self.add_real("CDi", None, 0.0, "1", "induced drag coefficient of the last solve", **out)
+        self.add_real("CM_le", None, 0.0, "1",
+                      "pitching moment about the root leading edge, nose-up positive", **out)
+
+    def initialize_model(self):
+        self.model = self.case().lattice()
+
+    def step(self, current_time, step_size):
+        result = self.model.solve(self.positions(), self.speed(current_time, step_size),
+                                  alpha=self.value("alpha"), rho=self.value("rho"),
+                                  S_ref=self.value("S_ref"), c_ref=self.value("c_ref"))
+        self.put("dp", result.dp)
+        for name in ("CL", "CDi", "CM_le"):
+            self.put(name, getattr(result, name))
