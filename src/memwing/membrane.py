@@ -150,19 +150,27 @@ def pressure_load(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
-    """[a]x with [a]x b = a x b."""
+    """[a]x with [a]x b = a x b, shape a.shape + (3,)."""
     z = np.zeros(a.shape[:-1])
     return np.stack([z, -a[..., 2], a[..., 1], a[..., 2], z, -a[..., 0], -a[..., 1], a[..., 0], z],
                     axis=-1).reshape(a.shape + (3,))
 
 
+# w_g h_k(g) dh_l/dr(g) and w_g h_k(g) dh_l/ds(g), shaped (9, 16) for (k, l)
+_WH_DR, _WH_DS = ((GAUSS_W[:, None, None] * H_GAUSS[:, :, None] * DH_GAUSS[:, None, :, b])
+                  .reshape(9, 16) for b in (0, 1))
+
+
 def pressure_stiffness(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
-    """Load stiffness dR/dx of the follower pressure (non-symmetric), (ne, 12, 12)."""
+    """Load stiffness dR/dx of the follower pressure (non-symmetric), (ne, 12, 12).
+
+    d(n da) = (dx_r x x_s + x_r x dx_s) dr ds, so block (k, l) is
+    dp int h_k (dh_l/ds [x_r]x - dh_l/dr [x_s]x) dr ds.
+    """
     xr, xs = _surface_tangents(x)
-    skews = np.stack([-_skew(xs), _skew(xr)], axis=2)      # d(xr x xs) = dxr x xs + xr x dxs
-    M = np.einsum("glb,egbij->eglij", DH_GAUSS, skews)
-    Kp = np.einsum("g,gk,eglij->ekilj", GAUSS_W, H_GAUSS, M)
-    return dp[:, None, None] * Kp.reshape(-1, 12, 12)
+    v = _WH_DS.T @ xr - _WH_DR.T @ xs                       # (ne, 16, 3)
+    Kp = _skew(dp[:, None, None] * v).reshape(-1, 4, 4, 3, 3)
+    return Kp.transpose(0, 1, 3, 2, 4).reshape(-1, 12, 12)
 
 
 _COMPONENTS = {"x": 0, "y": 1, "z": 2, "1": 0, "2": 1, "3": 2}
@@ -234,7 +242,7 @@ class Membrane:
             bad = set(comps) - set(_COMPONENTS)
             if bad:
                 raise ValueError(f"unknown displacement component(s) {sorted(bad)}; use x, y, z")
-            fixed[np.asarray(nodes, dtype=int)[:, None], [_COMPONENTS[c] for c in comps]] = True
+            fixed[np.atleast_1d(np.asarray(nodes, dtype=int))[:, None], [_COMPONENTS[c] for c in comps]] = True
         rep = self.mesh.representative
         group_fixed = np.zeros_like(fixed)
         np.logical_or.at(group_fixed, rep, fixed)
@@ -338,8 +346,8 @@ class Membrane:
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} "
                              "(a flat, unstressed membrane needs the artificial prestrain)")
         try:
-            U = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A" if not self.load_stiffness else "COLAMD",
-                          diag_pivot_thresh=0.0 if not self.load_stiffness else 1.0).solve(rhs)
+            # the pattern is symmetric: minimum degree on K^T + K gives the least fill
+            U = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A").solve(rhs)
         except RuntimeError as exc:
             raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
         return U

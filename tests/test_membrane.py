@@ -1,0 +1,287 @@
+"""Verification of the membrane element, assembly and load stepping (paper Sec. II.A, III.A)."""
+
+import numpy as np
+import pytest
+
+from memwing import mesh, nondim, wrinkle
+from memwing import membrane as mb
+
+E, D = 1.0e6, 1.0e-3
+K_REF = 0.287  # w/c * Pi1 at nu = 0.3, shared/reference/README.md
+
+
+def clamped_square(n, nu=0.3, **options):
+    return mb.Membrane(mesh.rectangle(1.0, 1.0, n, n, y0=0.0), E, nu, D, {"perimeter": "xyz"},
+                       **options)
+
+
+def centre_deflection(n, Pi1, nu=0.3):
+    M = clamped_square(n, nu)
+    p = nondim.dynamic_pressure(Pi1, E, D, 1.0)
+    history = mb.load_stepping(M, p, n_steps=10, prestrain=1e-3)
+    return M, M.u[M.mesh.node(n // 2, n // 2), 2], history
+
+
+# -- 1. Paper Fig. 4a -------------------------------------------------------------------
+
+@pytest.mark.parametrize("Pi1", [5.0, 10.0, 20.0, 40.0])
+def test_clamped_square_centre_deflection_16x16(Pi1):
+    M, w, _ = centre_deflection(16, Pi1)
+    assert abs(w * Pi1 / K_REF - 1) < 0.03
+    # The solution is taut everywhere but in a small wrinkled zone at each clamped corner,
+    # where the in-plane displacement runs toward the corner faster than the deflection
+    # stretches it: a feature of the continuum solution (its radius, 0.065 c, stays put
+    # from 16 x 16 to 48 x 48), not of the mesh. The paper reports no wrinkling here.
+    g = M.gauss_state()
+    x, y = g.position[..., 0], g.position[..., 1]
+    corner_distance = np.min([np.hypot(x - a, y - b) for a in (0, 1) for b in (0, 1)], axis=0)
+    assert np.all(g.state[corner_distance > 0.08] == wrinkle.TAUT)
+    assert g.counts()[0] / g.state.size > 0.98
+
+
+def test_clamped_square_refined_32x32_within_one_percent():
+    _, w, _ = centre_deflection(32, 10.0)
+    assert abs(w * 10.0 / K_REF - 1) < 0.01
+
+
+# -- 5. Quadratic convergence of Newton at the last load step ---------------------------
+
+def test_newton_converges_quadratically_at_last_load_step():
+    _, _, h = centre_deflection(16, 10.0)
+    last = np.array([r for s, r in zip(h.step, h.residual) if s == 10])
+    tail = last[last > 1e-13][-3:]
+    assert len(tail) == 3
+    order = np.log(tail[2] / tail[1]) / np.log(tail[1] / tail[0])
+    assert order > 1.8, (last, order)
+    assert tail[2] < 10 * tail[1] ** 2
+
+
+# -- 2. Consistent tangent --------------------------------------------------------------
+
+def irregular_patch(n=3, seed=0):
+    m = mesh.rectangle(1.0, 1.0, n, n, y0=0.0)
+    rng = np.random.default_rng(seed)
+    nodes = m.nodes.copy()
+    inner = np.setdiff1d(np.arange(m.n_nodes), m.node_sets["perimeter"])
+    nodes[inner, :2] += 0.15 / n * rng.uniform(-1, 1, (inner.size, 2))
+    return m.with_nodes(nodes)
+
+
+def state_with(regime, seed):
+    """A membrane displaced so every Gauss point lies well inside one wrinkle regime."""
+    m = irregular_patch(seed=seed)
+    M = mb.Membrane(m, E, 0.3, D, {"le_root": "xyz"}, extra_constraints=((m.node(3, 0), "z"), (m.node(0, 3), "z")))
+    rng = np.random.default_rng(seed)
+    X = m.nodes
+    stretch = {"taut": (0.04, 0.03), "wrinkled": (0.05, -0.04), "slack": (-0.04, -0.05)}[regime]
+    u = np.zeros_like(X)
+    u[:, 0], u[:, 1] = stretch[0] * X[:, 0], stretch[1] * X[:, 1]
+    u += 5e-4 * rng.standard_normal(X.shape)
+    u[:, 2] += 0.02 * np.sin(np.pi * X[:, 0]) * np.sin(np.pi * X[:, 1])
+    M.u = u
+    return M
+
+
+@pytest.mark.parametrize("regime", ["taut", "wrinkled", "slack"])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_tangent_matches_finite_difference_of_internal_force(regime, seed):
+    """K_L + K_NL = dF/du. In wrinkled regions the material tangent is the exact
+    derivative of the C_W stress (wrinkle.respond, consistent=True), not C_W itself."""
+    M = state_with(regime, seed)
+    code = {"taut": wrinkle.TAUT, "wrinkled": wrinkle.WRINKLED, "slack": wrinkle.SLACK}[regime]
+    g = M.gauss_state()
+    assert np.all(g.state == code)
+    e1, e2, _ = wrinkle.principal(g.strain)
+    margin = {"taut": e2 + 0.3 * e1, "wrinkled": -(e2 + 0.3 * e1), "slack": -e1}[regime]
+    assert margin.min() > 1e-3  # far from the switching surfaces
+    K, _ = M.system(0.0)
+    K = K.toarray()
+    h = 1e-6
+    Kfd = np.zeros_like(K)
+    u0 = M.u.copy()
+    for q in range(M.n_eq):
+        du = M.expand(np.eye(M.n_eq)[q]) * h
+        Kfd[:, q] = (M.internal_force(u0 + du) - M.internal_force(u0 - du)) / (2 * h)
+    if regime == "slack":
+        assert np.abs(K).max() == 0.0 and np.abs(Kfd).max() < 1e-12 * E * D
+    else:
+        assert np.linalg.norm(K - Kfd) / np.linalg.norm(K) < 1e-6
+
+
+def test_paper_wrinkled_tangent_is_the_secant():
+    """With consistent=False the tangent is the paper's C_W, for which S = C_W e."""
+    e = np.array([0.02, -0.015, 0.01])
+    r = wrinkle.respond(e[None], E, 0.3, consistent=False)
+    assert r.state[0] == wrinkle.WRINKLED
+    np.testing.assert_allclose(r.tangent[0] @ e, r.stress[0], rtol=1e-14)
+
+
+def test_pressure_stiffness_matches_finite_difference_of_load():
+    M = state_with("taut", 3)
+    dp = np.linspace(0.5, 2.0, M.mesh.n_panels)
+    x = M._element_positions()
+    Kp = mb.pressure_stiffness(x, dp)
+    h = 1e-6
+    for e in (0, 4):
+        fd = np.zeros((12, 12))
+        for c in range(12):
+            dx = np.zeros((len(x), 12))
+            dx[e, c] = h
+            fd[:, c] = (mb.pressure_load(x + dx.reshape(x.shape), dp)[e]
+                        - mb.pressure_load(x - dx.reshape(x.shape), dp)[e]) / (2 * h)
+        assert np.linalg.norm(Kp[e] - fd) / np.linalg.norm(fd) < 1e-8
+
+
+def test_pressure_load_sums_to_pressure_times_current_area():
+    M = state_with("taut", 4)
+    x = M._element_positions()
+    R = mb.pressure_load(x, np.full(len(x), 3.0)).reshape(-1, 4, 3).sum(axis=1)
+    # a bilinear patch's vector area is (d1 x d2)/2 for its diagonals d1, d2
+    area_vec = 0.5 * np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 1])
+    np.testing.assert_allclose(R, 3.0 * area_vec, rtol=1e-12, atol=1e-15)
+
+
+# -- 3. Rigid-body motion and patch test ------------------------------------------------
+
+def rotation(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_rigid_translation_and_finite_rotation_give_no_strain():
+    m = irregular_patch(4, seed=5)
+    m = m.with_nodes(m.nodes + np.c_[0 * m.nodes[:, :2], 0.1 * m.nodes[:, 0] ** 2])  # cambered
+    M = mb.Membrane(m, E, 0.3, D, {"le_root": "xyz"})
+    X = m.nodes
+    for Q, c in [(np.eye(3), [0.3, -2.0, 1.5]), (rotation([1, 2, 0.5], 1.1), [0.2, 0.1, -0.4])]:
+        M.u = X @ Q.T + c - X
+        g = M.gauss_state()
+        assert np.abs(g.strain).max() < 1e-14
+        assert np.abs(g.stress).max() < 1e-14 * E
+        assert np.abs(M.internal_force()).max() < 1e-14 * E * D
+
+
+def test_patch_uniform_stretch_gives_exact_uniform_stress():
+    m = irregular_patch(4, seed=6)
+    M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
+    A = np.array([[0.02, 0.004], [0.006, -0.003]])  # u = A X in plane
+    M.u = np.c_[m.nodes[:, :2] @ A.T, np.zeros(m.n_nodes)]
+    Fdef = np.eye(2) + A
+    Eg = 0.5 * (Fdef.T @ Fdef - np.eye(2))
+    g = M.gauss_state()
+    R = M.geometry.frame[:, :2, :2]          # element frames (e1, e2) in the plane
+    local = np.einsum("eai,ij,ebj->eab", R, Eg, R)  # the exact strain in each element's frame
+    e = np.stack([local[:, 0, 0], local[:, 1, 1], 2 * local[:, 0, 1]], axis=-1)[:, None, :]
+    np.testing.assert_allclose(g.strain, np.broadcast_to(e, g.strain.shape), rtol=1e-12, atol=1e-15)
+    S = e @ wrinkle.taut_matrix(E, 0.3).T
+    np.testing.assert_allclose(g.stress, np.broadcast_to(S, g.stress.shape), rtol=1e-11, atol=1e-9)
+    assert np.abs(M.internal_force()).max() < 1e-10 * E * D  # interior nodes in equilibrium
+
+
+def test_collapsed_head_elements_integrate_the_triangle_area():
+    m = mesh.triangle(1.0, 2.0, 4, 4)
+    M = mb.Membrane(m, E, 0.5, D, {"luff": "xz", "head": "xyz", "clew": "xyz"})
+    assert M.geometry.dV.sum() == pytest.approx(1.0 * D, rel=1e-12)  # area foot*luff/2 = 1
+    assert np.all(M.dof_eq[m.node_sets["head"]] < 0)
+
+
+# -- 4. Wrinkle law closed forms --------------------------------------------------------
+
+@pytest.mark.parametrize("nu", [0.0, 0.3, 0.5])
+def test_simple_shear_wrinkles_at_45_degrees(nu):
+    gamma = 1e-3
+    r = wrinkle.respond(np.array([[0.0, 0.0, gamma]]), E, nu)
+    assert r.state[0] == wrinkle.WRINKLED
+    s1, s2, theta = wrinkle.principal(r.stress, shear_factor=1.0)
+    assert s1[0] == pytest.approx(E * gamma / 2, rel=1e-12)
+    assert abs(s2[0]) < 1e-12 * E * gamma
+    assert np.degrees(theta[0]) == pytest.approx(45.0, abs=1e-10)
+    assert r.stress[0, 2] / gamma == pytest.approx(E / 4, rel=1e-12)  # tau / gamma
+
+
+def test_simple_shear_with_prestress_wrinkles_when_tau_reaches_sigma0():
+    nu, e0 = 0.3, 1e-3
+    sigma0 = E * e0 / (1 - nu)
+    gamma_c = 2 * e0 * (1 + nu) / (1 - nu)
+    below, above = wrinkle.respond(np.array([[e0, e0, 0.999 * gamma_c], [e0, e0, 1.001 * gamma_c]]), E, nu).state
+    assert (below, above) == (wrinkle.TAUT, wrinkle.WRINKLED)
+    tau_c = wrinkle.respond(np.array([[e0, e0, gamma_c]]), E, nu).stress[0, 2]
+    assert tau_c == pytest.approx(sigma0, rel=1e-9)
+
+
+@pytest.mark.parametrize("nu", [0.0, 0.25, 0.5])
+@pytest.mark.parametrize("angle", [0.0, 0.4, 1.2])
+def test_uniaxial_stretch_is_taut_with_uniaxial_stress(nu, angle):
+    e1 = 2e-3
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.array([[c, -s], [s, c]])
+    T = R @ np.diag([e1, -nu * e1]) @ R.T
+    r = wrinkle.respond(np.array([[T[0, 0], T[1, 1], 2 * T[0, 1]]]), E, nu)
+    assert r.state[0] == wrinkle.TAUT
+    s1, s2, _ = wrinkle.principal(r.stress, shear_factor=1.0)
+    assert s1[0] == pytest.approx(E * e1, rel=1e-9)
+    assert abs(s2[0]) < 1e-9 * E * e1
+
+
+def test_equal_biaxial_compression_is_slack():
+    r = wrinkle.respond(np.array([[-1e-3, -1e-3, 0.0]]), E, 0.3)
+    assert r.state[0] == wrinkle.SLACK
+    assert np.all(r.stress == 0) and np.all(r.tangent == 0)
+
+
+def test_wrinkled_consistent_tangent_matches_finite_difference_of_stress():
+    e = np.array([0.02, -0.015, 0.013])
+    r = wrinkle.respond(e[None], E, 0.3)
+    h = 1e-8
+    fd = np.array([(wrinkle.respond((e + h * d)[None], E, 0.3).stress[0]
+                    - wrinkle.respond((e - h * d)[None], E, 0.3).stress[0]) / (2 * h) for d in np.eye(3)]).T
+    np.testing.assert_allclose(r.tangent[0], fd, rtol=1e-6, atol=1e-6 * E)
+
+
+# -- Bad input --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(E=0.0), "Young"), (dict(E=-1.0), "Young"), (dict(thickness=0.0), "thickness"),
+    (dict(nu=0.6), "Poisson"), (dict(nu=-1.0), "Poisson"), (dict(nu=float("nan")), "Poisson"),
+])
+def test_bad_material_is_rejected(kwargs, match):
+    args = dict(mesh=mesh.rectangle(1, 1, 2, 2), E=E, nu=0.3, thickness=D, constraints={"perimeter": "xyz"})
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        mb.Membrane(**args)
+
+
+def test_inverted_element_is_rejected():
+    m = mesh.rectangle(1, 1, 2, 2)
+    nodes = m.nodes.copy()
+    nodes[m.node(1, 1), 0] += 0.9  # pushes the centre node through an element edge
+    with pytest.raises(ValueError, match="inverted"):
+        mb.Membrane(m.with_nodes(nodes), E, 0.3, D, {"perimeter": "xyz"})
+
+
+def test_unconstrained_and_singular_systems_are_named():
+    m = mesh.rectangle(1, 1, 3, 3)
+    with pytest.raises(ValueError, match="unconstrained.*z"):
+        mb.Membrane(m, E, 0.3, D, {"perimeter": "xy"})
+    M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
+    with pytest.raises(ValueError, match=r"singular system: no stiffness at node \d+ [xyz]"):
+        M.newton_iteration(1.0)  # flat and unstressed, no prestrain
+    assert np.all(M.u == 0)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_pressure_is_rejected(bad):
+    M = clamped_square(3)
+    dp = np.ones(9)
+    dp[4] = bad
+    with pytest.raises(ValueError, match="finite"):
+        M.newton_iteration(dp, prestrain=1e-3)
+
+
+def test_non_converging_newton_raises_with_history_and_no_nan():
+    M = clamped_square(6)
+    with pytest.raises(mb.ConvergenceError) as err:
+        mb.load_stepping(M, 1e3 * E * D, n_steps=1, prestrain=1e-3, max_iterations=4)
+    assert len(err.value.history) == 4
+    assert np.all(np.isfinite(M.u))
