@@ -345,9 +345,16 @@ class Membrane:
         if dead.size:
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} "
                              "(a flat, unstressed membrane needs the artificial prestrain)")
+        # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K and a
+        # weak diagonal-pivot threshold keep the fill low. In-plane and transverse
+        # stiffnesses differ by orders of magnitude, so strict partial pivoting would wreck
+        # the ordering; if the weak pivots lose accuracy, factorize again with full pivoting.
+        Kc = K.tocsc()
         try:
-            # the pattern is symmetric: minimum degree on K^T + K gives the least fill
-            U = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A").solve(rhs)
+            for threshold in (1e-3, 1.0):
+                U = spla.splu(Kc, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=threshold).solve(rhs)
+                if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
+                    break
         except RuntimeError as exc:
             raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
         return U
