@@ -177,10 +177,7 @@ class LoadedFMU:
 
         import numpy as np
         from fmpy import extract, read_model_description
-        from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Real,
-                               fmi2ValueReference)
-        from fmpy import calloc, free
+        from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
 
         self._np, self._ct = np, ctypes
         self._pvr, self._preal = ctypes.POINTER(fmi2ValueReference), ctypes.POINTER(fmi2Real)
@@ -199,27 +196,20 @@ class LoadedFMU:
                 arrays.setdefault(m.group(1), []).append((int(m.group(2)), v.valueReference))
         for name, items in arrays.items():
             self._refs[name] = np.array([vr for _, vr in sorted(items)], dtype=np.uint32)
-        callbacks = fmi2CallbackFunctions()
-        callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
-        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        try:
-            from fmpy.logging import addLoggerProxy
-
-            addLoggerProxy(ctypes.byref(callbacks))
-        except Exception:  # pragma: no cover - older fmpy
-            pass
-        self._callbacks = callbacks
+        name = instance_name or self.model_name
+        while name in _LOG_TARGETS:       # the shared logger tells instances apart by name
+            name += "_"
+        self.instance_name = name
+        _LOG_TARGETS[name] = self
         self.fmu = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
                              modelIdentifier=self.description.coSimulation.modelIdentifier,
-                             instanceName=instance_name or self.model_name)
-        self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
+                             instanceName=name)
+        self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
 
-    def _log(self, env, instance, status, category, message):
-        text = message.decode("utf-8", "replace") if message else ""
+    def _log(self, status, text):
         self.messages.append((int(status), text))
         if self.echo:
-            print(f"[{self.model_name}] {text}")
+            print(f"[{self.instance_name}] {text}")
 
     def refs(self, name):
         """Value references of ``name`` (an array's in index order, or a scalar's)."""
@@ -266,7 +256,45 @@ class LoadedFMU:
             self.fmu.terminate()
         finally:
             self.fmu.freeInstance()
+            _LOG_TARGETS.pop(self.instance_name, None)
             shutil.rmtree(self.unzip_dir, ignore_errors=True)
+
+
+_LOG_TARGETS: dict = {}
+_CALLBACKS = []
+
+
+def _callbacks():
+    """One fmi2CallbackFunctions for all instances: fmpy's native logger proxy (which
+    formats printf-style messages) keeps a single target, so dispatch by instance name."""
+    if not _CALLBACKS:
+        import ctypes
+
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+        def logger(env, instance, status, category, message):
+            name = instance.decode("utf-8", "replace") if instance else ""
+            text = message.decode("utf-8", "replace") if message else ""
+            target = _LOG_TARGETS.get(name)
+            if target is not None:
+                target._log(status, text)
+            else:
+                print(f"[{name}] {text}")
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:
+            from fmpy.logging import addLoggerProxy
+
+            addLoggerProxy(ctypes.byref(callbacks))
+        except Exception:  # pragma: no cover - fmpy without the native proxy
+            pass
+        _CALLBACKS.append(callbacks)
+    return _CALLBACKS[0]
 
 
 def main(argv=None) -> int:

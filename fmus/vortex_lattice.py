@@ -27,12 +27,21 @@ class VortexLattice(AeroSlave):
                       "pitching moment about the root leading edge, nose-up positive", **out)
 
     def initialize_model(self):
-        self.model = self.case().lattice()
+        case = self.case()
+        if hasattr(case, "lattice"):
+            self.model = case.lattice()
+        else:
+            from memwing.vortex_lattice import VortexLattice as Lattice
+
+            self.model = Lattice(self.nc, self.ns)
+        # moments about the undeformed root leading edge, whatever the deformation
+        self.moment_point = self.model.reference(self.model.grid(case.mesh.nodes))["moment_point"]
 
     def step(self, current_time, step_size):
         result = self.model.solve(self.positions(), self.speed(current_time, step_size),
                                   alpha=self.value("alpha"), rho=self.value("rho"),
-                                  S_ref=self.value("S_ref"), c_ref=self.value("c_ref"))
+                                  S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
+                                  moment_point=self.moment_point)
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):
             self.put(name, getattr(result, name))

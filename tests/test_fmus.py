@@ -1,0 +1,277 @@
+"""The memwing FMUs, built into a temporary folder and driven from fmpy's FMU2Slave."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import build_fmus  # noqa: E402
+from build_fmus import LoadedFMU  # noqa: E402
+from memwing import cases, membrane  # noqa: E402
+
+fmpy_validation = pytest.importorskip("fmpy.validation")
+
+MESHES = {"square": (6, 6), "elliptic": (4, 6), "rectangular": (4, 4), "sail": (10, 10)}
+HAVE_LATTICE = importlib.util.find_spec("memwing.vortex_lattice") is not None
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """name of case -> {model name: path of the built FMU}."""
+    root = tmp_path_factory.mktemp("fmus")
+    return {case: build_fmus.build(case, nc, ns, root / case) for case, (nc, ns) in MESHES.items()}
+
+
+@pytest.fixture
+def instances():
+    opened = []
+
+    def open_(path, **kw):
+        fmu = LoadedFMU(path, **kw)
+        opened.append(fmu)
+        return fmu
+
+    yield open_
+    for fmu in opened:
+        fmu.close()
+
+
+def errors(fmu):
+    return [text for status, text in fmu.messages if status >= 2]
+
+
+# ------------------------------------------------------------------ model descriptions
+@pytest.mark.parametrize("case", sorted(MESHES))
+def test_fmpy_validate_reports_no_problems(built, case):
+    for name, path in built[case].items():
+        assert fmpy_validation.validate_fmu(str(path)) == [], (case, name)
+
+
+def test_model_description_follows_the_contract(built):
+    from fmpy import read_model_description
+
+    nc, ns = MESHES["sail"]
+    case = cases.get("sail", nc=nc, ns=ns)
+    n_nodes, n_panels = (nc + 1) * (ns + 1), nc * ns
+    md = {name: read_model_description(str(path)) for name, path in built["sail"].items()}
+    assert {name: d.modelName for name, d in md.items()} == {n: n for n in md}
+    assert md["MembraneStructure"].coSimulation.canGetAndSetFMUstate
+    assert md["VortexLattice"].coSimulation.canSerializeFMUstate
+    var = {name: {v.name: v for v in d.modelVariables} for name, d in md.items()}
+    s, a, u = var["MembraneStructure"], var["VortexLattice"], var["UniformPressure"]
+    for v in (s, a, u):
+        assert v["nc"].type == "Integer" and int(v["nc"].start) == nc and v["nc"].causality == "parameter"
+        assert int(v["ns"].start) == ns
+    # arrays: 1-based structured names, in index order, with units
+    assert [s[f"x[{k}]"].causality for k in (1, n_nodes)] == ["output", "output"]
+    assert f"x[{n_nodes + 1}]" not in s and "x[0]" not in s
+    assert s[f"dp[{n_panels}]"].causality == "input" and s["dp[1]"].unit == "Pa"
+    assert a[f"z[{n_nodes}]"].causality == "input" and a["z[1]"].unit == "m"
+    assert a[f"dp[{n_panels}]"].causality == "output" and u[f"dp[{n_panels}]"].causality == "output"
+    assert all(v.initial == "exact" for d in var.values() for v in d.values() if v.causality == "output")
+    # start values from the case
+    assert float(s["E"].start) == case.E and s["E"].unit == "Pa"
+    assert float(s["thickness"].start) == case.thickness
+    assert float(s["prestrain"].start) == case.prestrain
+    assert float(s["relaxation"].start) == 1.0
+    assert float(a["alpha"].start) == pytest.approx(case.alpha, rel=1e-15)
+    assert a["alpha"].unit == "rad" and a["alpha"].displayUnit == "deg"
+    assert float(a["V_inf"].start) == pytest.approx(case.V_final, rel=1e-15)
+    assert float(a["S_ref"].start) == case.S_ref and float(a["rho"].start) == case.rho
+    assert float(s[f"y[{n_nodes}]"].start) == case.mesh.nodes[-1, 1]
+    for name in ("residual", "n_taut", "n_wrinkled", "n_slack", "CL", "CDi", "CM_le"):
+        assert name in s or name in a, name
+    assert all(v.description for d in var.values() for v in d.values())
+
+
+# ------------------------------------------------------------------ physics through FMI
+def library_lattice(case):
+    if hasattr(case, "lattice"):
+        return case.lattice()
+    from memwing.vortex_lattice import VortexLattice
+
+    return VortexLattice(case.mesh.nc, case.mesh.ns)
+
+
+def centre(case):
+    return int(case.mesh.node(case.mesh.nc // 2, case.mesh.ns // 2))
+
+
+def run_uniform_load_stepping(S, A, case, tol=1e-10, max_iterations=50):
+    """Drive the pair exactly as memwing.membrane.load_stepping applies the pressure."""
+    t = 0.0
+    for step in range(1, case.n_steps + 1):
+        A.set("p", case.q * step / case.n_steps)
+        for _ in range(max_iterations if step == case.n_steps else 1):
+            for axis in "xyz":
+                A.set(axis, S.get(axis))
+            A.step(t, 1.0)
+            S.set("dp", A.get("dp"))
+            S.step(t, 1.0)
+            t += 1.0
+            if step == case.n_steps and S.get("residual") < tol:
+                break
+    return t
+
+
+def test_uniform_pressure_with_membrane_reproduces_library_square(built, instances):
+    nc, ns = MESHES["square"]
+    case = cases.get("square", nc=nc, ns=ns)
+    m = case.membrane()
+    history = membrane.load_stepping(m, np.full(case.mesh.n_panels, case.q), n_steps=case.n_steps,
+                                     prestrain=case.prestrain)
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    A = instances(built["square"]["UniformPressure"]).initialize(parameters={"V_ref": 0.0})
+    run_uniform_load_stepping(S, A, case)
+    k = centre(case)
+    w_lib = m.positions[k, 2]
+    assert w_lib > 0.01
+    assert abs(S.get("z")[k] - w_lib) <= 1e-8
+    assert S.get_integer("iteration") == len(history.residual)
+    assert (S.get_integer("n_taut"), S.get_integer("n_wrinkled"), S.get_integer("n_slack")) == m.counts()
+    assert not errors(S) and not errors(A)
+
+
+def test_uniform_pressure_scales_with_speed_and_ramps(built, instances):
+    A = instances(built["square"]["UniformPressure"]).initialize(
+        parameters={"p": 200.0, "V_ref": 10.0, "ramp_time": 4.0})
+    A.set("V_inf", 20.0)
+    A.step(0.0, 1.0)                   # ends at t = 1: V = 20 * 1/4 = 5
+    assert A.get("V_used") == 5.0
+    np.testing.assert_array_equal(A.get("dp"), 200.0 * 0.25)
+    A.step(1.0, 7.0)                   # ends at t = 8 > ramp_time: V = 20
+    assert A.get("V_used") == 20.0
+    np.testing.assert_array_equal(A.get("dp"), 800.0)
+
+
+@pytest.mark.skipif(not HAVE_LATTICE, reason="memwing.vortex_lattice has not landed yet")
+def test_vortex_lattice_on_flat_sail_matches_library(built, instances):
+    nc, ns = MESHES["sail"]
+    case = cases.get("sail", nc=nc, ns=ns)
+    ref = library_lattice(case).solve(case.mesh.nodes, case.V_final, alpha=case.alpha, rho=case.rho,
+                                      S_ref=case.S_ref, c_ref=case.c_ref)
+    A = instances(built["sail"]["VortexLattice"]).initialize()
+    for c, axis in enumerate("xyz"):
+        A.set(axis, case.mesh.nodes[:, c])
+    A.step(0.0, 1.0)
+    for name in ("CL", "CDi", "CM_le"):
+        assert abs(A.get(name) - getattr(ref, name)) <= 1e-10, name
+    np.testing.assert_allclose(A.get("dp"), ref.dp, rtol=0, atol=1e-10 * np.abs(ref.dp).max())
+    assert ref.CL > 0.1
+
+
+# ------------------------------------------------------------------ FMU state
+def couple_jacobi(S, A, t0, n, h=1.0):
+    for i in range(n):
+        t = t0 + i * h
+        S.step(t, h)
+        A.step(t, h)
+        xyz = [S.get(axis) for axis in "xyz"]
+        S.set("dp", A.get("dp"))
+        for axis, v in zip("xyz", xyz):
+            A.set(axis, v)
+    return np.concatenate([S.get("x"), S.get("y"), S.get("z"), [S.get("residual")], A.get("dp")])
+
+
+@pytest.mark.parametrize("serialize", [False, True], ids=["get-set", "serialize"])
+def test_state_round_trip_is_bit_identical(built, instances, serialize):
+    aero = "VortexLattice" if HAVE_LATTICE else "UniformPressure"
+    S = instances(built["sail"]["MembraneStructure"]).initialize()
+    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0})
+    couple_jacobi(S, A, 0.0, 3)
+    states = [fmu.fmu.getFMUstate() for fmu in (S, A)]
+    if serialize:
+        blobs = [fmu.fmu.serializeFMUstate(s) for fmu, s in zip((S, A), states)]
+        for fmu, s in zip((S, A), states):
+            fmu.fmu.freeFMUstate(s)
+        states = [fmu.fmu.deSerializeFMUstate(b) for fmu, b in zip((S, A), blobs)]
+    counts = S.get_integer("iteration")
+    first = couple_jacobi(S, A, 3.0, 3)
+    couple_jacobi(S, A, 6.0, 2)        # wander off, then roll back
+    for fmu, s in zip((S, A), states):
+        fmu.fmu.setFMUstate(s)
+    assert S.get_integer("iteration") == counts
+    # inputs are part of the state too: the exchanged values at t = 3 come back
+    again = couple_jacobi(S, A, 3.0, 3)
+    np.testing.assert_array_equal(again, first)
+    assert S.get_integer("n_taut") + S.get_integer("n_wrinkled") + S.get_integer("n_slack") > 0
+    assert not errors(S) and not errors(A)
+
+
+# ------------------------------------------------------------------ errors
+def test_bad_parameter_is_logged_and_discarded(built, instances):
+    from fmpy.fmi1 import FMICallException
+
+    S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"relaxation": 2.0})
+    S.set("dp", 100.0)
+    with pytest.raises(FMICallException, match="discard"):
+        S.step(0.0, 1.0)
+    assert any("relaxation must lie in (0, 1]" in text for text in errors(S))
+    S.set("relaxation", 1.0)           # tunable: the master can fix it and go on
+    S.step(0.0, 1.0)
+    assert S.get_integer("iteration") == 1
+
+
+def test_failed_initialization_is_reported_at_every_step(built, instances):
+    from fmpy.fmi1 import FMICallException
+
+    S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"thickness": -1.0})
+    assert any("thickness must be positive" in text for text in errors(S))
+    with pytest.raises(FMICallException, match="discard"):
+        S.step(0.0, 1.0)
+    A = instances(built["square"]["UniformPressure"]).initialize(parameters={"nc": 7})
+    assert any("built for a 6x6 lattice" in text for text in errors(A))
+    with pytest.raises(FMICallException, match="discard"):
+        A.step(0.0, 1.0)
+
+
+def test_non_finite_input_is_discarded_and_state_kept(built, instances):
+    from fmpy.fmi1 import FMICallException
+
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    S.set("dp", 50.0)
+    S.step(0.0, 1.0)
+    z = S.get("z")
+    dp = np.full(36, 50.0)
+    dp[4] = np.nan
+    S.set("dp", dp)
+    with pytest.raises(FMICallException, match="discard"):
+        S.step(1.0, 1.0)
+    assert any("must be finite" in text for text in errors(S))
+    np.testing.assert_array_equal(S.get("z"), z)
+    assert S.get_integer("iteration") == 1
+
+
+@pytest.mark.skipif(not HAVE_LATTICE, reason="memwing.vortex_lattice has not landed yet")
+def test_degenerate_panel_is_discarded_with_reason(built, instances):
+    from fmpy.fmi1 import FMICallException
+
+    A = instances(built["square"]["VortexLattice"]).initialize()
+    A.set("x", 0.0)                    # every node on one line: zero-area panels
+    A.set("y", 0.0)
+    with pytest.raises(FMICallException, match="discard"):
+        A.step(0.0, 1.0)
+    assert errors(A) and "VortexLattice" in errors(A)[0]
+
+
+# ------------------------------------------------------------------ command line
+def test_command_line_builds_into_out_and_prints_paths(tmp_path):
+    out = tmp_path / "cli"
+    run = subprocess.run([sys.executable, str(ROOT / "build_fmus.py"), "--case", "square", "--mesh", "3x2",
+                          "--out", str(out), "--ssp", "--set", "Pi1=20"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    for name in ("MembraneStructure", "VortexLattice", "UniformPressure"):
+        assert f"{name}: {out / (name + '.fmu')}" in run.stdout
+    assert (out / "VortexLattice.ssp").exists() and (out / "UniformPressure.ssp").exists()
+    bad = subprocess.run([sys.executable, str(ROOT / "build_fmus.py"), "--case", "nosuch", "--mesh", "3x2",
+                          "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown case" in bad.stderr
