@@ -1,0 +1,104 @@
+"""Relaxation of the exchanged interface data: constant, Aitken, IQN-ILS.
+
+Each accelerator turns the value the structure was last given (``current``, the panel
+pressures) and the value the aerodynamics now proposes (``candidate``) into the value
+the structure gets next. The fixed point is candidate = current; the interface residual
+is r = candidate - current. ``reset`` starts a new sequence (the implicit phase).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Constant:
+    """x_next = x + omega r: plain iteration for omega = 1, under-relaxation below."""
+
+    name = "constant"
+
+    def __init__(self, omega: float = 1.0):
+        if not np.isfinite(omega) or not 0.0 < omega <= 1.0:
+            raise ValueError(f"relaxation factor omega must lie in (0, 1], got {omega!r}")
+        self.omega = omega
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, current: np.ndarray, candidate: np.ndarray) -> np.ndarray:
+        return current + self.omega * (candidate - current)
+
+
+class Aitken(Constant):
+    """Aitken's dynamic relaxation (Irons–Tuck form, as in preCICE):
+    omega_k = -omega_{k-1} r_{k-1}.(r_k - r_{k-1}) / |r_k - r_{k-1}|^2, starting at omega."""
+
+    name = "aitken"
+
+    def __init__(self, omega: float = 0.5):
+        super().__init__(omega)
+        self.reset()
+
+    def reset(self) -> None:
+        self._previous = None
+        self._omega = self.omega
+
+    def __call__(self, current, candidate):
+        r = candidate - current
+        if self._previous is not None:
+            dr = r - self._previous
+            denominator = float(dr @ dr)
+            if denominator > 0.0:
+                self._omega = -self._omega * float(self._previous @ dr) / denominator
+        self._previous = r
+        return current + self._omega * r
+
+    @property
+    def last_omega(self) -> float:
+        return self._omega
+
+
+class IQNILS(Constant):
+    """Interface quasi-Newton with an inverse Jacobian from least squares (IQN-ILS,
+    Degroote et al. 2009, as in preCICE): columns of residual differences V and
+    candidate differences W from this sequence; x_next = x + W a + r with V a ~ -r.
+    The first iteration of a sequence relaxes with the constant omega."""
+
+    name = "iqn-ils"
+
+    def __init__(self, omega: float = 0.5, max_columns: int = 30, filter_tol: float = 1e-10):
+        super().__init__(omega)
+        self.max_columns = max_columns
+        self.filter_tol = filter_tol
+        self.reset()
+
+    def reset(self) -> None:
+        self._r, self._xt, self._V, self._W = None, None, [], []
+
+    def __call__(self, current, candidate):
+        r = candidate - current
+        if self._r is not None:
+            self._V.insert(0, r - self._r)
+            self._W.insert(0, candidate - self._xt)
+            del self._V[self.max_columns:], self._W[self.max_columns:]
+        self._r, self._xt = r, candidate.copy()
+        if not self._V:
+            return current + self.omega * r
+        V, W = np.array(self._V).T, np.array(self._W).T
+        diag = np.abs(np.diag(np.linalg.qr(V, mode="r")))
+        keep = diag > self.filter_tol * diag.max()   # QR filter: drop near-dependent columns
+        self._V = [v for v, k in zip(self._V, keep) if k]
+        self._W = [w for w, k in zip(self._W, keep) if k]
+        a = np.linalg.lstsq(V[:, keep], -r, rcond=None)[0]
+        return current + W[:, keep] @ a + r
+
+
+METHODS = {m.name: m for m in (Constant, Aitken, IQNILS)}
+
+
+def make(name: str, omega: float | None = None) -> Constant:
+    """The accelerator ``name`` ('constant', 'aitken', 'iqn-ils') with factor omega."""
+    try:
+        cls = METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown relaxation {name!r}; choose one of {sorted(METHODS)}") from None
+    return cls() if omega is None else cls(omega)

@@ -1,0 +1,194 @@
+"""The fmpy master: staggered explicit/implicit velocity stepping (paper Sec. II.E, III.B).
+
+The loop follows the shape of a preCICE coupling loop, with the FMUs as participants:
+
+* explicit phase, steps k = 1..N at V_k = V_final k / N: the aerodynamics solves on the
+  current shape, the structure takes one Newton iteration with those pressures;
+* implicit phase at V_final: the same exchange, with the pressures sent to the structure
+  relaxed by an accelerator (constant, Aitken, IQN-ILS), until R_U (Eq. 8) < ``tol`` and
+  the interface residual |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``.
+
+Pseudo-time advances by 1 per exchange (FMI needs a positive step size). The master
+only talks to the FMUs through fmpy (:class:`orchestrator.fmu.LoadedFMU`), so any aero
+FMU that honours the interface of DESIGN.md sec. 2 can replace ours.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import acceleration
+
+
+class CouplingError(RuntimeError):
+    """The coupled iteration diverged or an FMU failed; ``history`` holds what was done."""
+
+    def __init__(self, message: str, history=()):
+        super().__init__(message)
+        self.history = list(history)
+
+
+@dataclass
+class Settings:
+    """Options of the master algorithm."""
+
+    n_steps: int = 200                 # explicit velocity steps
+    tol: float = 1e-10                 # on R_U (Eq. 8)
+    interface_tol: float = 1e-8        # on the relative interface residual of dp
+    max_iterations: int = 300          # implicit iterations
+    relaxation: str = "aitken"         # constant, aitken, iqn-ils
+    omega: float | None = None         # constant factor / first Aitken factor
+    divergence_factor: float = 1e4     # R_U growth over its implicit minimum that is divergence
+
+    def check(self):
+        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
+            raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
+        if not self.tol > 0 or not self.interface_tol > 0:
+            raise ValueError("tolerances must be positive")
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be a positive integer, got {self.max_iterations!r}")
+        acceleration.make(self.relaxation, self.omega)
+
+
+@dataclass
+class Timings:
+    aerodynamics: float = 0.0
+    structure: float = 0.0
+    exchange: float = 0.0
+    total: float = 0.0
+
+
+@dataclass
+class CouplingResult:
+    """The converged (or last) state of a coupled run and its convergence path."""
+
+    converged: bool
+    positions: np.ndarray
+    dp: np.ndarray
+    coefficients: dict
+    history: list = field(default_factory=list)
+    n_explicit_steps: int = 0
+    n_implicit_iterations: int = 0
+    timings: Timings = field(default_factory=Timings)
+
+    def column(self, key):
+        return np.array([row[key] for row in self.history])
+
+
+def check_grids(structure, aero) -> tuple[int, int]:
+    """The FMUs' (nc, ns); ValueError naming both if they differ."""
+    grids = {f.model_name: (f.get_integer("nc"), f.get_integer("ns")) for f in (structure, aero)}
+    (g1, g2) = grids.values()
+    if g1 != g2:
+        raise ValueError("mesh mismatch between FMUs: " + ", ".join(
+            f"{name} is {nc}x{ns}" for name, (nc, ns) in grids.items()))
+    nc, ns = g1
+    if structure.refs("x").size != (nc + 1) * (ns + 1) or aero.refs("dp").size != nc * ns:
+        raise ValueError(f"FMU variables do not match a {nc}x{ns} grid")
+    return g1
+
+
+class _Clock:
+    def __init__(self, timings: Timings, name: str):
+        self.timings, self.name = timings, name
+
+    def __enter__(self):
+        self.t = time.perf_counter()
+
+    def __exit__(self, *exc):
+        setattr(self.timings, self.name, getattr(self.timings, self.name) + time.perf_counter() - self.t)
+
+
+def run(structure, aero, V_final: float, settings: Settings | None = None, progress=None) -> CouplingResult:
+    """Velocity stepping of an initialized structure FMU and aero FMU to V_final.
+
+    ``progress(row)`` is called after every exchange with the history row (a dict).
+    Raises CouplingError with the history on divergence or an FMU failure.
+    """
+    settings = settings or Settings()
+    settings.check()
+    if not math.isfinite(V_final) or V_final <= 0:
+        raise ValueError(f"V_final must be positive and finite, got {V_final!r}")
+    check_grids(structure, aero)
+    accelerate = acceleration.make(settings.relaxation, settings.omega)
+    timings = Timings()
+    history: list[dict] = []
+    outputs = [name for name in ("CL", "CDi", "CM_le") if name in aero.variables]
+    t_start = time.perf_counter()
+    state = {"t": 0.0, "x": structure.positions(), "dp": np.zeros(aero.refs("dp").size)}
+
+    def aero_solve(V):
+        with _Clock(timings, "exchange"):
+            aero.set("V_inf", V)
+            for c, axis in enumerate("xyz"):
+                aero.set(axis, state["x"][:, c])
+        with _Clock(timings, "aerodynamics"):
+            _step(aero, state["t"], history)
+        with _Clock(timings, "exchange"):
+            return aero.get("dp"), {name: aero.get(name) for name in outputs}
+
+    def structure_iteration(dp):
+        with _Clock(timings, "exchange"):
+            structure.set("dp", dp)
+        with _Clock(timings, "structure"):
+            _step(structure, state["t"], history)
+        with _Clock(timings, "exchange"):
+            state["x"] = structure.positions()
+            residual = structure.get("residual")
+            counts = [structure.get_integer(n) for n in ("n_taut", "n_wrinkled", "n_slack")]
+        state["dp"] = dp
+        state["t"] += 1.0
+        return residual, counts
+
+    def record(phase, step, iteration, V, residual, interface, coefficients, counts, omega):
+        row = dict(phase=phase, step=step, iteration=iteration, V_inf=V, R_U=residual,
+                   interface_residual=interface, omega=omega, n_taut=counts[0],
+                   n_wrinkled=counts[1], n_slack=counts[2], **coefficients)
+        if not all(np.isfinite(v) for v in row.values() if isinstance(v, float)):
+            raise CouplingError(f"non-finite values at {phase} step {step} iteration {iteration}: "
+                                f"{row}", history)
+        history.append(row)
+        if progress is not None:
+            progress(row)
+
+    for k in range(1, settings.n_steps + 1):
+        V = V_final * k / settings.n_steps
+        candidate, coefficients = aero_solve(V)
+        residual, counts = structure_iteration(candidate)
+        record("explicit", k, 1, V, residual, float("nan"), coefficients, counts, 1.0)
+
+    accelerate.reset()
+    converged, best = False, math.inf
+    for it in range(1, settings.max_iterations + 1):
+        candidate, coefficients = aero_solve(V_final)
+        r = candidate - state["dp"]
+        interface = float(np.linalg.norm(r) / max(np.linalg.norm(candidate), 1e-300))
+        sent = accelerate(state["dp"], candidate)
+        residual, counts = structure_iteration(sent)
+        record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
+               getattr(accelerate, "last_omega", accelerate.omega))
+        best = min(best, residual)
+        if residual < settings.tol and interface < settings.interface_tol:
+            converged = True
+            break
+        if residual > settings.divergence_factor * best:
+            raise CouplingError(
+                f"coupled iteration diverged in the implicit phase at iteration {it} "
+                f"(R_U = {residual:.3g}, its minimum {best:.3g}); take more velocity steps "
+                f"(now {settings.n_steps}) or relax more strongly (--relaxation aitken or a "
+                "smaller --omega)", history)
+    timings.total = time.perf_counter() - t_start
+    return CouplingResult(converged, state["x"], candidate, coefficients, history,
+                          settings.n_steps, it, timings)
+
+
+def _step(fmu, t, history):
+    try:
+        fmu.step(t, 1.0)
+    except Exception as exc:  # fmpy raises on fmi2Error / fmi2Discard
+        reasons = "; ".join(text for _, text in fmu.messages[-3:]) or str(exc)
+        raise CouplingError(f"{fmu.model_name} failed at pseudo-time {t:g}: {reasons}", history) from exc
