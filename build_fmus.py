@@ -163,6 +163,14 @@ def write_ssp(fmus: dict, nc: int, ns: int, aero: str = "VortexLattice", path=No
 
 
 # ------------------------------------------------------------------ fmpy driver
+class FMUStepError(RuntimeError):
+    """fmi2DoStep returned fmi2Discard (2), fmi2Error (3) or fmi2Fatal (4); ``status`` says which."""
+
+    def __init__(self, message, status):
+        super().__init__(message)
+        self.status = status
+
+
 class LoadedFMU:
     """One instance of a built FMU in this process, driven through fmpy's ``FMU2Slave``.
 
@@ -249,7 +257,16 @@ class LoadedFMU:
         return self._np.stack([self.get("x"), self.get("y"), self.get("z")], axis=1)
 
     def step(self, current_time, step_size):
-        self.fmu.doStep(currentCommunicationPoint=current_time, communicationStepSize=step_size)
+        """fmi2DoStep; on fmi2Discard/Error raises FMUStepError with the FMU's logged reason."""
+        from fmpy.fmi1 import FMICallException
+
+        seen = len(self.messages)
+        try:
+            self.fmu.doStep(currentCommunicationPoint=current_time, communicationStepSize=step_size)
+        except FMICallException as exc:
+            reasons = [text for status, text in self.messages[seen:] if status >= 2]
+            raise FMUStepError(f"{exc}: " + " | ".join(reasons or ["(no reason logged)"]),
+                               exc.status) from exc
 
     def close(self):
         try:

@@ -213,7 +213,7 @@ class BufferedSlave(Fmi2Slave):
 
     # ----------------------------------------------------------- fast accessors
     def _real_index(self, vrs):
-        vrs = np.asarray(vrs, dtype=np.int64)
+        vrs = np.fromiter(vrs, dtype=np.int64, count=len(vrs))  # faster than asarray on lists
         table = self._vr_table
         if vrs.size and (vrs.min() < 0 or vrs.max() >= table.size):
             raise IndexError(f"{self.modelName}: value reference out of range in {vrs.tolist()}")
@@ -235,7 +235,7 @@ class BufferedSlave(Fmi2Slave):
         return self._buf[self._real_index(vrs)].tolist()
 
     def set_real(self, vrs, values):
-        self._buf[self._real_index(vrs)] = values
+        self._buf[self._real_index(vrs)] = np.fromiter(values, dtype=float, count=len(values))
 
     # ------------------------------------------------------------ life cycle
     def exit_initialization_mode(self):

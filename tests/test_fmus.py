@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import build_fmus  # noqa: E402
-from build_fmus import LoadedFMU  # noqa: E402
+from build_fmus import FMUStepError, LoadedFMU  # noqa: E402
 from memwing import cases, membrane  # noqa: E402
 
 fmpy_validation = pytest.importorskip("fmpy.validation")
@@ -208,11 +208,9 @@ def test_state_round_trip_is_bit_identical(built, instances, serialize):
 
 # ------------------------------------------------------------------ errors
 def test_bad_parameter_is_logged_and_discarded(built, instances):
-    from fmpy.fmi1 import FMICallException
-
     S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"relaxation": 2.0})
     S.set("dp", 100.0)
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMUStepError, match="discard"):
         S.step(0.0, 1.0)
     assert any("relaxation must lie in (0, 1]" in text for text in errors(S))
     S.set("relaxation", 1.0)           # tunable: the master can fix it and go on
@@ -221,21 +219,17 @@ def test_bad_parameter_is_logged_and_discarded(built, instances):
 
 
 def test_failed_initialization_is_reported_at_every_step(built, instances):
-    from fmpy.fmi1 import FMICallException
-
     S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"thickness": -1.0})
     assert any("thickness must be positive" in text for text in errors(S))
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMUStepError, match="discard"):
         S.step(0.0, 1.0)
     A = instances(built["square"]["UniformPressure"]).initialize(parameters={"nc": 7})
     assert any("built for a 6x6 lattice" in text for text in errors(A))
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMUStepError, match="discard"):
         A.step(0.0, 1.0)
 
 
 def test_non_finite_input_is_discarded_and_state_kept(built, instances):
-    from fmpy.fmi1 import FMICallException
-
     S = instances(built["square"]["MembraneStructure"]).initialize()
     S.set("dp", 50.0)
     S.step(0.0, 1.0)
@@ -243,7 +237,7 @@ def test_non_finite_input_is_discarded_and_state_kept(built, instances):
     dp = np.full(36, 50.0)
     dp[4] = np.nan
     S.set("dp", dp)
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMUStepError, match="discard"):
         S.step(1.0, 1.0)
     assert any("must be finite" in text for text in errors(S))
     np.testing.assert_array_equal(S.get("z"), z)
@@ -252,12 +246,10 @@ def test_non_finite_input_is_discarded_and_state_kept(built, instances):
 
 @pytest.mark.skipif(not HAVE_LATTICE, reason="memwing.vortex_lattice has not landed yet")
 def test_degenerate_panel_is_discarded_with_reason(built, instances):
-    from fmpy.fmi1 import FMICallException
-
     A = instances(built["square"]["VortexLattice"]).initialize()
     A.set("x", 0.0)                    # every node on one line: zero-area panels
     A.set("y", 0.0)
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMUStepError, match="discard"):
         A.step(0.0, 1.0)
     assert errors(A) and "VortexLattice" in errors(A)[0]
 
