@@ -267,3 +267,35 @@ def test_command_line_builds_into_out_and_prints_paths(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "build_fmus.py"), "--case", "nosuch", "--mesh", "3x2",
                           "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown case" in bad.stderr
+
+
+BUNDLED_RUN = r"""
+import sys
+sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in getattr(f, "__module__", "")]
+sys.path[:] = [p for p in sys.path if not p.rstrip("/").endswith("src")]
+try:
+    import memwing
+    raise SystemExit("memwing is still importable: " + memwing.__file__)
+except ImportError:
+    pass
+sys.path.insert(0, sys.argv[1])
+from build_fmus import LoadedFMU
+S = LoadedFMU(sys.argv[2]).initialize()
+S.set("dp", 80.0)
+S.step(0.0, 1.0)
+S.step(1.0, 1.0)
+print(repr(float(S.get("z").max())), sys.modules["memwing"].__file__)
+"""
+
+
+def test_fmu_runs_on_its_bundled_memwing_where_none_is_installed(built, instances):
+    run = subprocess.run([sys.executable, "-c", BUNDLED_RUN, str(ROOT), str(built["square"]["MembraneStructure"])],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr + run.stdout
+    z_max, memwing_file = run.stdout.split()
+    assert "memwing_lib" in memwing_file
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    S.set("dp", 80.0)
+    S.step(0.0, 1.0)
+    S.step(1.0, 1.0)
+    assert float(z_max) == float(S.get("z").max()) > 0
