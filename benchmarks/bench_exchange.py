@@ -103,12 +103,12 @@ def main(argv=None):
             build_s = time.perf_counter() - t0
             S = LoadedFMU(fmus["MembraneStructure"]).initialize()
             A = LoadedFMU(fmus["VortexLattice"]).initialize()
-            values = 2 * (3 * (n + 1) ** 2 + n * n)
+            values = 3 * (n + 1) ** 2 + n * n          # each one got from an FMU and set in the other
             dt = time_exchange(S, A, repeats=50 if n <= 40 else 5)
             S.close()
             A.close()
             print(f"{n:>3d} x {n:<3d} build {build_s:6.2f} s   one exchange {dt * 1e3:8.3f} ms "
-                  f"({values} values moved, {dt / values * 1e9:5.1f} ns per value)")
+                  f"({values} values got and set, {dt / values * 1e9:5.1f} ns per value)")
             if g == 0:
                 case = cases.get(CASE, nc=n, ns=n, **OVERRIDES)
                 fmu_t, lib_t = [], []
