@@ -1,0 +1,367 @@
+"""Horseshoe vortex lattice on a structured (deformed) node grid (paper Sec. II.C, Eq. 10).
+
+The lattice works on the membrane's grid: node (i, j), i = 0..nc leading to trailing edge,
+j = 0..ns along the span, flat index k = j*(nc+1) + i; panel (i, j) has p = j*nc + i and
+corners (i, j), (i+1, j), (i+1, j+1), (i, j+1) (see :mod:`memwing.mesh`).
+
+Panel (i, j) carries one horseshoe of circulation gamma[p]:
+
+* bound segment from the quarter point of side j (1/4 along the side from node (i, j) to
+  (i+1, j)) to the quarter point of side j+1;
+* trailing legs along the side lines j and j+1 through the downstream panels' side edges to
+  the trailing-edge nodes, then semi-infinite along the wake direction: the free stream
+  (``wake="freestream"``, default) or +x (``wake="x"``);
+* control point 3/4 along the line from the mid-point of the leading panel edge to that of
+  the trailing panel edge, normal n = (x(i+1,j+1) - x(i,j)) x (x(i,j+1) - x(i+1,j)),
+  normalized (+z for a flat wing in the x-y plane).
+
+Sign conventions (DESIGN.md Sec. 2): free stream V_inf (cos alpha, 0, sin alpha); gamma > 0
+and dp = p_lower - p_upper > 0 push along +n; lift is the force along (-sin alpha, 0, cos alpha),
+drag along the free stream; CM_le is the moment about the +y axis through ``moment_point``,
+positive nose-up (lift aft of that point gives CM_le < 0; a flat plate has CM_le = -CL/4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from .biot_savart import Filaments
+
+WAKES = ("freestream", "x")
+VELOCITY_POINTS = ("midpoint", "control_point")
+
+
+def freestream_direction(alpha: float) -> np.ndarray:
+    """Unit free-stream direction (cos alpha, 0, sin alpha)."""
+    return np.array([np.cos(alpha), 0.0, np.sin(alpha)])
+
+
+@dataclass(frozen=True)
+class VortexLatticeResult:
+    """One lattice solve. Panel arrays are in panel order p = j*nc + i; SI units."""
+
+    gamma: np.ndarray           # (Np,) m^2/s horseshoe circulations
+    dp: np.ndarray              # (Np,) Pa, p_lower - p_upper, positive along +n
+    forces: np.ndarray          # (Np, 3) N, Kutta–Joukowski force on each bound segment (Eq. 10b)
+    force_points: np.ndarray    # (Np, 3) m, bound-segment mid-points (where the forces act)
+    velocity: np.ndarray        # (Np, 3) m/s, total velocity used in Eq. 10b
+    control_points: np.ndarray  # (Np, 3) m
+    normals: np.ndarray         # (Np, 3) unit panel normals
+    areas: np.ndarray           # (Np,) m^2
+    nodes: np.ndarray           # (Nn, 3) m, the positions solved for
+    nc: int
+    ns: int
+    CL: float                   # far field (Trefftz plane)
+    CDi: float                  # far field (Trefftz plane)
+    CL_near: float              # summed panel forces
+    CD_near: float              # summed panel forces
+    CM_le: float                # about +y through moment_point, nose-up positive
+    lift: float                 # N, summed panel forces
+    drag: float                 # N, summed panel forces
+    V_inf: float
+    alpha: float
+    rho: float
+    q: float                    # Pa, 0.5 rho V_inf^2
+    S_ref: float
+    c_ref: float
+    moment_point: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    grid: np.ndarray            # (ns+1, nc+1, 3)
+    bound_a: np.ndarray         # (ns, nc, 3)
+    bound_b: np.ndarray
+    control_points: np.ndarray  # (Np, 3)
+    normals: np.ndarray         # (Np, 3)
+    areas: np.ndarray           # (Np,)
+    filaments: Filaments        # bound segments, then side-line pieces line by line, then legs
+
+
+class VortexLattice:
+    """Horseshoe lattice for an ``nc`` x ``ns`` panel grid.
+
+    ``wake``: direction of the semi-infinite legs, "freestream" (default) or "x".
+    ``core``: vortex core radius as a fraction of the lattice extent (largest coordinate
+    range), keeping near-singular cases (points on filament lines) finite.
+    ``velocity_at``: where the total velocity of Eq. 10b is evaluated: "midpoint" of the
+    bound segment (default, the usual practice) or "control_point" (the paper's choice).
+    ``chunk_bytes``: size of one (points x filaments) temporary; ``workers``: threads.
+    """
+
+    def __init__(self, nc: int, ns: int, wake: str = "freestream", core: float = 1e-6,
+                 velocity_at: str = "midpoint", chunk_bytes: int = 2**21, workers: int | None = None):
+        if int(nc) != nc or int(ns) != ns or nc < 1 or ns < 1:
+            raise ValueError(f"nc and ns must be positive integers, got {nc!r}, {ns!r}")
+        if wake not in WAKES:
+            raise ValueError(f"unknown wake {wake!r}; choose one of {WAKES}")
+        if velocity_at not in VELOCITY_POINTS:
+            raise ValueError(f"unknown velocity_at {velocity_at!r}; choose one of {VELOCITY_POINTS}")
+        if not np.isfinite(core) or core < 0:
+            raise ValueError(f"core must be finite and >= 0, got {core!r}")
+        self.nc, self.ns = int(nc), int(ns)
+        self.wake, self.core, self.velocity_at = wake, float(core), velocity_at
+        self.chunk_bytes = int(chunk_bytes)
+        self.workers = workers
+        self._lu = None
+
+    @property
+    def n_panels(self) -> int:
+        return self.nc * self.ns
+
+    # ------------------------------------------------------------------ geometry
+    def grid(self, positions) -> np.ndarray:
+        """Validated node positions, (Nn, 3) or (ns+1, nc+1, 3), as (ns+1, nc+1, 3)."""
+        x = np.asarray(positions, dtype=float)
+        n_nodes = (self.nc + 1) * (self.ns + 1)
+        if x.shape not in ((n_nodes, 3), (self.ns + 1, self.nc + 1, 3)):
+            raise ValueError(f"a {self.nc}x{self.ns} lattice needs node positions of shape "
+                             f"({n_nodes}, 3) or ({self.ns + 1}, {self.nc + 1}, 3), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("node positions contain NaN or infinite coordinates")
+        return x.reshape(self.ns + 1, self.nc + 1, 3)
+
+    def _geometry(self, positions, alpha: float) -> _Geometry:
+        g = self.grid(positions)
+        extent = np.ptp(g.reshape(-1, 3), axis=0).max()
+        lead, trail = g[:, :-1], g[:, 1:]                     # side edges on lines j = 0..ns
+        quarter = lead + 0.25 * (trail - lead)
+        le_mid, te_mid = 0.5 * (g[:-1, :-1] + g[1:, :-1]), 0.5 * (g[:-1, 1:] + g[1:, 1:])
+        n = np.cross(g[1:, 1:] - g[:-1, :-1], g[1:, :-1] - g[:-1, 1:])
+        area = 0.5 * np.linalg.norm(n, axis=-1)
+        _check_panels(g, n, area, extent)
+        n = n / (2.0 * area[..., None])
+        # Each side line j as a polyline Q_0, x_1, Q_1, x_2, ..., Q_{nc-1}, x_nc (Q: quarter points).
+        line = np.stack([quarter, trail], axis=2).reshape(self.ns + 1, 2 * self.nc, 3)
+        u = self._wake_direction(alpha)
+        filaments = Filaments(
+            np.concatenate([quarter[:-1].reshape(-1, 3), line[:, :-1].reshape(-1, 3)]),
+            np.concatenate([quarter[1:].reshape(-1, 3), line[:, 1:].reshape(-1, 3)]),
+            g[:, -1], u, self.core * extent, self.chunk_bytes, self.workers)
+        return _Geometry(g, quarter[:-1], quarter[1:], (le_mid + 0.75 * (te_mid - le_mid)).reshape(-1, 3),
+                         n.reshape(-1, 3), area.ravel(), filaments)
+
+    def _wake_direction(self, alpha: float) -> np.ndarray:
+        return freestream_direction(alpha) if self.wake == "freestream" else np.array([1.0, 0.0, 0.0])
+
+    # ------------------------------------------------------------------ Eq. 10a
+    def _influence(self, geo: _Geometry) -> np.ndarray:
+        nc, ns, n_p = self.nc, self.ns, self.n_panels
+        a = np.empty((n_p, n_p))
+
+        def combine(r, seg, leg):
+            m = seg.shape[0]
+            side = seg[:, n_p:].reshape(m, ns + 1, 2 * nc - 1)
+            # a leg from Q_i to infinity: the side pieces k >= 2i of its line plus the semi-infinite part
+            pieces = side[..., 0::2].copy()
+            pieces[..., :-1] += side[..., 1::2]
+            legs = np.empty_like(pieces)
+            np.cumsum(pieces[..., ::-1], axis=-1, out=legs[..., ::-1])
+            legs += leg[..., None]
+            # horseshoe (i, j): in along line j, bound segment, out along line j+1
+            out = a[r].reshape(m, ns, nc)
+            np.add(seg[:, :n_p].reshape(m, ns, nc), legs[:, 1:], out=out)
+            out -= legs[:, :-1]
+
+        geo.filaments.normal_wash(geo.control_points, geo.normals, combine)
+        return a
+
+    def influence_matrix(self, positions, alpha: float) -> np.ndarray:
+        """A (Np, Np) of Eq. 10a: A[i, k] = normal velocity at control point i per unit gamma[k]."""
+        _check_angle(alpha)
+        return self._influence(self._geometry(positions, alpha))
+
+    def factorize(self, positions, alpha: float) -> None:
+        """Assemble A at these positions and store its LU for ``solve(..., reuse_factorization=True)``."""
+        _check_angle(alpha)
+        self._factorize(self._geometry(positions, alpha))
+
+    def _factorize(self, geo: _Geometry):
+        # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
+        self._lu = scipy.linalg.lu_factor(self._influence(geo).T, overwrite_a=True, check_finite=False)
+
+    # ------------------------------------------------------------------ Eq. 10b
+    def _segment_strengths(self, gamma: np.ndarray):
+        """Net circulation of every filament (bound, side pieces, legs) from the horseshoes."""
+        g = gamma.reshape(self.ns, self.nc)
+        padded = np.zeros((self.ns + 2, self.nc))
+        padded[1:-1] = g
+        # line j carries +gamma of horseshoes (i, j-1) and -gamma of (i, j) from Q_i downstream
+        along = np.cumsum(padded[:-1] - padded[1:], axis=1)
+        side = np.empty((self.ns + 1, 2 * self.nc - 1))
+        side[:, 0::2], side[:, 1::2] = along, along[:, :-1]
+        return np.concatenate([gamma, side.ravel()]), along[:, -1]
+
+    def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
+              S_ref: float | None = None, c_ref: float | None = None, moment_point=None,
+              reuse_factorization: bool = False) -> VortexLatticeResult:
+        """Circulations (Eq. 10a), panel forces and pressures (Eq. 10b) and coefficients.
+
+        S_ref, c_ref and moment_point default to :meth:`reference` of these positions; pass
+        the undeformed values when the geometry deforms. Each solve stores its LU; with
+        ``reuse_factorization=True`` the stored LU (of an earlier, nearby geometry) is used
+        with this geometry's normals in the right-hand side and this geometry for the forces,
+        an approximation of first order in the change of geometry since the factorization.
+        """
+        for name, value in (("V_inf", V_inf), ("rho", rho)):
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        _check_angle(alpha)
+        geo = self._geometry(positions, alpha)
+        ref = self.reference(geo.grid)
+        S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
+        c_ref = ref["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
+        moment_point = ref["moment_point"] if moment_point is None else np.asarray(moment_point, float)
+        if not reuse_factorization or self._lu is None:
+            self._factorize(geo)
+        v_inf = V_inf * freestream_direction(alpha)
+        gamma = scipy.linalg.lu_solve(self._lu, -geo.normals @ v_inf, trans=1, check_finite=False)
+
+        bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
+        mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
+        at = mid if self.velocity_at == "midpoint" else geo.control_points
+        v = v_inf + geo.filaments.velocity(at, *self._segment_strengths(gamma))
+        forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
+        dp = np.einsum("ij,ij->i", forces, geo.normals) / geo.areas
+
+        q = 0.5 * rho * V_inf**2
+        lift_dir = np.array([-np.sin(alpha), 0.0, np.cos(alpha)])
+        total = forces.sum(axis=0)
+        lift, drag = total @ lift_dir, total @ freestream_direction(alpha)
+        moment = np.cross(mid - moment_point, forces).sum(axis=0)[1]
+        lift_far, drag_far = self._trefftz(geo, gamma, v_inf, rho, alpha)
+        return VortexLatticeResult(
+            gamma=gamma, dp=dp, forces=forces, force_points=mid, velocity=v,
+            control_points=geo.control_points, normals=geo.normals, areas=geo.areas,
+            nodes=geo.grid.reshape(-1, 3).copy(), nc=self.nc, ns=self.ns,
+            CL=lift_far / (q * S_ref), CDi=drag_far / (q * S_ref),
+            CL_near=lift / (q * S_ref), CD_near=drag / (q * S_ref),
+            CM_le=moment / (q * S_ref * c_ref), lift=lift, drag=drag,
+            V_inf=float(V_inf), alpha=float(alpha), rho=float(rho), q=q,
+            S_ref=float(S_ref), c_ref=float(c_ref), moment_point=moment_point)
+
+    # ------------------------------------------------------------------ far field
+    def _trefftz(self, geo: _Geometry, gamma, v_inf, rho, alpha):
+        """Lift and induced drag (N) in the Trefftz plane normal to the wake direction u.
+
+        The trailing vortices leave the trailing-edge nodes; projected on the plane (y, u x y)
+        they are point vortices of strength gamma_strip(j-1) - gamma_strip(j). Lift is
+        rho V_inf x (gamma_strip s) summed over the wake-sheet segments s; the induced drag is
+        -rho/2 sum gamma_strip (w . nu) |s| with w the 2-D induced velocity at the segment
+        mid-points and nu = u x s / |s| (Katz & Plotkin Sec. 12.3).
+        """
+        u = self._wake_direction(alpha)
+        e1, e2 = np.array([0.0, 1.0, 0.0]), np.cross(u, [0.0, 1.0, 0.0])
+        te = geo.grid[:, -1]
+        pts = np.column_stack([te @ e1, te @ e2])                           # (ns+1, 2)
+        strip = gamma.reshape(self.ns, self.nc).sum(axis=1)
+        vortex = np.diff(np.concatenate([[0.0], strip, [0.0]])) * -1.0       # along +u
+        s = np.diff(pts, axis=0)
+        mids = 0.5 * (pts[1:] + pts[:-1])
+        r = mids[:, None, :] - pts[None, :, :]
+        w = (vortex[None, :, None] * np.stack([-r[..., 1], r[..., 0]], axis=-1)
+             / (2.0 * np.pi * np.einsum("ijk,ijk->ij", r, r)[..., None])).sum(axis=1)
+        drag = -0.5 * rho * np.sum(strip * (w[:, 0] * -s[:, 1] + w[:, 1] * s[:, 0]))
+        s3 = s[:, :1] * e1 + s[:, 1:] * e2
+        lift = rho * (np.cross(v_inf, strip @ s3)) @ np.array([-np.sin(alpha), 0.0, np.cos(alpha)])
+        return lift, drag
+
+    # ------------------------------------------------------------------ reference values
+    def reference(self, positions) -> dict:
+        """S_ref: planform area (panel areas projected on the x-y plane); c_ref: the root
+        chord, the longest chord |x(nc, j) - x(0, j)| over the span stations j (the sail's
+        foot, the centre chord of a symmetric wing); moment_point: that station's
+        leading-edge node (the tack; the mid-span leading-edge point of a symmetric wing)."""
+        g = self.grid(positions)
+        n = np.cross(g[1:, 1:] - g[:-1, :-1], g[1:, :-1] - g[:-1, 1:])
+        chords = np.linalg.norm(g[:, -1] - g[:, 0], axis=-1)
+        root = int(np.argmax(chords))
+        return {"S_ref": 0.5 * np.abs(n[..., 2]).sum(), "c_ref": chords[root],
+                "moment_point": g[root, 0].copy()}
+
+
+def _positive(name, value):
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return float(value)
+
+
+def _check_angle(alpha):
+    if not np.isfinite(alpha):
+        raise ValueError(f"alpha must be finite, got {alpha!r}")
+
+
+def _check_panels(g, n, area, extent):
+    """Zero-area panels, folded or self-intersecting panels, normals flipped against a neighbour."""
+    tol = 1e-12 * extent**2
+    bad = np.argwhere(area <= tol)
+    if bad.size:
+        j, i = bad[0]
+        raise ValueError(f"{len(bad)} panel(s) with zero area, first (i, j) = ({i}, {j})")
+    corners = [g[:-1, :-1], g[:-1, 1:], g[1:, 1:], g[1:, :-1]]      # element order h1..h4
+    for k in range(4):
+        here, nxt, prev = corners[k], corners[(k + 1) % 4], corners[k - 1]
+        signed = 0.5 * np.einsum("...k,...k->...", np.cross(nxt - here, prev - here), n) / (2 * area)
+        bad = np.argwhere(signed < -tol)
+        if bad.size:
+            j, i = bad[0]
+            raise ValueError(f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})")
+    flipped = [np.argwhere(np.einsum("...k,...k->...", n[1:], n[:-1]) < 0),
+               np.argwhere(np.einsum("...k,...k->...", n[:, 1:], n[:, :-1]) < 0)]
+    for bad in flipped:
+        if bad.size:
+            j, i = bad[0]
+            raise ValueError(f"panel normals flip between neighbours (folded lattice) at panel (i, j) = ({i}, {j})")
+
+
+def spanwise_loading(result: VortexLatticeResult) -> dict:
+    """Spanwise load distribution, one entry per strip j (arrays of length ns).
+
+    ``eta``: strip centre as a fraction of the leading-edge arc length from j = 0;
+    ``y``: mean y of the strip's force points; ``chord``: mean of the strip's two side
+    chords; ``lift_per_span`` (N/m) over the strip width normal to the free stream in the
+    y-z plane; ``cl`` = lift_per_span / (q chord); ``ccl_cref`` = cl chord / c_ref;
+    ``gamma``: the strip's summed circulation.
+    """
+    g = result.nodes.reshape(result.ns + 1, result.nc + 1, 3)
+    lift_dir = np.array([-np.sin(result.alpha), 0.0, np.cos(result.alpha)])
+    lift = (result.forces @ lift_dir).reshape(result.ns, result.nc).sum(axis=1)
+    te = g[:, -1]
+    across = np.cross(freestream_direction(result.alpha), [0.0, 1.0, 0.0])
+    width = np.hypot(np.diff(te[:, 1]), np.diff(te @ across))
+    chords = np.linalg.norm(g[:, -1] - g[:, 0], axis=-1)
+    chord = 0.5 * (chords[1:] + chords[:-1])
+    cl = lift / width / (result.q * chord)
+    return {"eta": _strip_eta(g), "y": result.force_points[:, 1].reshape(result.ns, result.nc).mean(axis=1),
+            "chord": chord, "lift_per_span": lift / width, "cl": cl,
+            "ccl_cref": cl * chord / result.c_ref,
+            "gamma": result.gamma.reshape(result.ns, result.nc).sum(axis=1)}
+
+
+def chordwise_loading(result: VortexLatticeResult, eta) -> tuple[np.ndarray, np.ndarray]:
+    """Chordwise loading dp/q at span stations ``eta`` (fractions of the leading-edge arc
+    length, see :func:`spanwise_loading`), interpolated linearly between strip centres.
+
+    Returns x/c (len(eta), nc), the panel centres as fractions of the arc length along the
+    strip's mid-line, and dp/q (len(eta), nc)."""
+    g = result.nodes.reshape(result.ns + 1, result.nc + 1, 3)
+    mid_line = 0.5 * (g[1:] + g[:-1])                                       # (ns, nc+1, 3)
+    s = np.concatenate([np.zeros((result.ns, 1)),
+                        np.cumsum(np.linalg.norm(np.diff(mid_line, axis=1), axis=-1), axis=1)], axis=1)
+    s /= s[:, -1:]
+    x_c = 0.5 * (s[:, 1:] + s[:, :-1])
+    load = result.dp.reshape(result.ns, result.nc) / result.q
+    eta = np.atleast_1d(np.asarray(eta, dtype=float))
+    if not np.all((eta >= 0) & (eta <= 1)):
+        raise ValueError(f"span stations eta must lie in [0, 1], got {eta}")
+    centres = _strip_eta(g)
+    at = lambda table: np.column_stack([np.interp(eta, centres, col) for col in table.T])  # noqa: E731
+    return at(x_c), at(load)
+
+
+def _strip_eta(g):
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(g[:, 0], axis=0), axis=-1))])
+    return 0.5 * (arc[1:] + arc[:-1]) / arc[-1]
