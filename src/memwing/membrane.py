@@ -55,6 +55,7 @@ class Geometry:
     """Initial (t = 0) element geometry at the Gauss points."""
 
     dN: np.ndarray     # (ne, 9, 4, 2) dh_k / dX_a in the initial local frame
+    dN_rows: np.ndarray  # (ne, 4, 18) the same, one row per node, for batched products
     dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
     C0: np.ndarray     # (ne, 9, 2, 2) initial metric F0^T F0 (identity for flat elements)
     frame: np.ndarray  # (ne, 3, 3) rows e1, e2, n of each element's local frame
@@ -81,36 +82,40 @@ def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
             f"degenerate or inverted element(s), Jacobian <= 0 at a Gauss point: {bad[:10].tolist()}"
         )
     dN = np.einsum("gkb,egba->egka", DH_GAUSS, np.linalg.inv(J))
+    dN_rows = np.ascontiguousarray(dN.transpose(0, 2, 1, 3)).reshape(len(X), 4, 18)
     F0 = np.einsum("eki,egka->egia", X, dN)
-    return Geometry(dN, GAUSS_W * detJ * thickness, np.einsum("egia,egib->egab", F0, F0), frame)
+    return Geometry(dN, dN_rows, GAUSS_W * detJ * thickness, np.einsum("egia,egib->egab", F0, F0), frame)
 
 
 def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:
     """F_ia = dx_i/dX_a (ne, 9, 3, 2) from current nodes x (ne, 4, 3)."""
-    return np.einsum("eki,egka->egia", x, geo.dN)
+    return (x.swapaxes(1, 2) @ geo.dN_rows).reshape(-1, 3, 9, 2).transpose(0, 2, 1, 3)
 
 
 def green_strain(F: np.ndarray, geo: Geometry) -> np.ndarray:
     """Green strain (E11, E22, 2 E12) = (C - C0)/2 in Voigt form (Eq. 2a, 5)."""
-    dC = np.einsum("egia,egib->egab", F, F) - geo.C0
-    return np.stack([0.5 * dC[..., 0, 0], 0.5 * dC[..., 1, 1], dC[..., 0, 1]], axis=-1)
+    F1, F2 = F[..., 0], F[..., 1]
+    return np.stack([0.5 * ((F1 * F1).sum(-1) - geo.C0[..., 0, 0]),
+                     0.5 * ((F2 * F2).sum(-1) - geo.C0[..., 1, 1]),
+                     (F1 * F2).sum(-1) - geo.C0[..., 0, 1]], axis=-1)
 
 
 def strain_matrix(F: np.ndarray, geo: Geometry) -> np.ndarray:
     """B_L = B_L0 + B_L1 (Eq. A4a-d): d(Voigt strain)/d(nodal displacement), (ne, 9, 3, 12)."""
-    d1, d2 = geo.dN[..., 0], geo.dN[..., 1]
-    F1, F2 = F[..., 0], F[..., 1]
-    rows = [
-        d1[..., :, None] * F1[..., None, :],
-        d2[..., :, None] * F2[..., None, :],
-        d1[..., :, None] * F2[..., None, :] + d2[..., :, None] * F1[..., None, :],
-    ]
-    return np.stack([r.reshape(r.shape[:2] + (12,)) for r in rows], axis=2)
+    d1, d2 = geo.dN[..., 0, None], geo.dN[..., 1, None]      # (ne, 9, 4, 1)
+    F1, F2 = F[..., None, :, 0], F[..., None, :, 1]          # (ne, 9, 1, 3)
+    B = np.empty(F.shape[:2] + (3, 4, 3))
+    np.multiply(d1, F1, out=B[:, :, 0])
+    np.multiply(d2, F2, out=B[:, :, 1])
+    np.multiply(d1, F2, out=B[:, :, 2])
+    B[:, :, 2] += d2 * F1
+    return B.reshape(F.shape[:2] + (3, 12))
 
 
 def internal_force(B: np.ndarray, S: np.ndarray, geo: Geometry) -> np.ndarray:
     """F = int B_L^T S dV (Eq. A2c), (ne, 12)."""
-    return np.einsum("egvn,egv->en", B, S * geo.dV[..., None])
+    ne = B.shape[0]
+    return ((S * geo.dV[..., None]).reshape(ne, 1, -1) @ B.reshape(ne, -1, 12))[:, 0]
 
 
 def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarray:
@@ -131,9 +136,12 @@ def geometric_stiffness(S: np.ndarray, geo: Geometry) -> np.ndarray:
     return K.reshape(ne, 12, 12)
 
 
+_DH_ROWS = DH_GAUSS.transpose(0, 2, 1).reshape(18, 4)
+
+
 def _surface_tangents(x: np.ndarray):
     """dx/dr and dx/ds of the current surface at the Gauss points, (ne, 9, 3) each."""
-    t = np.einsum("eki,gkb->egbi", x, DH_GAUSS)
+    t = (_DH_ROWS @ x).reshape(-1, 9, 2, 3)
     return t[:, :, 0], t[:, :, 1]
 
 
