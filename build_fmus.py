@@ -277,6 +277,30 @@ class LoadedFMU:
             shutil.rmtree(self.unzip_dir, ignore_errors=True)
 
 
+def exchange(structure: LoadedFMU, aero: LoadedFMU):
+    """Copy the node positions structure -> aero and the pressures aero -> structure."""
+    positions = [structure.get(axis) for axis in "xyz"]
+    structure.set("dp", aero.get("dp"))
+    for axis, values in zip("xyz", positions):
+        aero.set(axis, values)
+
+
+def jacobi_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
+    """Both FMUs step from the values they hold, then exchange (libcosim's fixed-step scheme)."""
+    structure.step(t, h)
+    aero.step(t, h)
+    exchange(structure, aero)
+
+
+def gauss_seidel_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
+    """Aero solve at the current positions, then one structure iteration with its pressures."""
+    for axis in "xyz":
+        aero.set(axis, structure.get(axis))
+    aero.step(t, h)
+    structure.set("dp", aero.get("dp"))
+    structure.step(t, h)
+
+
 _LOG_TARGETS: dict = {}
 _CALLBACKS = []
 

@@ -18,7 +18,6 @@ Membrane.counts), checks that both give the same positions, and prints the ratio
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
@@ -38,20 +37,13 @@ CASE = "square"
 OVERRIDES = {"alpha_deg": 5.0}
 
 
-def exchange(S, A):
-    xyz = [S.get(axis) for axis in "xyz"]
-    for axis, v in zip("xyz", xyz):
-        A.set(axis, v)
-    S.set("dp", A.get("dp"))
-
-
 def time_exchange(S, A, repeats=50):
-    exchange(S, A)
+    build_fmus.exchange(S, A)
     best = []
     for _ in range(5):
         t0 = time.perf_counter()
         for _ in range(repeats):
-            exchange(S, A)
+            build_fmus.exchange(S, A)
         best.append((time.perf_counter() - t0) / repeats)
     return min(best)
 
@@ -62,11 +54,7 @@ def fmu_iterations(fmus, case, n_iter):
     try:
         t0 = time.perf_counter()
         for k in range(n_iter):
-            for axis in "xyz":
-                A.set(axis, S.get(axis))
-            A.step(float(k), 1.0)
-            S.set("dp", A.get("dp"))
-            S.step(float(k), 1.0)
+            build_fmus.gauss_seidel_step(S, A, float(k), 1.0)
         elapsed = time.perf_counter() - t0
         return elapsed / n_iter, S.positions()
     finally:
@@ -93,7 +81,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--grids", type=int, nargs="+", default=[24, 100])
     parser.add_argument("--iterations", type=int, default=8, help="coupled iterations per timing run")
-    parser.add_argument("--repeats", type=int, default=3, help="timing runs (median is reported)")
+    parser.add_argument("--repeats", type=int, default=3, help="timing runs, alternating FMU and in-process (the fastest of each is reported)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="memwing_bench_") as tmp:
         for g, n in enumerate(args.grids):
@@ -118,7 +106,7 @@ def main(argv=None):
                     fmu_t.append(t_f)
                     lib_t.append(t_l)
                     assert np.allclose(x_f, x_l, rtol=0, atol=1e-12), "FMU and library disagree"
-                t_f, t_l = statistics.median(fmu_t), statistics.median(lib_t)
+                t_f, t_l = min(fmu_t), min(lib_t)
                 print(f"{n:>3d} x {n:<3d} coupled iteration: FMUs {t_f * 1e3:8.2f} ms, in-process "
                       f"{t_l * 1e3:8.2f} ms, ratio {t_f / t_l:.3f} (goal <= 1.10)")
     return 0

@@ -73,14 +73,8 @@ def run_fmpy_jacobi(fmus, aero, struct_par, aero_par, steps):
     A = LoadedFMU(fmus[aero]).initialize(parameters=aero_par)
     try:
         for n in range(steps):
-            t = n * STEP
-            S.step(t, STEP)
-            A.step(t, STEP)
-            xyz = [S.get(axis) for axis in "xyz"]
-            S.set("dp", A.get("dp"))
-            for axis, v in zip("xyz", xyz):
-                A.set(axis, v)
-        values = np.concatenate(xyz + [[S.get("residual")]])
+            build_fmus.jacobi_step(S, A, n * STEP, STEP)
+        values = np.concatenate([S.get(axis) for axis in "xyz"] + [[S.get("residual")]])
         return values, S.get_integer("iteration")
     finally:
         S.close()
@@ -103,10 +97,5 @@ def test_libcosim_runs_the_ssp_like_fmpy_runs_the_same_jacobi_scheme(setup):
     np.testing.assert_allclose(V, V[-1] * np.minimum(1.0, k / ramp), rtol=1e-14)
     if ramp > STEP:
         assert V[0] < V[-1]
-
-
-def test_square_converges_under_libcosim(setup):
-    if setup["case"] != "square":
-        pytest.skip("convergence is checked on the square")
-    cosim, _, _ = run_libcosim(setup["ssp"], setup["steps"])
-    assert cosim[-1] < 1e-10                           # residual R_U of the last iteration
+    if setup["case"] == "square":                       # position-independent load: converged
+        assert cosim[-1] < 1e-10                        # residual R_U of the last iteration

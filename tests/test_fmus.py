@@ -111,11 +111,7 @@ def run_uniform_load_stepping(S, A, case, tol=1e-10, max_iterations=50):
     for step in range(1, case.n_steps + 1):
         A.set("p", case.q * step / case.n_steps)
         for _ in range(max_iterations if step == case.n_steps else 1):
-            for axis in "xyz":
-                A.set(axis, S.get(axis))
-            A.step(t, 1.0)
-            S.set("dp", A.get("dp"))
-            S.step(t, 1.0)
+            build_fmus.gauss_seidel_step(S, A, t, 1.0)
             t += 1.0
             if step == case.n_steps and S.get("residual") < tol:
                 break
@@ -171,13 +167,7 @@ def test_vortex_lattice_on_flat_sail_matches_library(built, instances):
 # ------------------------------------------------------------------ FMU state
 def couple_jacobi(S, A, t0, n, h=1.0):
     for i in range(n):
-        t = t0 + i * h
-        S.step(t, h)
-        A.step(t, h)
-        xyz = [S.get(axis) for axis in "xyz"]
-        S.set("dp", A.get("dp"))
-        for axis, v in zip("xyz", xyz):
-            A.set(axis, v)
+        build_fmus.jacobi_step(S, A, t0 + i * h, h)
     return np.concatenate([S.get("x"), S.get("y"), S.get("z"), [S.get("residual")], A.get("dp")])
 
 
