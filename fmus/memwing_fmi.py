@@ -134,6 +134,7 @@ class BufferedSlave(Fmi2Slave):
         self._real_of_vr: List[int] = []       # buffer index per value reference, -1 if not Real
         self._int_names: List[str] = []
         self.failure: str | None = None
+        self._frozen = None                    # after initialization: fixed parameters
         self.steps_done = 0
         self.model = None
         self.case_info = self._read_case()
@@ -235,10 +236,25 @@ class BufferedSlave(Fmi2Slave):
         return self._buf[self._real_index(vrs)].tolist()
 
     def set_real(self, vrs, values):
-        self._buf[self._real_index(vrs)] = np.fromiter(values, dtype=float, count=len(values))
+        idx = self._real_index(vrs)
+        values = np.fromiter(values, dtype=float, count=len(values))
+        if self._frozen is not None:
+            frozen = self._frozen[idx]
+            if frozen.any():
+                names = sorted({self.vars[int(vr)].name for vr, f in zip(vrs, frozen) if f})
+                self.log(f"fixed parameter(s) {names} cannot change after initialization; "
+                         "the new value is ignored", Fmi2Status.error)
+                idx, values = idx[~frozen], values[~frozen]
+        self._buf[idx] = values
 
     # ------------------------------------------------------------ life cycle
     def exit_initialization_mode(self):
+        self._frozen = np.zeros(self._buf.size, dtype=bool)
+        for vr, index in enumerate(self._real_of_vr):
+            var = self.vars[vr]
+            if index >= 0 and var.causality == Fmi2Causality.parameter \
+                    and var.variability == Fmi2Variability.fixed:
+                self._frozen[index] = True
         try:
             self.check_fixed_integers()
             self.initialize_model()

@@ -7,7 +7,7 @@ loaded square membrane (Fig. 4a) and shows that the aerodynamic FMU can be swapp
 
 import numpy as np
 
-from memwing_fmi import AeroSlave, Fmi2Causality
+from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
 
 
 class UniformPressure(AeroSlave):
@@ -17,7 +17,8 @@ class UniformPressure(AeroSlave):
         super().__init__(**kwargs)
         case = self.case()
         self.register_aero_interface(case.mesh.nodes, case.V_final)
-        par = dict(causality=Fmi2Causality.parameter)
+        # tunable: a master may step the load (load stepping) as it steps a speed
+        par = dict(causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_real("p", None, case.q, "Pa",
                       "pressure jump applied to every panel at V = V_ref (default: the case's q)",
                       **par)

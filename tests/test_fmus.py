@@ -208,6 +208,15 @@ def test_bad_parameter_is_logged_and_discarded(built, instances):
     assert S.get_integer("iteration") == 1
 
 
+def test_fixed_parameter_cannot_change_after_initialization(built, instances):
+    A = instances(built["sail"]["VortexLattice"]).initialize(parameters={"alpha": 0.1})
+    A.set("alpha", 0.3)
+    assert A.get("alpha") == 0.1
+    assert any("fixed parameter(s) ['alpha']" in text for text in errors(A))
+    A.set("ramp_time", 5.0)            # tunable
+    assert A.get("ramp_time") == 5.0
+
+
 def test_failed_initialization_is_reported_at_every_step(built, instances):
     S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"thickness": -1.0})
     assert any("thickness must be positive" in text for text in errors(S))
