@@ -298,3 +298,27 @@ def test_fmu_runs_on_its_bundled_memwing_where_none_is_installed(built, instance
     S.step(0.0, 1.0)
     S.step(1.0, 1.0)
     assert float(z_max) == float(S.get("z").max()) > 0
+
+
+def test_reset_gives_a_fresh_instance(built, instances):
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    S.set("dp", 80.0)
+    S.step(0.0, 1.0)
+    first = S.get("z")
+    S.step(1.0, 1.0)
+    S.fmu.reset()
+    S.initialize()
+    assert S.get_integer("iteration") == 0 and not S.get("z").any()
+    S.set("dp", 80.0)
+    S.step(0.0, 1.0)
+    np.testing.assert_array_equal(S.get("z"), first)
+
+
+def test_master_programming_error_is_explained(built, instances):
+    from fmpy.fmi1 import FMICallException
+
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    with pytest.raises(FMICallException):
+        S.fmu.getReal([S.variables["n_taut"].valueReference])     # an Integer, asked as Real
+    assert any("not Real variables" in text for text in errors(S))
+    assert S.get_integer("iteration") == 0                         # the host lives on
