@@ -217,7 +217,9 @@ class BufferedSlave(Fmi2Slave):
         vrs = np.fromiter(vrs, dtype=np.int64, count=len(vrs))  # faster than asarray on lists
         table = self._vr_table
         if vrs.size and (vrs.min() < 0 or vrs.max() >= table.size):
-            raise IndexError(f"{self.modelName}: value reference out of range in {vrs.tolist()}")
+            bad = vrs[(vrs < 0) | (vrs >= table.size)].tolist()
+            self.log(f"value references {bad} do not exist", Fmi2Status.error)
+            raise IndexError(f"{self.modelName}: value references {bad} do not exist")
         idx = table[vrs]
         if idx.size and idx.min() < 0:
             bad = vrs[idx < 0].tolist()
