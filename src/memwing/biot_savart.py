@@ -15,7 +15,8 @@ instead of 1 / (2 pi d), so points on a filament line get a finite (zero) veloci
 Every product is expanded in p, |p - a|^2 = |p|^2 - 2 p.a + |a|^2,
 r1.r2 = |p|^2 - p.(a + b) + a.b and r1 x r2 = p x (a - b) + a x b, so that each becomes one
 matrix product over (points x filaments). Coordinates are taken relative to the filaments'
-centroid; the expansion then loses about eps * extent / distance in relative accuracy.
+centroid; the expansion then loses about eps (extent / distance)^2 in relative accuracy
+(1e-9 at a thousandth of the extent).
 The points are processed in row blocks (each (rows x filaments) temporary at most
 ``chunk_bytes``), one thread per worker, each with its own reused work arrays.
 """
@@ -128,8 +129,11 @@ class Filaments:
 
         self._blocks(len(p), block)
 
-    def velocity(self, p, gamma_segments, gamma_legs) -> np.ndarray:
-        """Velocity (M, 3) at points p induced by all filaments with the given strengths."""
+    def velocity(self, p, gamma_segments, gamma_legs, on_segment=None) -> np.ndarray:
+        """Velocity (M, 3) at points p induced by all filaments with the given strengths.
+
+        ``on_segment[m]``: index of a segment that p[m] lies on (a bound-vortex mid-point),
+        left out: its velocity there is zero, but 0 * (1 / core^2) would only give noise."""
         p = np.asarray(p, dtype=float) - self.origin
         seg_weights = np.ascontiguousarray((self._cross6 * gamma_segments).T)
         leg_weights = np.column_stack([np.ones(self.n_legs), self._c]) * gamma_legs[:, None] / FOUR_PI
@@ -138,6 +142,8 @@ class Filaments:
         def block(r, work):
             pr = p[r]
             k_seg, k_leg = self._kernels(pr, work)
+            if on_segment is not None:
+                k_seg[np.arange(len(pr)), on_segment[r]] = 0.0
             g = sum(k_seg[:, c] @ seg_weights[c] for c in self._tiles)
             h = k_leg @ leg_weights
             v[r] = np.cross(pr, g[:, :3]) + g[:, 3:] + np.cross(self.u, pr * h[:, :1] - h[:, 1:])

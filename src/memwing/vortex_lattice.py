@@ -222,8 +222,11 @@ class VortexLattice:
 
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
-        at = mid if self.velocity_at == "midpoint" else geo.control_points
-        v = v_inf + geo.filaments.velocity(at, *self._segment_strengths(gamma))
+        strengths = self._segment_strengths(gamma)
+        if self.velocity_at == "midpoint":  # bound segment p is the p-th filament
+            v = v_inf + geo.filaments.velocity(mid, *strengths, on_segment=np.arange(len(mid)))
+        else:
+            v = v_inf + geo.filaments.velocity(geo.control_points, *strengths)
         forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
         dp = np.einsum("ij,ij->i", forces, geo.normals) / geo.areas
 
@@ -271,16 +274,21 @@ class VortexLattice:
 
     # ------------------------------------------------------------------ reference values
     def reference(self, positions) -> dict:
-        """S_ref: planform area (panel areas projected on the x-y plane); c_ref: the root
-        chord, the longest chord |x(nc, j) - x(0, j)| over the span stations j (the sail's
-        foot, the centre chord of a symmetric wing); moment_point: that station's
-        leading-edge node (the tack; the mid-span leading-edge point of a symmetric wing)."""
+        """Default reference values of a geometry.
+
+        S_ref: planform area (panel areas projected on the x-y plane). c_ref: the root chord,
+        the longest chord |x(nc, j) - x(0, j)| over the span stations j: the sail's foot, the
+        centre chord of a symmetric wing. moment_point: that station's leading-edge node (the
+        tack; the mid-span leading-edge point of a symmetric wing); among stations of equal
+        longest chord (a rectangle) the one(s) nearest mid-span j = ns/2, averaged if two."""
         g = self.grid(positions)
         n = np.cross(g[1:, 1:] - g[:-1, :-1], g[1:, :-1] - g[:-1, 1:])
         chords = np.linalg.norm(g[:, -1] - g[:, 0], axis=-1)
-        root = int(np.argmax(chords))
-        return {"S_ref": 0.5 * np.abs(n[..., 2]).sum(), "c_ref": chords[root],
-                "moment_point": g[root, 0].copy()}
+        longest = np.flatnonzero(chords >= (1 - 1e-9) * chords.max())
+        offset = np.abs(longest - 0.5 * self.ns)
+        root = longest[offset == offset.min()]
+        return {"S_ref": 0.5 * np.abs(n[..., 2]).sum(), "c_ref": chords.max(),
+                "moment_point": g[root, 0].mean(axis=0)}
 
 
 def _positive(name, value):
@@ -335,7 +343,7 @@ def spanwise_loading(result: VortexLatticeResult) -> dict:
     chords = np.linalg.norm(g[:, -1] - g[:, 0], axis=-1)
     chord = 0.5 * (chords[1:] + chords[:-1])
     cl = lift / width / (result.q * chord)
-    return {"eta": _strip_eta(g), "y": result.force_points[:, 1].reshape(result.ns, result.nc).mean(axis=1),
+    return {"eta": _strip_eta(g), "width": width, "y": result.force_points[:, 1].reshape(result.ns, result.nc).mean(axis=1),
             "chord": chord, "lift_per_span": lift / width, "cl": cl,
             "ccl_cref": cl * chord / result.c_ref,
             "gamma": result.gamma.reshape(result.ns, result.nc).sum(axis=1)}

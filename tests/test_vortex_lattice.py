@@ -1,0 +1,306 @@
+"""Vortex lattice (paper Sec. II.C, Eq. 10): kernel, verification cases, invariances, bad input."""
+
+import numpy as np
+import pytest
+
+from memwing import mesh
+from memwing.biot_savart import Filaments
+from memwing.vortex_lattice import VortexLattice, chordwise_loading, spanwise_loading
+
+ALPHA = np.radians(1.0)
+
+
+def helmbold(A):
+    return 2 * np.pi * A / (2 + np.sqrt(A**2 + 4))
+
+
+def elliptic_plate(A, nc, ns, span=1.0, **kw):
+    """Flat elliptic plate of aspect ratio A = b^2 / S = 4 b / (pi c0)."""
+    return mesh.ellipse(4 * span / (np.pi * A), span, nc, ns, **kw)
+
+
+def twisted_wing(nc=6, ns=12):
+    """A non-planar lattice: cambered, twisted (4 deg root to tip) and with dihedral."""
+    m = mesh.rectangle(1.0, 4.0, nc, ns, chordwise="cosine",
+                       camber=lambda t, y: 0.04 * np.sin(np.pi * t))
+    x, y, z = m.nodes.T.copy()
+    twist = np.radians(4.0) * y / 2.0
+    xq = x - 0.25
+    x, z = 0.25 + xq * np.cos(twist) + z * np.sin(twist), -xq * np.sin(twist) + z * np.cos(twist)
+    return m, np.column_stack([x, y, z + 0.1 * np.abs(y)])
+
+
+def rotation_y(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def direct_segment(p, a, b):
+    """Textbook Biot–Savart of a unit segment a -> b (Katz & Plotkin Eq. 2.72)."""
+    r1, r2 = p[:, None] - a[None], p[:, None] - b[None]
+    c = np.cross(r1, r2)
+    r0 = b - a
+    f = np.sum(r0 * (r1 / np.linalg.norm(r1, axis=-1)[..., None]
+                     - r2 / np.linalg.norm(r2, axis=-1)[..., None]), axis=-1)
+    return c * (f / np.sum(c * c, axis=-1))[..., None] / (4 * np.pi)
+
+
+# --------------------------------------------------------------------------- kernel
+def test_kernel_matches_textbook_biot_savart():
+    rng = np.random.default_rng(1)
+    a, b, c = rng.normal(size=(9, 3)), rng.normal(size=(9, 3)), rng.normal(size=(4, 3))
+    u = np.array([1.0, 0.3, -0.2]) / np.linalg.norm([1.0, 0.3, -0.2])
+    p = 3 * rng.normal(size=(6, 3)) + 10.0  # away from the origin: the kernel centres itself
+    a, b, c = a + 10.0, b + 10.0, c + 10.0
+    fil = Filaments(a, b, c, u, core=0.0, chunk_bytes=8 * 9 * 2)  # two-row blocks
+    gs, gl = rng.normal(size=9), rng.normal(size=4)
+    far = 1e6  # the semi-infinite leg as a very long segment
+    expected = (np.einsum("psk,s->pk", direct_segment(p, a, b), gs)
+                + np.einsum("psk,s->pk", direct_segment(p, c, c + far * u), gl))
+    assert np.allclose(fil.velocity(p, gs, gl), expected, rtol=0, atol=1e-9)
+    n = rng.normal(size=(6, 3))
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    got = {}
+    fil.normal_wash(p, n, lambda r, seg, leg: got.setdefault(r.start, (seg.copy(), leg.copy())))
+    seg, leg = (np.concatenate(x) for x in zip(*(got[k] for k in sorted(got))))
+    assert np.allclose(seg, np.einsum("psk,pk->ps", direct_segment(p, a, b), n), atol=1e-14)
+    assert np.allclose(leg, np.einsum("psk,pk->ps", direct_segment(p, c, c + far * u), n), atol=1e-9)
+
+
+def test_kernel_closed_forms_and_core():
+    # segment -L..L seen from distance d at its middle; semi-infinite leg from its start plane
+    d, L = 0.3, 10.0
+    ends = dict(a=[[-L, 0, 0]], b=[[L, 0, 0]], c=[[0.0, 0, 0]], u=[1.0, 0, 0])
+    p = np.array([[0.0, d, 0.0]])
+    exact = Filaments(**ends, core=0.0)
+    v_segment = 2 * L / np.hypot(L, d) / (4 * np.pi * d)
+    assert np.allclose(exact.velocity(p, np.ones(1), np.zeros(1)), [0, 0, v_segment], rtol=1e-12)
+    assert np.allclose(exact.velocity(p, np.zeros(1), np.ones(1)), [0, 0, 1 / (4 * np.pi * d)], rtol=1e-12)
+    # on the filament: finite and zero; near it: d / (2 pi (d^2 + core^2))
+    core = 1e-3
+    cored = Filaments(**ends, core=core)
+    on = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    assert np.allclose(cored.velocity(on, np.ones(1), np.ones(1)), 0.0)
+    for dist in (0.1 * core, d):
+        v = cored.velocity(np.array([[0.0, 0.0, dist]]), np.ones(1), np.zeros(1))
+        assert np.allclose(v, [0, -dist / (2 * np.pi * (dist**2 + core**2)), 0], rtol=1e-3)
+
+
+# --------------------------------------------------------------------------- Eq. 10a consistency
+def test_flow_tangency_at_control_points_on_a_nonplanar_wing():
+    m, x = twisted_wing()
+    r = VortexLattice(m.nc, m.ns, velocity_at="control_point").solve(x, 12.0, np.radians(5), 1.2)
+    normal = np.einsum("ij,ij->i", r.velocity, r.normals)
+    assert np.abs(normal).max() < 1e-10 * r.V_inf
+
+
+# --------------------------------------------------------------------------- paper Fig. 4b
+def test_elliptic_plate_lift_slope_just_below_helmbold():
+    """Flat elliptic plates, nc x ns = 8 x 48 (uniform chordwise, cosine spanwise): CL_alpha
+    within 4 % of Helmbold and below it, furthest below at A = 4 (converged lattices land
+    2-4 % below; the convergence in ns is printed by benchmarks/bench_vortex_lattice.py)."""
+    deficit = {}
+    for A in (4, 6, 8):
+        m = elliptic_plate(A, 8, 48)
+        r = VortexLattice(8, 48).solve(m.nodes, 10.0, ALPHA, 1.225)
+        deficit[A] = 1 - r.CL / ALPHA / helmbold(A)
+        print(f"A = {A}: CL_alpha = {r.CL / ALPHA:.4f}, Helmbold {helmbold(A):.4f}, "
+              f"{100 * deficit[A]:.2f} % below")
+    assert all(0 < deficit[A] < 0.04 for A in deficit)
+    assert deficit[4] > deficit[6] > deficit[8]
+
+
+def test_elliptic_plate_induced_drag_and_near_far_field():
+    """A = 6, nc x ns = 4 x 80, cosine spanwise: Trefftz CDi = CL^2/(pi A) within 3 %;
+    near-field (bound-midpoint Kutta–Joukowski) lift within 1 % and drag within 2 % of it."""
+    A = 6
+    m = elliptic_plate(A, 4, 80)
+    r = VortexLattice(4, 80).solve(m.nodes, 10.0, np.radians(2.0), 1.225)
+    A_lattice = 1.0 / r.S_ref
+    assert r.CDi == pytest.approx(r.CL**2 / (np.pi * A_lattice), rel=0.03)
+    assert r.CL_near == pytest.approx(r.CL, rel=0.01)
+    assert r.CD_near == pytest.approx(r.CDi, rel=0.02)
+    assert r.lift == pytest.approx(r.CL_near * r.q * r.S_ref) and r.drag > 0
+
+
+def test_control_point_velocity_gives_normal_force_without_suction():
+    """The paper's choice (v at the control point, where v is tangent to a flat plate) gives
+    forces normal to the plate, so CD_near = CL_near tan(alpha): no leading-edge suction."""
+    m = elliptic_plate(6, 4, 40)
+    alpha = np.radians(3.0)
+    r = VortexLattice(4, 40, velocity_at="control_point").solve(m.nodes, 10.0, alpha)
+    assert np.allclose(np.cross(r.forces, r.normals), 0.0, atol=1e-12 * np.abs(r.forces).max())
+    assert r.CD_near == pytest.approx(r.CL_near * np.tan(alpha), rel=1e-9)
+    assert r.CD_near > 3 * r.CDi
+
+
+# --------------------------------------------------------------------------- toward 2-D
+def test_high_aspect_ratio_section_lift_slope():
+    """Rectangle of A = 100, nc x ns = 4 x 100 (uniform): the mid-span section lift slope is
+    within 2 % of 2 pi A / (A + 2)."""
+    A = 100
+    m = mesh.rectangle(1.0, A, 4, 100)
+    r = VortexLattice(4, 100).solve(m.nodes, 10.0, ALPHA)
+    s = spanwise_loading(r)
+    cl_mid = np.interp(0.5, s["eta"], s["cl"])
+    assert cl_mid / ALPHA == pytest.approx(2 * np.pi * A / (A + 2), rel=0.02)
+    assert r.CM_le == pytest.approx(-r.CL / 4, rel=0.01)  # lift at the quarter chord, nose-down
+
+
+# --------------------------------------------------------------------------- signs
+def test_signs_of_pressure_lift_and_moment():
+    m = mesh.rectangle(1.0, 6.0, 6, 12)
+    lattice = VortexLattice(6, 12)
+    r = lattice.solve(m.nodes, 10.0, np.radians(4.0))
+    assert np.allclose(r.normals, [0, 0, 1])
+    assert np.all(r.gamma > 0) and np.all(r.dp > 0) and r.CL > 0 and r.CDi > 0
+    assert np.all(np.diff(r.dp.reshape(12, 6), axis=1) < 0)  # loading falls toward the TE
+    assert r.CM_le < 0  # about the leading edge: nose-down
+    te = lattice.solve(m.nodes, 10.0, np.radians(4.0), moment_point=[1.0, 0.0, 0.0])
+    assert te.CM_le > 0  # about the trailing edge: the same lift is nose-up
+    assert r.S_ref == pytest.approx(6.0) and r.c_ref == pytest.approx(1.0)
+    assert np.allclose(r.moment_point, 0.0)  # mid-span leading edge of the rectangle
+
+
+# --------------------------------------------------------------------------- invariances
+@pytest.fixture(scope="module")
+def twisted():
+    m, x = twisted_wing()
+    lattice = VortexLattice(m.nc, m.ns)
+    return m, x, lattice, lattice.solve(x, 12.0, np.radians(5), 1.2)
+
+
+def same_coefficients(a, b, rel=1e-9):
+    for name in ("CL", "CDi", "CL_near", "CD_near", "CM_le"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=rel, abs=1e-12), name
+
+
+def test_mirrored_lattice_gives_same_coefficients(twisted):
+    m, x, lattice, r = twisted
+    mirrored = lattice.solve(x * [1, -1, 1], 12.0, np.radians(5), 1.2)
+    same_coefficients(mirrored, r)
+
+
+def test_translation_changes_nothing(twisted):
+    m, x, lattice, r = twisted
+    shift = np.array([120.0, -45.0, 30.0])
+    moved = lattice.solve(x + shift, 12.0, np.radians(5), 1.2)
+    same_coefficients(moved, r)
+    assert np.allclose(moved.dp, r.dp, rtol=1e-8, atol=1e-9 * np.abs(r.dp).max())
+
+
+def test_rotating_geometry_and_free_stream_together_changes_nothing(twisted):
+    m, x, lattice, r = twisted
+    theta = np.radians(25.0)
+    R = rotation_y(theta)  # turns the free stream at alpha into the one at alpha - theta
+    turned = lattice.solve(x @ R.T, 12.0, np.radians(5) - theta, 1.2, S_ref=r.S_ref)
+    same_coefficients(turned, r, rel=1e-8)
+    assert np.allclose(turned.dp, r.dp, rtol=1e-8, atol=1e-9 * np.abs(r.dp).max())
+    assert np.allclose(turned.forces, r.forces @ R.T, atol=1e-9 * np.abs(r.forces).max())
+
+
+def test_gamma_scales_with_speed_and_dp_with_its_square(twisted):
+    m, x, lattice, r = twisted
+    fast = lattice.solve(x, 3 * 12.0, np.radians(5), 1.2)
+    assert np.allclose(fast.gamma, 3 * r.gamma, rtol=1e-10)
+    assert np.allclose(fast.dp, 9 * r.dp, rtol=1e-10)
+    same_coefficients(fast, r)
+
+
+def test_reversed_span_order_gives_same_loads(twisted):
+    m, x, lattice, r = twisted
+    rev = lattice.solve(m.grid(x)[::-1].reshape(-1, 3), 12.0, np.radians(5), 1.2)
+    order = np.arange(m.n_panels).reshape(m.ns, m.nc)[::-1].ravel()
+    assert np.allclose(rev.forces[order], r.forces, atol=1e-10 * np.abs(r.forces).max())
+    assert np.allclose(rev.normals[order], -r.normals)
+    assert np.allclose(rev.dp[order], -r.dp)  # same pressure jump, opposite normal
+    same_coefficients(rev, r)
+
+
+# --------------------------------------------------------------------------- planforms, options
+@pytest.mark.parametrize("make", [lambda: elliptic_plate(6, 6, 20),
+                                  lambda: mesh.triangle(1.0, 2.0, 6, 12)])
+def test_degenerate_tip_panels_are_finite(make):
+    m = make()
+    r = VortexLattice(m.nc, m.ns).solve(m.nodes, 10.0, np.radians(5))
+    assert np.all(np.isfinite(r.dp)) and np.all(r.dp > 0) and r.CL > 0
+
+
+def test_spacings_and_wake_options_agree_at_small_alpha():
+    base = VortexLattice(8, 32).solve(elliptic_plate(6, 8, 32).nodes, 10.0, ALPHA).CL
+    for chordwise in ("cosine", "cosine-te"):
+        m = elliptic_plate(6, 8, 32, chordwise=chordwise)
+        assert VortexLattice(8, 32).solve(m.nodes, 10.0, ALPHA).CL == pytest.approx(base, rel=0.01)
+    x_wake = VortexLattice(8, 32, wake="x").solve(elliptic_plate(6, 8, 32).nodes, 10.0, ALPHA).CL
+    assert x_wake == pytest.approx(base, rel=1e-3)
+
+
+def test_factorization_reuse():
+    flat = mesh.rectangle(1.0, 5.0, 6, 16)
+    bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.01 * np.sin(np.pi * t))
+    lattice = VortexLattice(6, 16)
+    lattice.factorize(flat.nodes, ALPHA)
+    reused = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+    # exactly the stored (flat) matrix with the bent geometry's normals on the right
+    A_flat = lattice.influence_matrix(flat.nodes, ALPHA)
+    v = 10.0 * np.array([np.cos(ALPHA), 0, np.sin(ALPHA)])
+    assert np.allclose(reused.gamma, np.linalg.solve(A_flat, -reused.normals @ v), rtol=1e-10)
+    fresh = lattice.solve(bent.nodes, 10.0, ALPHA)
+    flat_cl = lattice.solve(flat.nodes, 10.0, ALPHA).CL
+    assert abs(reused.CL - fresh.CL) < 0.1 * abs(fresh.CL - flat_cl)
+    same = lattice.solve(flat.nodes, 10.0, ALPHA, reuse_factorization=True)
+    assert same.CL == pytest.approx(flat_cl, rel=1e-12)
+
+
+def test_spanwise_and_chordwise_loading():
+    m = elliptic_plate(6, 8, 40)
+    r = VortexLattice(8, 40).solve(m.nodes, 10.0, np.radians(3))
+    s = spanwise_loading(r)
+    inner = np.abs(s["eta"] - 0.5) < 0.4
+    assert np.ptp(s["cl"][inner]) < 0.03 * s["cl"].mean()  # elliptic loading: nearly constant cl
+    assert np.sum(s["lift_per_span"] * s["width"]) == pytest.approx(r.lift, rel=1e-9)
+    x_c, load = chordwise_loading(r, [0.25, 0.5])
+    assert x_c.shape == load.shape == (2, 8)
+    assert np.all((x_c > 0) & (x_c < 1)) and np.all(np.diff(load, axis=1) < 0)
+    mid = np.interp(0.5, s["eta"], s["cl"])
+    dx = np.diff(np.concatenate([[0.0], 0.5 * (x_c[1, 1:] + x_c[1, :-1]), [1.0]]))
+    assert np.sum(load[1] * dx) == pytest.approx(mid, rel=0.02)
+
+
+# --------------------------------------------------------------------------- bad input
+def test_bad_input_raises_clear_errors():
+    m = mesh.rectangle(1.0, 4.0, 4, 6)
+    lattice = VortexLattice(4, 6)
+    solve = lambda x, V=10.0, a=ALPHA, rho=1.2: lattice.solve(x, V, a, rho)  # noqa: E731
+    with pytest.raises(ValueError, match="shape"):
+        solve(m.nodes[:-1])
+    with pytest.raises(ValueError, match="shape"):
+        solve(m.nodes.reshape(5, 7, 3))
+    for bad in (np.nan, np.inf):
+        x = m.nodes.copy()
+        x[3, 2] = bad
+        with pytest.raises(ValueError, match="NaN or infinite"):
+            solve(x)
+    g = m.grid().copy()
+    g[2:4, 2] = g[2:4, 1]  # panel (1, 2) loses its chord
+    with pytest.raises(ValueError, match="zero area"):
+        solve(g)
+    g = m.grid().copy()
+    g[3, 2, 0] = -0.2  # node (2, 3) pulled ahead of the leading edge: bow-tie panels
+    with pytest.raises(ValueError, match="folded"):
+        solve(g)
+    g = m.grid().copy()
+    g[4:, :, 1] = 2 * g[3, 0, 1] - g[4:, :, 1] + 1e-3  # the outboard part folded back on itself
+    g[4:, :, 2] = 1e-3
+    with pytest.raises(ValueError, match="folded|flip"):
+        solve(g)
+    for V in (0.0, -1.0, np.nan):
+        with pytest.raises(ValueError, match="V_inf"):
+            solve(m.nodes, V=V)
+    with pytest.raises(ValueError, match="rho"):
+        solve(m.nodes, rho=0.0)
+    for a in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="alpha"):
+            solve(m.nodes, a=a)
+    with pytest.raises(ValueError, match="wake"):
+        VortexLattice(4, 6, wake="up")
