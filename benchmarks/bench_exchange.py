@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import build_fmus  # noqa: E402
-from build_fmus import LoadedFMU  # noqa: E402
+from orchestrator import fmu as driver  # noqa: E402
+from orchestrator.fmu import LoadedFMU  # noqa: E402
 from memwing import cases  # noqa: E402
 from memwing.vortex_lattice import VortexLattice  # noqa: E402
 
@@ -38,12 +39,12 @@ OVERRIDES = {"alpha_deg": 5.0}
 
 
 def time_exchange(S, A, repeats=50):
-    build_fmus.exchange(S, A)
+    driver.exchange(S, A)
     best = []
     for _ in range(5):
         t0 = time.perf_counter()
         for _ in range(repeats):
-            build_fmus.exchange(S, A)
+            driver.exchange(S, A)
         best.append((time.perf_counter() - t0) / repeats)
     return min(best)
 
@@ -54,7 +55,7 @@ def fmu_iterations(fmus, case, n_iter):
     try:
         t0 = time.perf_counter()
         for k in range(n_iter):
-            build_fmus.gauss_seidel_step(S, A, float(k), 1.0)
+            driver.gauss_seidel_step(S, A, float(k), 1.0)
         elapsed = time.perf_counter() - t0
         return elapsed / n_iter, S.positions()
     finally:

@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import build_fmus  # noqa: E402
-from build_fmus import LoadedFMU  # noqa: E402
+from orchestrator import fmu as driver  # noqa: E402
+from orchestrator.fmu import LoadedFMU  # noqa: E402
 
 libcosim = pytest.importorskip("libcosimpy.CosimExecution")
 from libcosimpy.CosimLogging import CosimLogLevel, log_output_level  # noqa: E402
@@ -73,7 +74,7 @@ def run_fmpy_jacobi(fmus, aero, struct_par, aero_par, steps):
     A = LoadedFMU(fmus[aero]).initialize(parameters=aero_par)
     try:
         for n in range(steps):
-            build_fmus.jacobi_step(S, A, n * STEP, STEP)
+            driver.jacobi_step(S, A, n * STEP, STEP)
         values = np.concatenate([S.get(axis) for axis in "xyz"] + [[S.get("residual")]])
         return values, S.get_integer("iteration")
     finally:

@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import build_fmus  # noqa: E402
-from build_fmus import FMUStepError, LoadedFMU  # noqa: E402
+from orchestrator import fmu as driver  # noqa: E402
+from orchestrator.fmu import FMUStepError, LoadedFMU  # noqa: E402
 from memwing import cases, membrane  # noqa: E402
 
 fmpy_validation = pytest.importorskip("fmpy.validation")
@@ -111,7 +112,7 @@ def run_uniform_load_stepping(S, A, case, tol=1e-10, max_iterations=50):
     for step in range(1, case.n_steps + 1):
         A.set("p", case.q * step / case.n_steps)
         for _ in range(max_iterations if step == case.n_steps else 1):
-            build_fmus.gauss_seidel_step(S, A, t, 1.0)
+            driver.gauss_seidel_step(S, A, t, 1.0)
             t += 1.0
             if step == case.n_steps and S.get("residual") < tol:
                 break
@@ -167,7 +168,7 @@ def test_vortex_lattice_on_flat_sail_matches_library(built, instances):
 # ------------------------------------------------------------------ FMU state
 def couple_jacobi(S, A, t0, n, h=1.0):
     for i in range(n):
-        build_fmus.jacobi_step(S, A, t0 + i * h, h)
+        driver.jacobi_step(S, A, t0 + i * h, h)
     return np.concatenate([S.get("x"), S.get("y"), S.get("z"), [S.get("residual")], A.get("dp")])
 
 
@@ -278,7 +279,7 @@ try:
 except ImportError:
     pass
 sys.path.insert(0, sys.argv[1])
-from build_fmus import LoadedFMU
+from orchestrator.fmu import LoadedFMU
 S = LoadedFMU(sys.argv[2]).initialize()
 S.set("dp", 80.0)
 S.step(0.0, 1.0)

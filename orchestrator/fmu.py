@@ -1,0 +1,225 @@
+"""Driving built FMUs from this process through fmpy, and finding or building them.
+
+:class:`LoadedFMU` wraps one ``FMU2Slave`` instance: arrays are exchanged by name with a
+single ``fmi2SetReal``/``fmi2GetReal`` call on numpy-backed ctypes buffers, and the FMU's
+log messages are kept per instance. ``exchange``, ``jacobi_step`` and
+``gauss_seidel_step`` are the fixed-step schemes a generic co-simulation master uses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import shutil
+from pathlib import Path
+
+
+class FMUStepError(RuntimeError):
+    """fmi2DoStep returned fmi2Discard (2), fmi2Error (3) or fmi2Fatal (4); ``status`` says which."""
+
+    def __init__(self, message, status):
+        super().__init__(message)
+        self.status = status
+
+
+class LoadedFMU:
+    """One instance of a built FMU in this process, driven through fmpy's ``FMU2Slave``.
+
+    Arrays are exchanged by name with one ``fmi2SetReal``/``fmi2GetReal`` call on
+    numpy-backed ctypes buffers (``set("x", values)``, ``get("dp")``); scalars too
+    (``set("V_inf", 3.0)``). Log messages of the FMU are kept in ``messages`` as
+    (status, text) pairs and printed when ``echo`` is true.
+    """
+
+    def __init__(self, path, instance_name=None, echo=False, unzip_dir=None):
+        import ctypes
+
+        import numpy as np
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
+
+        self._np, self._ct = np, ctypes
+        self._pvr, self._preal = ctypes.POINTER(fmi2ValueReference), ctypes.POINTER(fmi2Real)
+        self.path = Path(path)
+        self.description = read_model_description(str(path))
+        self.unzip_dir = extract(str(path), unzipdir=unzip_dir)
+        self.model_name = self.description.modelName
+        self.messages: list[tuple[int, str]] = []
+        self.echo = echo
+        self.variables = {v.name: v for v in self.description.modelVariables}
+        self._refs: dict[str, object] = {}
+        arrays: dict[str, list] = {}
+        for v in self.description.modelVariables:
+            m = re.fullmatch(r"(\w+)\[(\d+)\]", v.name)
+            if m:
+                arrays.setdefault(m.group(1), []).append((int(m.group(2)), v.valueReference))
+        for name, items in arrays.items():
+            self._refs[name] = np.array([vr for _, vr in sorted(items)], dtype=np.uint32)
+        name = instance_name or self.model_name
+        while name in _LOG_TARGETS:       # the shared logger tells instances apart by name
+            name += "_"
+        self.instance_name = name
+        _LOG_TARGETS[name] = self
+        self.fmu = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
+                             modelIdentifier=self.description.coSimulation.modelIdentifier,
+                             instanceName=name)
+        self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+
+    def _log(self, status, text):
+        self.messages.append((int(status), text))
+        if self.echo:
+            print(f"[{self.instance_name}] {text}")
+
+    def refs(self, name):
+        """Value references of ``name`` (an array's in index order, or a scalar's)."""
+        if name in self._refs:
+            return self._refs[name]
+        return self._np.array([self.variables[name].valueReference], dtype=self._np.uint32)
+
+    def initialize(self, start_time=0.0, parameters=None):
+        """setupExperiment, enterInitializationMode, set ``parameters``, exitInitializationMode."""
+        self.fmu.setupExperiment(startTime=start_time)
+        self.fmu.enterInitializationMode()
+        for name, value in (parameters or {}).items():
+            if self.variables[name].type == "Integer":
+                self.fmu.setInteger([self.variables[name].valueReference], [int(value)])
+            else:
+                self.set(name, value)
+        self.fmu.exitInitializationMode()
+        return self
+
+    def set(self, name, values):
+        vr = self.refs(name)
+        values = self._np.ascontiguousarray(self._np.broadcast_to(values, vr.shape), dtype=self._np.float64)
+        self.fmu.fmi2SetReal(self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
+                             values.ctypes.data_as(self._preal))
+
+    def get(self, name):
+        vr = self.refs(name)
+        out = self._np.empty(vr.size)
+        self.fmu.fmi2GetReal(self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
+                             out.ctypes.data_as(self._preal))
+        return out if name in self._refs else float(out[0])
+
+    def get_integer(self, name):
+        return self.fmu.getInteger([self.variables[name].valueReference])[0]
+
+    def positions(self):
+        return self._np.stack([self.get("x"), self.get("y"), self.get("z")], axis=1)
+
+    def step(self, current_time, step_size):
+        """fmi2DoStep; on fmi2Discard/Error raises FMUStepError with the FMU's logged reason."""
+        from fmpy.fmi1 import FMICallException
+
+        seen = len(self.messages)
+        try:
+            self.fmu.doStep(currentCommunicationPoint=current_time, communicationStepSize=step_size)
+        except FMICallException as exc:
+            reasons = [text for status, text in self.messages[seen:] if status >= 2]
+            raise FMUStepError(f"{exc}: " + " | ".join(reasons or ["(no reason logged)"]),
+                               exc.status) from exc
+
+    def close(self):
+        try:
+            self.fmu.terminate()
+        finally:
+            self.fmu.freeInstance()
+            _LOG_TARGETS.pop(self.instance_name, None)
+            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+
+
+def exchange(structure: LoadedFMU, aero: LoadedFMU):
+    """Copy the node positions structure -> aero and the pressures aero -> structure."""
+    positions = [structure.get(axis) for axis in "xyz"]
+    structure.set("dp", aero.get("dp"))
+    for axis, values in zip("xyz", positions):
+        aero.set(axis, values)
+
+
+def jacobi_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
+    """Both FMUs step from the values they hold, then exchange (libcosim's fixed-step scheme)."""
+    structure.step(t, h)
+    aero.step(t, h)
+    exchange(structure, aero)
+
+
+def gauss_seidel_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
+    """Aero solve at the current positions, then one structure iteration with its pressures."""
+    for axis in "xyz":
+        aero.set(axis, structure.get(axis))
+    aero.step(t, h)
+    structure.set("dp", aero.get("dp"))
+    structure.step(t, h)
+
+
+_LOG_TARGETS: dict = {}
+_CALLBACKS = []
+
+
+def _callbacks():
+    """One fmi2CallbackFunctions for all instances: fmpy's native logger proxy (which
+    formats printf-style messages) keeps a single target, so dispatch by instance name."""
+    if not _CALLBACKS:
+        import ctypes
+
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+        def logger(env, instance, status, category, message):
+            name = instance.decode("utf-8", "replace") if instance else ""
+            text = message.decode("utf-8", "replace") if message else ""
+            target = _LOG_TARGETS.get(name)
+            if target is not None:
+                target._log(status, text)
+            else:
+                print(f"[{name}] {text}")
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:
+            from fmpy.logging import addLoggerProxy
+
+            addLoggerProxy(ctypes.byref(callbacks))
+        except Exception:  # pragma: no cover - fmpy without the native proxy
+            pass
+        _CALLBACKS.append(callbacks)
+    return _CALLBACKS[0]
+
+
+
+
+def load(path, parameters=None, **options) -> LoadedFMU:
+    """Instantiate and initialize the FMU at ``path`` with ``parameters`` (name -> value)."""
+    return LoadedFMU(path, **options).initialize(parameters=parameters)
+
+
+def _sources_digest(build_fmus) -> str:
+    """Digest of everything an FMU is built from (slaves, plumbing, memwing, builder)."""
+    import memwing
+
+    files = sorted(Path(build_fmus.FMU_SOURCES).glob("*.py")) + sorted(
+        Path(memwing.__file__).parent.glob("*.py")) + [Path(build_fmus.__file__)]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def build_or_reuse(case: str, nc: int, ns: int, root, extra=None) -> dict:
+    """Paths of the case's three FMUs under ``root``, built only if missing or stale."""
+    import build_fmus
+
+    extra = dict(extra or {})
+    tag = "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(extra.items()))
+    out = Path(root) / f"{case}-{nc}x{ns}{tag}"
+    stamp = out / "sources.sha256"
+    paths = {name: out / f"{name}.fmu" for name in build_fmus.SLAVES}
+    digest = _sources_digest(build_fmus)
+    if not (all(p.exists() for p in paths.values()) and stamp.exists() and stamp.read_text() == digest):
+        paths = build_fmus.build(case, nc, ns, out, extra)
+        stamp.write_text(digest)
+    return paths
