@@ -46,43 +46,48 @@ def direct_segment(p, a, b):
 
 
 # --------------------------------------------------------------------------- kernel
-def test_kernel_matches_textbook_biot_savart():
+@pytest.mark.parametrize("step", [1, 2])
+def test_kernel_matches_textbook_biot_savart(step):
     rng = np.random.default_rng(1)
-    a, b, c = rng.normal(size=(9, 3)), rng.normal(size=(9, 3)), rng.normal(size=(4, 3))
+    x = rng.normal(size=(4, 3, 3)) + 10.0  # away from the origin: the kernel centres itself
     u = np.array([1.0, 0.3, -0.2]) / np.linalg.norm([1.0, 0.3, -0.2])
-    p = 3 * rng.normal(size=(6, 3)) + 10.0  # away from the origin: the kernel centres itself
-    a, b, c = a + 10.0, b + 10.0, c + 10.0
-    fil = Filaments(a, b, c, u, core=0.0, chunk_bytes=8 * 9 * 2)  # two-row blocks
-    gs, gl = rng.normal(size=9), rng.normal(size=4)
-    far = 1e6  # the semi-infinite leg as a very long segment
-    expected = (np.einsum("psk,s->pk", direct_segment(p, a, b), gs)
-                + np.einsum("psk,s->pk", direct_segment(p, c, c + far * u), gl))
-    assert np.allclose(fil.velocity(p, gs, gl), expected, rtol=0, atol=1e-9)
+    p = 3 * rng.normal(size=(6, 3)) + 10.0
+    fil = Filaments(x, u, core=0.0, step=step, chunk_bytes=8 * 12 * 2)  # two-row blocks
+    along, across, legs = rng.normal(size=(3, 3)), rng.normal(size=(4 // step, 2)), rng.normal(size=3)
+    far = 1e6  # the semi-infinite legs as very long segments
+    a = np.concatenate([x[:-1].reshape(-1, 3), x[::step, :-1].reshape(-1, 3), x[-1]])
+    b = np.concatenate([x[1:].reshape(-1, 3), x[::step, 1:].reshape(-1, 3), x[-1] + far * u])
+    strengths = np.concatenate([along.ravel(), across.ravel(), legs])
+    expected = np.einsum("psk,s->pk", direct_segment(p, a, b), strengths)
+    assert np.allclose(fil.velocity(p, along, across, legs), expected, rtol=0, atol=1e-9)
     n = rng.normal(size=(6, 3))
     n /= np.linalg.norm(n, axis=1)[:, None]
     got = {}
-    fil.normal_wash(p, n, lambda r, seg, leg: got.setdefault(r.start, (seg.copy(), leg.copy())))
-    seg, leg = (np.concatenate(x) for x in zip(*(got[k] for k in sorted(got))))
-    assert np.allclose(seg, np.einsum("psk,pk->ps", direct_segment(p, a, b), n), atol=1e-14)
-    assert np.allclose(leg, np.einsum("psk,pk->ps", direct_segment(p, c, c + far * u), n), atol=1e-9)
+    fil.normal_wash(p, n, lambda r, *w: got.setdefault(r.start, [np.copy(v).reshape(len(v), -1) for v in w]))
+    wash = np.concatenate([np.concatenate(got[k], axis=1) for k in sorted(got)])
+    assert np.allclose(wash, np.einsum("psk,pk->ps", direct_segment(p, a, b), n), rtol=0, atol=1e-9)
 
 
 def test_kernel_closed_forms_and_core():
     # segment -L..L seen from distance d at its middle; semi-infinite leg from its start plane
     d, L = 0.3, 10.0
-    ends = dict(a=[[-L, 0, 0]], b=[[L, 0, 0]], c=[[0.0, 0, 0]], u=[1.0, 0, 0])
-    p = np.array([[0.0, d, 0.0]])
-    exact = Filaments(**ends, core=0.0)
+    x = np.array([[[-L, 0, 0], [-L, 50, 0]], [[L, 0, 0], [L, 50, 0]]])
+
+    def velocity(fil, p, along=0.0, leg=0.0):  # the first along segment and its leg only
+        return fil.velocity(np.atleast_2d(p), np.array([[along, 0.0]]), np.zeros((2, 1)),
+                            np.array([leg, 0.0]))
+
+    exact = Filaments(x, [1.0, 0, 0], core=0.0)
     v_segment = 2 * L / np.hypot(L, d) / (4 * np.pi * d)
-    assert np.allclose(exact.velocity(p, np.ones(1), np.zeros(1)), [0, 0, v_segment], rtol=1e-12)
-    assert np.allclose(exact.velocity(p, np.zeros(1), np.ones(1)), [0, 0, 1 / (4 * np.pi * d)], rtol=1e-12)
+    assert np.allclose(velocity(exact, [0, d, 0], along=1.0), [0, 0, v_segment], rtol=1e-12)
+    assert np.allclose(velocity(exact, [L, d, 0], leg=1.0), [0, 0, 1 / (4 * np.pi * d)], rtol=1e-12)
     # on the filament: finite and zero; near it: d / (2 pi (d^2 + core^2))
     core = 1e-3
-    cored = Filaments(**ends, core=core)
-    on = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
-    assert np.allclose(cored.velocity(on, np.ones(1), np.ones(1)), 0.0)
+    cored = Filaments(x, [1.0, 0, 0], core=core)
+    for on in ([0.0, 0, 0], [3 * L, 0, 0]):
+        assert np.allclose(velocity(cored, on, along=1.0, leg=1.0), 0.0)
     for dist in (0.1 * core, d):
-        v = cored.velocity(np.array([[0.0, 0.0, dist]]), np.ones(1), np.zeros(1))
+        v = velocity(cored, [0.0, 0.0, dist], along=1.0)
         assert np.allclose(v, [0, -dist / (2 * np.pi * (dist**2 + core**2)), 0], rtol=1e-3)
 
 

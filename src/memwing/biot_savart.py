@@ -1,4 +1,5 @@
-"""Biot–Savart law for straight vortex filaments, vectorized over (field points x filaments).
+"""Biot–Savart law for the straight vortex filaments of a lattice, vectorized over
+(field points x filaments).
 
 A segment from a to b of unit circulation induces at p, with r1 = p - a and r2 = p - b,
 
@@ -12,12 +13,17 @@ Without the core terms both are exact (Katz & Plotkin, *Low-Speed Aerodynamics*,
 with them the velocity at a small distance d from a filament is d / (2 pi (d^2 + core^2))
 instead of 1 / (2 pi d), so points on a filament line get a finite (zero) velocity.
 
-Every product is expanded in p, |p - a|^2 = |p|^2 - 2 p.a + |a|^2,
-r1.r2 = |p|^2 - p.(a + b) + a.b and r1 x r2 = p x (a - b) + a x b, so that each becomes one
-matrix product over (points x filaments). Coordinates are taken relative to the filaments'
-centroid; the expansion then loses about eps (extent / distance)^2 in relative accuracy
-(1e-9 at a thousandth of the extent).
-The points are processed in row blocks (each (rows x filaments) temporary at most
+The filaments join the points of a grid x (A x B points): segments *along* the first index
+x[a, b] -> x[a+1, b], segments *across* from x[a, b] to x[a, b+1] at every ``step``-th a, and
+a semi-infinite *leg* from each last point x[A-1, b]. The distances |p - x| are computed once
+per grid point and shared by all segments ending there; with the points flattened a-major,
+every along segment joins point f to point f + B, so all along arrays are contiguous.
+Every product is expanded in p,
+|p - x|^2 = |p|^2 - 2 p.x + |x|^2, r1.r2 = |p|^2 - p.(a + b) + a.b and
+r1 x r2 = p x (a - b) + a x b, so that each is one matrix product over (points x filaments).
+Coordinates are taken relative to the grid's centroid; the expansion then costs about
+eps (extent / distance)^2 in relative accuracy (1e-10 at a thousandth of the extent).
+Points are processed in row blocks (each (rows x grid points) temporary at most
 ``chunk_bytes``), one thread per worker, each with its own reused work arrays.
 """
 
@@ -40,42 +46,50 @@ def _rows5(p: np.ndarray) -> np.ndarray:
     return np.column_stack([p, np.ones(len(p)), np.einsum("ij,ij->i", p, p)])
 
 
-def _distance_cols(x: np.ndarray) -> np.ndarray:
-    """(5, n) [-2 x, |x|^2, 1]: _rows5(p) @ this = |p - x|^2."""
-    return np.ascontiguousarray(np.column_stack([-2.0 * x, np.einsum("ij,ij->i", x, x), np.ones(len(x))]).T)
+def _columns(*blocks) -> np.ndarray:
+    return np.ascontiguousarray(np.column_stack(blocks).T)
+
+
+class _Segments:
+    """Right-hand factors of the expanded products for segments a -> b."""
+
+    def __init__(self, a, b, core):
+        a, b = a.reshape(-1, 3), b.reshape(-1, 3)
+        ones = np.ones(len(a))
+        self.dot5 = _columns(-(a + b), np.einsum("ij,ij->i", a, b), ones)  # r1.r2
+        self.cross6 = _columns(a - b, np.cross(a, b)) / FOUR_PI           # (r1 x r2) / 4 pi
+        self.core = 0.5 * core**2 * np.einsum("ij,ij->i", a - b, a - b)
+        self.size = len(a)
 
 
 class Filaments:
-    """Unit-strength segments a[s] -> b[s] and semi-infinite legs from c[t] along u."""
+    """Unit-strength filaments on a grid of points (A, B, 3); see the module docstring."""
 
-    def __init__(self, a, b, c, u, core: float, chunk_bytes: int = 2**21, workers: int | None = None):
-        a, b, c = (np.asarray(x, dtype=float).reshape(-1, 3) for x in (a, b, c))
-        self.origin = np.concatenate([a, b, c]).mean(axis=0)
-        a, b, c = a - self.origin, b - self.origin, c - self.origin
+    def __init__(self, points, u, core: float, step: int = 1, chunk_bytes: int = 2**21,
+                 workers: int | None = None):
+        x = np.asarray(points, dtype=float)
+        self.shape = x.shape[:2]
+        self.step = step
+        self.origin = x.reshape(-1, 3).mean(axis=0)
+        x = x - self.origin
         self.u = np.asarray(u, dtype=float) / np.linalg.norm(u)
-        self.n_segments, self.n_legs = len(a), len(c)
-        self._a5, self._b5, self._c5 = _distance_cols(a), _distance_cols(b), _distance_cols(c)
-        # r1.r2 = |p|^2 - p.(a + b) + a.b
-        self._dot5 = np.ascontiguousarray(
-            np.column_stack([-(a + b), np.einsum("ij,ij->i", a, b), np.ones(len(a))]).T)
-        # r1 x r2 = p x (a - b) + a x b, with 1 / (4 pi)
-        self._cross6 = np.ascontiguousarray(np.column_stack([a - b, np.cross(a, b)]).T) / FOUR_PI
-        self._c = c
-        self._cu = c @ self.u
-        self._seg_core = 0.5 * core**2 * np.einsum("ij,ij->i", a - b, a - b)
+        self._x5 = _columns(-2.0 * x.reshape(-1, 3), np.einsum("ijk,ijk->ij", x, x).ravel(),
+                            np.ones(x.shape[0] * x.shape[1]))                # |p - x|^2
+        self._along = _Segments(x[:-1], x[1:], core)
+        self._across = _Segments(x[::step, :-1], x[::step, 1:], core)
+        self._legs = x[-1]
         self._leg_core = 0.5 * core**2
-        self.rows = max(1, int(chunk_bytes) // (8 * self.n_segments))
-        width = max(1, BLAS_SERIAL // (6 * self.rows))
-        self._tiles = [slice(k, k + width) for k in range(0, self.n_segments, width)]
+        self.rows = max(1, int(chunk_bytes) // (8 * self._x5.shape[1]))
         self.workers = workers or len(os.sched_getaffinity(0))
 
     def _blocks(self, n_points: int, fn):
         """Call fn(rows, work) over row blocks, each thread with its own work arrays."""
         blocks = [slice(k, min(k + self.rows, n_points)) for k in range(0, n_points, self.rows)]
+        m = min(self.rows, n_points)
+        sizes = [self._x5.shape[1]] + 3 * [self._along.size] + 3 * [self._across.size]
 
         def run(part):
-            m = min(self.rows, n_points)
-            work = [np.empty((m, self.n_segments)) for _ in range(4)] + [np.empty((m, self.n_legs))]
+            work = [np.empty((m, s)) for s in sizes]
             for r in part:
                 fn(r, [w[: r.stop - r.start] for w in work])
 
@@ -83,70 +97,96 @@ class Filaments:
         with ThreadPoolExecutor(n) as pool:
             list(pool.map(run, [blocks[k::n] for k in range(n)]))
 
-    def _matmul(self, left, right, out):
-        """out = left (m, k) @ right (k, S), tile by tile."""
-        for c in self._tiles:
-            np.matmul(left, right[:, c], out=out[:, c])
+    @staticmethod
+    def _matmul(left, right, out):
+        """out = left (m, k) @ right (k, n) in column tiles that BLAS runs on this thread."""
+        width = max(1, BLAS_SERIAL // (right.shape[0] * len(left)))
+        for c in range(0, right.shape[1], width):
+            np.matmul(left, right[:, c:c + width], out=out[:, c:c + width])
         return out
 
     def _kernels(self, p, work):
-        """Scalar factors K (m, S) and K_leg (m, T): v = K (r1 x r2), v = K_leg (u x r).
-        K is left in work[0], K_leg in work[4]; work[2] is free afterwards."""
-        ra, rb, rab, den, leg = work
+        """Scalar factors: v = K (r1 x r2) for the along (m, (A-1) B) and across segments
+        (m, A/step (B-1)), v = K_leg (u x r) for the legs (m, B). Returns them and the
+        free work arrays."""
+        m, (n_a, n_b) = len(p), self.shape
+        dist, *spare = work
         p5 = _rows5(p)
-        for r, x5 in ((ra, self._a5), (rb, self._b5)):
-            self._matmul(p5, x5, r)
-            np.sqrt(np.maximum(r, 0.0, out=r), out=r)
-        np.multiply(ra, rb, out=rab)
-        self._matmul(p5, self._dot5, den)
-        den += rab
-        den *= rab
-        den += self._seg_core
-        ra += rb
-        ra /= den
-        np.matmul(p5, self._c5, out=leg)
-        np.sqrt(np.maximum(leg, 0.0, out=leg), out=leg)
-        den_leg = leg - (p @ self.u)[:, None] + self._cu
-        den_leg *= leg
-        den_leg += self._leg_core
-        np.reciprocal(den_leg, out=leg)
-        return ra, leg
+        self._matmul(p5, self._x5, dist)
+        np.sqrt(np.maximum(dist, 0.0, out=dist), out=dist)
+        r = dist.reshape(m, n_a, n_b)
+        pairs = ((self._along, dist[:, :-n_b], dist[:, n_b:], spare[:3]),
+                 (self._across, r[:, ::self.step, :-1], r[:, ::self.step, 1:], spare[3:]))
+        kernels, free = [], []
+        for seg, ra, rb, (k, rab, den) in pairs:
+            shape = ra.shape
+            rab = rab.reshape(shape)
+            np.multiply(ra, rb, out=rab)
+            self._matmul(p5, seg.dot5, den)
+            den = den.reshape(shape)
+            den += rab
+            den *= rab
+            den += seg.core.reshape(shape[1:])
+            k = np.add(ra, rb, out=k.reshape(shape))
+            k /= den
+            kernels.append(k.reshape(m, -1))
+            free.append(rab.reshape(m, -1))
+        rc = dist[:, -n_b:]
+        leg = rc - (p @ self.u)[:, None] + self._legs @ self.u
+        leg *= rc
+        leg += self._leg_core
+        kernels.append(np.reciprocal(leg, out=leg))
+        return kernels, free
 
     def normal_wash(self, p, n, combine):
         """v . n per unit strength at points p (M, 3) with unit normals n (M, 3).
 
-        For each row block, ``combine(rows, seg, leg)`` receives the normal velocities of
-        every segment (m, S) and leg (m, T); the arrays are reused after it returns."""
+        For each row block, ``combine(rows, along, across, legs)`` receives the normal
+        velocities of every along (m, A-1, B) and across segment (m, A/step, B-1) and every
+        leg (m, B); the arrays are reused after it returns."""
         p = np.asarray(p, dtype=float) - self.origin
+        n_a, n_b = self.shape
 
         def block(r, work):
             pr, nr = p[r], n[r]
-            k_seg, k_leg = self._kernels(pr, work)
-            k_seg *= self._matmul(np.column_stack([np.cross(nr, pr), nr]), self._cross6, work[2])
+            (k_along, k_across, k_leg), free = self._kernels(pr, work)
+            left = np.column_stack([np.cross(nr, pr), nr])
+            for k, seg, out in ((k_along, self._along, free[0]), (k_across, self._across, free[1])):
+                k *= self._matmul(left, seg.cross6, out)
             w = np.cross(nr, self.u) / FOUR_PI  # (u x r).n = (n x u).(p - c)
-            k_leg *= np.einsum("ij,ij->i", w, pr)[:, None] - w @ self._c.T
-            combine(r, k_seg, k_leg)
+            k_leg *= np.einsum("ij,ij->i", w, pr)[:, None] - w @ self._legs.T
+            m = len(pr)
+            combine(r, k_along.reshape(m, n_a - 1, n_b), k_across.reshape(m, -1, n_b - 1), k_leg)
 
         self._blocks(len(p), block)
 
-    def velocity(self, p, gamma_segments, gamma_legs, on_segment=None) -> np.ndarray:
-        """Velocity (M, 3) at points p induced by all filaments with the given strengths.
+    def velocity(self, p, along, across, legs, on_across=None) -> np.ndarray:
+        """Velocity (M, 3) at points p from filaments of strengths ``along`` (A-1, B),
+        ``across`` (A/step, B-1) and ``legs`` (B,).
 
-        ``on_segment[m]``: index of a segment that p[m] lies on (a bound-vortex mid-point),
-        left out: its velocity there is zero, but 0 * (1 / core^2) would only give noise."""
+        ``on_across[m]``: the flat index of an across segment that p[m] lies on (a
+        bound-vortex mid-point), left out: its velocity there is zero, which the core would
+        turn into 0 * (1 / core^2), i.e. noise."""
         p = np.asarray(p, dtype=float) - self.origin
-        seg_weights = np.ascontiguousarray((self._cross6 * gamma_segments).T)
-        leg_weights = np.column_stack([np.ones(self.n_legs), self._c]) * gamma_legs[:, None] / FOUR_PI
+        weights = [np.ascontiguousarray((seg.cross6 * np.ravel(g)).T)
+                   for seg, g in ((self._along, along), (self._across, across))]
+        leg_weights = np.column_stack([np.ones(len(legs)), self._legs]) * legs[:, None] / FOUR_PI
         v = np.empty((len(p), 3))
 
         def block(r, work):
             pr = p[r]
-            k_seg, k_leg = self._kernels(pr, work)
-            if on_segment is not None:
-                k_seg[np.arange(len(pr)), on_segment[r]] = 0.0
-            g = sum(k_seg[:, c] @ seg_weights[c] for c in self._tiles)
+            (k_along, k_across, k_leg), _ = self._kernels(pr, work)
+            if on_across is not None:
+                k_across[np.arange(len(pr)), on_across[r]] = 0.0
+            g = sum(_tiled_matvec(k, w) for k, w in ((k_along, weights[0]), (k_across, weights[1])))
             h = k_leg @ leg_weights
             v[r] = np.cross(pr, g[:, :3]) + g[:, 3:] + np.cross(self.u, pr * h[:, :1] - h[:, 1:])
 
         self._blocks(len(p), block)
         return v
+
+
+def _tiled_matvec(k, w):
+    """k (m, S) @ w (S, 6) in row tiles of w that BLAS runs on this thread."""
+    width = max(1, BLAS_SERIAL // (w.shape[1] * len(k)))
+    return sum(k[:, c:c + width] @ w[c:c + width] for c in range(0, w.shape[0], width))

@@ -78,7 +78,7 @@ class _Geometry:
     control_points: np.ndarray  # (Np, 3)
     normals: np.ndarray         # (Np, 3)
     areas: np.ndarray           # (Np,)
-    filaments: Filaments        # bound segments, then side-line pieces line by line, then legs
+    filaments: Filaments        # side-line pieces, bound segments, legs
 
 
 class VortexLattice:
@@ -134,13 +134,13 @@ class VortexLattice:
         area = 0.5 * np.linalg.norm(n, axis=-1)
         _check_panels(g, n, area, extent)
         n = n / (2.0 * area[..., None])
-        # Each side line j as a polyline Q_0, x_1, Q_1, x_2, ..., Q_{nc-1}, x_nc (Q: quarter points).
+        # Each side line j as a polyline Q_0, x_1, Q_1, x_2, ..., Q_{nc-1}, x_nc (Q: quarter
+        # points), stored (2 nc, ns+1): its segments are the trailing pieces, and the bound
+        # segments join Q_i across neighbouring lines.
         line = np.stack([quarter, trail], axis=2).reshape(self.ns + 1, 2 * self.nc, 3)
-        u = self._wake_direction(alpha)
-        filaments = Filaments(
-            np.concatenate([quarter[:-1].reshape(-1, 3), line[:, :-1].reshape(-1, 3)]),
-            np.concatenate([quarter[1:].reshape(-1, 3), line[:, 1:].reshape(-1, 3)]),
-            g[:, -1], u, self.core * extent, self.chunk_bytes, self.workers)
+        filaments = Filaments(line.transpose(1, 0, 2), self._wake_direction(alpha),
+                              self.core * extent, step=2, chunk_bytes=self.chunk_bytes,
+                              workers=self.workers)
         return _Geometry(g, quarter[:-1], quarter[1:], (le_mid + 0.75 * (te_mid - le_mid)).reshape(-1, 3),
                          n.reshape(-1, 3), area.ravel(), filaments)
 
@@ -152,19 +152,17 @@ class VortexLattice:
         nc, ns, n_p = self.nc, self.ns, self.n_panels
         a = np.empty((n_p, n_p))
 
-        def combine(r, seg, leg):
-            m = seg.shape[0]
-            side = seg[:, n_p:].reshape(m, ns + 1, 2 * nc - 1)
-            # a leg from Q_i to infinity: the side pieces k >= 2i of its line plus the semi-infinite part
-            pieces = side[..., 0::2].copy()
-            pieces[..., :-1] += side[..., 1::2]
-            legs = np.empty_like(pieces)
-            np.cumsum(pieces[..., ::-1], axis=-1, out=legs[..., ::-1])
-            legs += leg[..., None]
+        def combine(r, side, bound, leg):
+            # side (m, 2nc-1, ns+1), bound (m, nc, ns), leg (m, ns+1); a leg from Q_i to
+            # infinity is the side pieces k >= 2i of its line plus the semi-infinite part
+            pieces = side[:, 0::2].copy()
+            pieces[:, :-1] += side[:, 1::2]
+            legs = np.cumsum(pieces[:, ::-1], axis=1)[:, ::-1]
+            legs += leg[:, None, :]
             # horseshoe (i, j): in along line j, bound segment, out along line j+1
-            out = a[r].reshape(m, ns, nc)
-            np.add(seg[:, :n_p].reshape(m, ns, nc), legs[:, 1:], out=out)
-            out -= legs[:, :-1]
+            bound += legs[:, :, 1:]
+            bound -= legs[:, :, :-1]
+            a[r].reshape(-1, ns, nc)[:] = bound.transpose(0, 2, 1)
 
         geo.filaments.normal_wash(geo.control_points, geo.normals, combine)
         return a
@@ -185,15 +183,16 @@ class VortexLattice:
 
     # ------------------------------------------------------------------ Eq. 10b
     def _segment_strengths(self, gamma: np.ndarray):
-        """Net circulation of every filament (bound, side pieces, legs) from the horseshoes."""
-        g = gamma.reshape(self.ns, self.nc)
-        padded = np.zeros((self.ns + 2, self.nc))
-        padded[1:-1] = g
+        """Net circulation of the side pieces (2nc-1, ns+1), bound segments (nc, ns) and
+        legs (ns+1,), in the layout of the filament grid."""
+        g = gamma.reshape(self.ns, self.nc).T
+        padded = np.zeros((self.nc, self.ns + 2))
+        padded[:, 1:-1] = g
         # line j carries +gamma of horseshoes (i, j-1) and -gamma of (i, j) from Q_i downstream
-        along = np.cumsum(padded[:-1] - padded[1:], axis=1)
-        side = np.empty((self.ns + 1, 2 * self.nc - 1))
-        side[:, 0::2], side[:, 1::2] = along, along[:, :-1]
-        return np.concatenate([gamma, side.ravel()]), along[:, -1]
+        along = np.cumsum(padded[:, :-1] - padded[:, 1:], axis=0)
+        side = np.empty((2 * self.nc - 1, self.ns + 1))
+        side[0::2], side[1::2] = along, along[:-1]
+        return side, g, along[-1]
 
     def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
               S_ref: float | None = None, c_ref: float | None = None, moment_point=None,
@@ -224,7 +223,8 @@ class VortexLattice:
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
         strengths = self._segment_strengths(gamma)
         if self.velocity_at == "midpoint":  # bound segment p is the p-th filament
-            v = v_inf + geo.filaments.velocity(mid, *strengths, on_segment=np.arange(len(mid)))
+            p = np.arange(self.n_panels)  # panel (i, j) has bound segment i*ns + j
+            v = v_inf + geo.filaments.velocity(mid, *strengths, on_across=(p % self.nc) * self.ns + p // self.nc)
         else:
             v = v_inf + geo.filaments.velocity(geo.control_points, *strengths)
         forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
