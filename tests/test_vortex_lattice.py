@@ -91,6 +91,25 @@ def test_kernel_closed_forms_and_core():
         assert np.allclose(v, [0, -dist / (2 * np.pi * (dist**2 + core**2)), 0], rtol=1e-3)
 
 
+def test_kernel_is_invariant_under_rotation_and_translation():
+    rng = np.random.default_rng(2)
+    x, p = rng.normal(size=(4, 3, 3)), 2 * rng.normal(size=(5, 3))
+    n = rng.normal(size=(5, 3))
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    u = np.array([1.0, 0.0, 0.2]) / np.hypot(1.0, 0.2)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.linalg.det(R)  # a proper rotation
+    shift = np.array([3.0, -7.0, 40.0])
+
+    def wash(x, u, p, n):
+        got = []
+        Filaments(x, u, core=1e-6).normal_wash(p, n, lambda r, *w: got.extend(np.ravel(v) for v in w))
+        return np.concatenate(got)
+
+    assert np.allclose(wash(x @ R.T + shift, R @ u, p @ R.T + shift, n @ R.T), wash(x, u, p, n),
+                       rtol=1e-9, atol=1e-12)
+
+
 # --------------------------------------------------------------------------- Eq. 10a consistency
 def test_flow_tangency_at_control_points_on_a_nonplanar_wing():
     m, x = twisted_wing()
@@ -165,6 +184,9 @@ def test_signs_of_pressure_lift_and_moment():
     assert te.CM_le > 0  # about the trailing edge: the same lift is nose-up
     assert r.S_ref == pytest.approx(6.0) and r.c_ref == pytest.approx(1.0)
     assert np.allclose(r.moment_point, 0.0)  # mid-span leading edge of the rectangle
+    sail = VortexLattice(4, 8).reference(mesh.triangle(1.5, 3.0, 4, 8).nodes)
+    assert np.allclose(sail["moment_point"], 0.0) and sail["c_ref"] == pytest.approx(1.5)  # tack, foot
+    assert sail["S_ref"] == pytest.approx(0.5 * 1.5 * 3.0)
 
 
 # --------------------------------------------------------------------------- invariances

@@ -19,6 +19,12 @@ Sign conventions (DESIGN.md Sec. 2): free stream V_inf (cos alpha, 0, sin alpha)
 and dp = p_lower - p_upper > 0 push along +n; lift is the force along (-sin alpha, 0, cos alpha),
 drag along the free stream; CM_le is the moment about the +y axis through ``moment_point``,
 positive nose-up (lift aft of that point gives CM_le < 0; a flat plate has CM_le = -CL/4).
+
+Forces (Eq. 10b) use the total velocity at the bound-segment mid-point by default (the usual
+practice: it recovers the leading-edge suction, so the near-field drag approaches the
+Trefftz-plane induced drag); ``velocity_at="control_point"`` is the paper's choice, which on a
+flat plate gives forces normal to it. CL and CDi come from the Trefftz plane (far field), as
+in the paper; CL_near, CD_near, lift and drag from the summed panel forces.
 """
 
 from __future__ import annotations
@@ -37,6 +43,11 @@ VELOCITY_POINTS = ("midpoint", "control_point")
 def freestream_direction(alpha: float) -> np.ndarray:
     """Unit free-stream direction (cos alpha, 0, sin alpha)."""
     return np.array([np.cos(alpha), 0.0, np.sin(alpha)])
+
+
+def lift_direction(alpha: float) -> np.ndarray:
+    """Unit lift direction (-sin alpha, 0, cos alpha): normal to the free stream in x-z."""
+    return np.array([-np.sin(alpha), 0.0, np.cos(alpha)])
 
 
 @dataclass(frozen=True)
@@ -222,18 +233,18 @@ class VortexLattice:
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
         strengths = self._segment_strengths(gamma)
-        if self.velocity_at == "midpoint":  # bound segment p is the p-th filament
-            p = np.arange(self.n_panels)  # panel (i, j) has bound segment i*ns + j
-            v = v_inf + geo.filaments.velocity(mid, *strengths, on_across=(p % self.nc) * self.ns + p // self.nc)
+        if self.velocity_at == "midpoint":
+            p = np.arange(self.n_panels)  # panel (i, j) lies on its bound segment, across i*ns + j
+            own = (p % self.nc) * self.ns + p // self.nc
+            v = v_inf + geo.filaments.velocity(mid, *strengths, on_across=own)
         else:
             v = v_inf + geo.filaments.velocity(geo.control_points, *strengths)
         forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
         dp = np.einsum("ij,ij->i", forces, geo.normals) / geo.areas
 
         q = 0.5 * rho * V_inf**2
-        lift_dir = np.array([-np.sin(alpha), 0.0, np.cos(alpha)])
         total = forces.sum(axis=0)
-        lift, drag = total @ lift_dir, total @ freestream_direction(alpha)
+        lift, drag = total @ lift_direction(alpha), total @ freestream_direction(alpha)
         moment = np.cross(mid - moment_point, forces).sum(axis=0)[1]
         lift_far, drag_far = self._trefftz(geo, gamma, v_inf, rho, alpha)
         return VortexLatticeResult(
@@ -269,7 +280,7 @@ class VortexLattice:
              / (2.0 * np.pi * np.einsum("ijk,ijk->ij", r, r)[..., None])).sum(axis=1)
         drag = -0.5 * rho * np.sum(strip * (w[:, 0] * -s[:, 1] + w[:, 1] * s[:, 0]))
         s3 = s[:, :1] * e1 + s[:, 1:] * e2
-        lift = rho * (np.cross(v_inf, strip @ s3)) @ np.array([-np.sin(alpha), 0.0, np.cos(alpha)])
+        lift = rho * np.cross(v_inf, strip @ s3) @ lift_direction(alpha)
         return lift, drag
 
     # ------------------------------------------------------------------ reference values
@@ -330,23 +341,22 @@ def spanwise_loading(result: VortexLatticeResult) -> dict:
 
     ``eta``: strip centre as a fraction of the leading-edge arc length from j = 0;
     ``y``: mean y of the strip's force points; ``chord``: mean of the strip's two side
-    chords; ``lift_per_span`` (N/m) over the strip width normal to the free stream in the
-    y-z plane; ``cl`` = lift_per_span / (q chord); ``ccl_cref`` = cl chord / c_ref;
-    ``gamma``: the strip's summed circulation.
+    chords; ``width``: the strip's trailing edge projected on the plane normal to the free
+    stream (its span in the Trefftz plane); ``lift_per_span`` (N/m) = strip lift / width;
+    ``cl`` = lift_per_span / (q chord); ``ccl_cref`` = cl chord / c_ref;
+    ``gamma``: the strip's summed circulation (m^2/s).
     """
-    g = result.nodes.reshape(result.ns + 1, result.nc + 1, 3)
-    lift_dir = np.array([-np.sin(result.alpha), 0.0, np.cos(result.alpha)])
-    lift = (result.forces @ lift_dir).reshape(result.ns, result.nc).sum(axis=1)
+    ns, nc = result.ns, result.nc
+    g = result.nodes.reshape(ns + 1, nc + 1, 3)
+    lift = (result.forces @ lift_direction(result.alpha)).reshape(ns, nc).sum(axis=1)
     te = g[:, -1]
-    across = np.cross(freestream_direction(result.alpha), [0.0, 1.0, 0.0])
-    width = np.hypot(np.diff(te[:, 1]), np.diff(te @ across))
+    width = np.hypot(np.diff(te[:, 1]), np.diff(te @ lift_direction(result.alpha)))
     chords = np.linalg.norm(g[:, -1] - g[:, 0], axis=-1)
     chord = 0.5 * (chords[1:] + chords[:-1])
     cl = lift / width / (result.q * chord)
-    return {"eta": _strip_eta(g), "width": width, "y": result.force_points[:, 1].reshape(result.ns, result.nc).mean(axis=1),
-            "chord": chord, "lift_per_span": lift / width, "cl": cl,
-            "ccl_cref": cl * chord / result.c_ref,
-            "gamma": result.gamma.reshape(result.ns, result.nc).sum(axis=1)}
+    return {"eta": _strip_eta(g), "y": result.force_points[:, 1].reshape(ns, nc).mean(axis=1),
+            "chord": chord, "width": width, "lift_per_span": lift / width, "cl": cl,
+            "ccl_cref": cl * chord / result.c_ref, "gamma": result.gamma.reshape(ns, nc).sum(axis=1)}
 
 
 def chordwise_loading(result: VortexLatticeResult, eta) -> tuple[np.ndarray, np.ndarray]:
