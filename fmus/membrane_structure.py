@@ -22,8 +22,9 @@ class MembraneStructure(BufferedSlave):
         self.add_real("nu", None, case.nu, "1", "Poisson's ratio", **par)
         self.add_real("thickness", None, case.thickness, "m", "membrane thickness d", **par)
         self.add_real("prestrain", None, case.prestrain, "1",
-                      "artificial isotropic prestrain of the first iteration only (Sec. III.A)", **par)
-        self.add_real("relaxation", None, 1.0, "1",
+                      "artificial isotropic prestrain of the first loaded iteration only "
+                      "(Sec. III.A); 0 = sized to that iteration's pressures", **par)
+        self.add_real("relaxation", None, case.newton_relaxation, "1",
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_real("dp", self.n_panels, 0.0, "Pa",
@@ -53,7 +54,9 @@ class MembraneStructure(BufferedSlave):
             # prestrain, leaving the next (loaded) tangent singular. Keep it for later.
             self.log("no load yet: iteration skipped, prestrain kept for the first loaded one")
             return
-        prestrain = self.value("prestrain") if self.model.iteration == 0 else 0.0
+        prestrain = 0.0
+        if self.model.iteration == 0:
+            prestrain = self.value("prestrain") or self.model.scaled_prestrain(dp)
         residual = self.model.newton_iteration(dp, prestrain=prestrain,
                                                relaxation=self.value("relaxation"))
         self.iteration = int(self.model.iteration)

@@ -82,7 +82,7 @@ def test_model_description_follows_the_contract(built):
     assert float(s["E"].start) == case.E and s["E"].unit == "Pa"
     assert float(s["thickness"].start) == case.thickness
     assert float(s["prestrain"].start) == case.prestrain
-    assert float(s["relaxation"].start) == 1.0
+    assert float(s["relaxation"].start) == case.newton_relaxation
     assert float(a["alpha"].start) == pytest.approx(case.alpha, rel=1e-15)
     assert a["alpha"].unit == "rad" and a["alpha"].displayUnit == "deg"
     assert float(a["V_inf"].start) == pytest.approx(case.V_final, rel=1e-15)

@@ -285,3 +285,15 @@ def test_non_converging_newton_raises_with_history_and_no_nan():
         mb.load_stepping(M, 1e3 * E * D, n_steps=1, prestrain=1e-3, max_iterations=4)
     assert len(err.value.history) == 4
     assert np.all(np.isfinite(M.u))
+
+
+def test_scaled_prestrain_gives_the_same_equilibrium():
+    """The artificial prestrain only starts the iteration: sized to the load (default) or
+    fixed, the converged deflection is the same."""
+    _, w_fixed, _ = centre_deflection(12, 10.0)
+    M = clamped_square(12)
+    mb.load_stepping(M, nondim.dynamic_pressure(10.0, E, D, 1.0), n_steps=10)
+    assert M.u[M.mesh.node(6, 6), 2] == pytest.approx(w_fixed, rel=1e-9)
+    assert M.scaled_prestrain(1.0) == pytest.approx(mb.PRESTRAIN_SCALE * (1.0 / (E * D)) ** (2 / 3))
+    with pytest.raises(ValueError, match="zero"):
+        M.scaled_prestrain(0.0)

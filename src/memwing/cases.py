@@ -20,7 +20,6 @@ from .nondim import dynamic_pressure
 E_FILM = 1.0e9       # Pa, a polyester sailcloth film
 D_FILM = 2.0e-4      # m
 RHO_AIR = 1.225      # kg/m3
-PRESTRAIN = 1.0e-3   # artificial prestrain of the first iteration (Sec. III.A)
 
 
 @dataclass(frozen=True)
@@ -40,8 +39,9 @@ class Case:
     E: float = E_FILM
     thickness: float = D_FILM
     rho: float = RHO_AIR
-    prestrain: float = PRESTRAIN
+    prestrain: float = 0.0       # artificial prestrain (Sec. III.A); 0 = sized to the first load
     n_steps: int = 200           # explicit velocity steps
+    newton_relaxation: float = 1.0  # factor on every Newton increment (Eq. 2c)
     rigid: bool = False          # structure held fixed (the elliptic plates)
     notes: str = ""
     extra: dict = field(default_factory=dict)
@@ -105,7 +105,7 @@ def sail(nc=24, ns=24, Pi1=17.0, alpha_deg=20.0, nu=0.5, chordwise="uniform") ->
     """
     return Case("sail", meshes.triangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
                 {"luff": "xz", "head": "xyz", "clew": "xyz"}, span=2.0, S_ref=1.0, c_ref=1.0,
-                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200,
+                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, newton_relaxation=0.3,
                 notes="luff pinned, sliding along the mast (u2 free); head held by the halyard "
                       "(u2 = 0); clew pinned; foot and leech free; no image sail")
 

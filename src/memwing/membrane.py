@@ -42,6 +42,9 @@ def shape_functions(rs: np.ndarray):
 H_GAUSS, DH_GAUSS = shape_functions(GAUSS_RS)
 
 
+PRESTRAIN_SCALE = 0.05
+
+
 class ConvergenceError(RuntimeError):
     """A Newton iteration that diverged or did not converge; ``history`` holds R_U."""
 
@@ -373,6 +376,20 @@ class Membrane:
         more = f" and {len(node) - 8} more" if len(node) > 8 else ""
         return ", ".join(items) + more
 
+    def scaled_prestrain(self, dp, scale: float = PRESTRAIN_SCALE) -> float:
+        """An artificial prestrain sized to the load: scale * (mean|dp| b / (E d))^(2/3).
+
+        A flat membrane's first (linear) step deflects as w ~ dp / prestrain, while its
+        equilibrium deflects as w ~ dp^(1/3) (the membrane law behind Pi1, Eq. 11), with
+        strains ~ (dp b / (E d))^(2/3). Against that scale, ``scale`` = 0.05 lands the first
+        step a few times beyond equilibrium, from where Newton approaches the stiffening
+        membrane safely; a prestrain too large leaves the next tangent nearly singular.
+        """
+        mean = float(np.abs(self._check_pressure(dp)).mean())
+        if mean == 0.0:
+            raise ValueError("cannot size the artificial prestrain: every pressure is zero")
+        return scale * (mean * self.span / (self.E * self.thickness)) ** (2.0 / 3.0)
+
     def newton_iteration(self, dp, prestrain: float = 0.0, relaxation: float = 1.0) -> float:
         """One modified Newton–Raphson iteration (Eq. 6) with under-relaxation (Eq. 2c).
 
@@ -440,14 +457,14 @@ class LoadStepResult:
         self.residual.append(residual)
 
 
-def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 1e-3,
+def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 0.0,
                   relaxation: float = 1.0, tol: float = 1e-10, max_iterations: int = 50,
                   converge_every_step: bool = False, divergence_factor: float = 1e6) -> LoadStepResult:
     """Apply pressure dp in n_steps equal increments (Eq. 6, load stepping).
 
     Each step takes one Newton iteration (explicit) unless ``converge_every_step``; the
     last step iterates until R_U < tol. The very first iteration uses the artificial
-    prestrain. Raises ConvergenceError (with the history) on divergence or when the last
+    prestrain (0: :meth:`Membrane.scaled_prestrain` of the first load). Raises ConvergenceError (with the history) on divergence or when the last
     step does not converge in ``max_iterations``.
     """
     if int(n_steps) != n_steps or n_steps < 1:
@@ -458,9 +475,12 @@ def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 
         load = dp * (step / n_steps)
         iterate = step == n_steps or converge_every_step
         for it in range(1, (max_iterations if iterate else 1) + 1):
-            first = membrane.iteration == 0
+            if membrane.iteration == 0:
+                e0 = prestrain or membrane.scaled_prestrain(load)
+            else:
+                e0 = 0.0
             try:
-                r = membrane.newton_iteration(load, prestrain if first else 0.0, relaxation)
+                r = membrane.newton_iteration(load, e0, relaxation)
             except ConvergenceError as exc:
                 raise ConvergenceError(f"load step {step}: {exc}", history.residual) from exc
             history.record(step, it, r)
