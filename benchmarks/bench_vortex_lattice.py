@@ -2,8 +2,8 @@
 
     python benchmarks/bench_vortex_lattice.py [--quick]
 
-1. Influence-matrix assembly and LU solve at 576, 2,500 and 10,000 panels (elliptic plate,
-   nc = ns), next to a bare scipy.linalg.lu_factor + lu_solve of a random matrix of the same
+1. Influence-matrix assembly (the ring-form matrix that solve() factors) and its LU solve at
+   576, 2,500 and 10,000 panels (elliptic plate, nc = ns), next to a bare scipy.linalg.lu_factor + lu_solve of a random matrix of the same
    size in the same run; peak memory of one full ``solve`` (numpy allocations, tracemalloc)
    and the process's peak resident size.
 2. Elliptic-plate CL_alpha against Helmbold for A = 4, 6, 8 as the spanwise count ns grows
@@ -41,7 +41,7 @@ def performance(sizes):
         rhs = np.ones(n_p)
         t_asm, t_lu, t_bare = [], [], []
         for _ in range(5 if n_p <= 2500 else 2):
-            t, A = timed(lambda: lattice.influence_matrix(m.nodes, alpha))
+            t, A = timed(lambda: lattice.system_matrix(m.nodes, alpha))
             t_asm.append(t)
             # as solve() does it: A.T is Fortran-ordered and factored in place
             t, _ = timed(lambda: scipy.linalg.lu_solve(

@@ -100,7 +100,8 @@ class VortexLattice:
     range), keeping near-singular cases (points on filament lines) finite.
     ``velocity_at``: where the total velocity of Eq. 10b is evaluated: "midpoint" of the
     bound segment (default, the usual practice) or "control_point" (the paper's choice).
-    ``chunk_bytes``: size of one (points x filaments) temporary; ``workers``: threads.
+    ``chunk_bytes``: size of one (points x filament points) temporary of the Biot–Savart
+    kernel (about six per worker); ``workers``: threads (default: the usable CPUs).
     """
 
     def __init__(self, nc: int, ns: int, wake: str = "freestream", core: float = 1e-6,
@@ -159,38 +160,69 @@ class VortexLattice:
         return freestream_direction(alpha) if self.wake == "freestream" else np.array([1.0, 0.0, 0.0])
 
     # ------------------------------------------------------------------ Eq. 10a
-    def _influence(self, geo: _Geometry) -> np.ndarray:
+    # The system is assembled and factored in its vortex-ring form: ring (i, j) is bound
+    # segment i, the side pieces to bound segment i+1 (reversed) and back, the last ring of a
+    # strip the horseshoe from the trailing edge. Horseshoe (i, j) is the sum of rings
+    # i' >= i of its strip, so A_horseshoe = A_ring S with S summing over i' >= i, and
+    # A_ring G = b gives gamma(i, j) = G(i, j) - G(i-1, j) exactly; each ring column is
+    # local, so no cumulative sums are needed in the hot loop. Rows and columns of A_ring
+    # are in strip-minor order q = i*ns + j, the layout of the filament grid.
+    def _ring_order(self) -> np.ndarray:
+        """Panel p = j*nc + i of each ring-system index q = i*ns + j."""
+        return np.arange(self.n_panels).reshape(self.ns, self.nc).T.ravel()
+
+    def _ring_influence(self, geo: _Geometry) -> np.ndarray:
         nc, ns, n_p = self.nc, self.ns, self.n_panels
         a = np.empty((n_p, n_p))
 
         def combine(r, side, bound, leg):
-            # side (m, 2nc-1, ns+1), bound (m, nc, ns), leg (m, ns+1); a leg from Q_i to
-            # infinity is the side pieces k >= 2i of its line plus the semi-infinite part
-            pieces = side[:, 0::2].copy()
-            pieces[:, :-1] += side[:, 1::2]
-            legs = np.cumsum(pieces[:, ::-1], axis=1)[:, ::-1]
-            legs += leg[:, None, :]
-            # horseshoe (i, j): in along line j, bound segment, out along line j+1
-            bound += legs[:, :, 1:]
-            bound -= legs[:, :, :-1]
-            a[r].reshape(-1, ns, nc)[:] = bound.transpose(0, 2, 1)
+            # side (m, 2nc-1, ns+1), bound (m, nc, ns), leg (m, ns+1): the pieces from Q_i to
+            # Q_{i+1} on each line, and from Q_{nc-1} to infinity
+            pieces = np.empty((len(bound), nc, ns + 1))
+            np.add(side[:, 0:-1:2], side[:, 1::2], out=pieces[:, :-1])
+            np.add(side[:, -1], leg, out=pieces[:, -1])
+            # ring (i, j): out along line j+1, bound i+1 reversed, back along line j, bound i
+            out = a[r].reshape(-1, nc, ns)
+            np.subtract(pieces[:, :, 1:], pieces[:, :, :-1], out=out)
+            out += bound
+            out[:, :-1] -= bound[:, 1:]
 
-        geo.filaments.normal_wash(geo.control_points, geo.normals, combine)
+        order = self._ring_order()
+        geo.filaments.normal_wash(geo.control_points[order], geo.normals[order], combine)
         return a
 
-    def influence_matrix(self, positions, alpha: float) -> np.ndarray:
-        """A (Np, Np) of Eq. 10a: A[i, k] = normal velocity at control point i per unit gamma[k]."""
+    def system_matrix(self, positions, alpha: float) -> np.ndarray:
+        """The matrix :meth:`solve` factors: Eq. 10a in vortex-ring form, order q = i*ns + j."""
         _check_angle(alpha)
-        return self._influence(self._geometry(positions, alpha))
+        return self._ring_influence(self._geometry(positions, alpha))
+
+    def influence_matrix(self, positions, alpha: float) -> np.ndarray:
+        """A (Np, Np) of Eq. 10a in panel order: A[i, k] = normal velocity at control point i
+        per unit circulation of horseshoe k."""
+        nc, ns, n_p = self.nc, self.ns, self.n_panels
+        rings = self.system_matrix(positions, alpha).reshape(n_p, nc, ns)
+        horseshoes = np.cumsum(rings[:, ::-1], axis=1)[:, ::-1].reshape(n_p, n_p)
+        back = np.argsort(self._ring_order())
+        return horseshoes[np.ix_(back, back)]
 
     def factorize(self, positions, alpha: float) -> None:
-        """Assemble A at these positions and store its LU for ``solve(..., reuse_factorization=True)``."""
+        """Assemble the system at these positions and store its LU for
+        ``solve(..., reuse_factorization=True)``."""
         _check_angle(alpha)
         self._factorize(self._geometry(positions, alpha))
 
     def _factorize(self, geo: _Geometry):
         # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
-        self._lu = scipy.linalg.lu_factor(self._influence(geo).T, overwrite_a=True, check_finite=False)
+        self._lu = scipy.linalg.lu_factor(self._ring_influence(geo).T, overwrite_a=True, check_finite=False)
+
+    def _circulation(self, normals: np.ndarray, v_inf: np.ndarray) -> np.ndarray:
+        """gamma (Np,) in panel order from the stored LU and the right-hand side of Eq. 10a."""
+        order = self._ring_order()
+        rings = scipy.linalg.lu_solve(self._lu, -normals[order] @ v_inf, trans=1, check_finite=False)
+        rings = rings.reshape(self.nc, self.ns)
+        gamma = rings.copy()
+        gamma[1:] -= rings[:-1]
+        return gamma.T.ravel()
 
     # ------------------------------------------------------------------ Eq. 10b
     def _segment_strengths(self, gamma: np.ndarray):
@@ -228,7 +260,7 @@ class VortexLattice:
         if not reuse_factorization or self._lu is None:
             self._factorize(geo)
         v_inf = V_inf * freestream_direction(alpha)
-        gamma = scipy.linalg.lu_solve(self._lu, -geo.normals @ v_inf, trans=1, check_finite=False)
+        gamma = self._circulation(geo.normals, v_inf)
 
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
