@@ -159,7 +159,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         V = V_final * k / settings.n_steps
         candidate, coefficients = aero_solve(V)
         residual, counts = structure_iteration(candidate)
-        record("explicit", k, 1, V, residual, float("nan"), coefficients, counts, 1.0)
+        record("explicit", k, 1, V, residual, None, coefficients, counts, None)
 
     accelerate.reset()
     converged, best = False, math.inf

@@ -42,6 +42,7 @@ class Case:
     prestrain: float = 0.0       # artificial prestrain (Sec. III.A); 0 = sized to the first load
     n_steps: int = 200           # explicit velocity steps
     newton_relaxation: float = 1.0  # factor on every Newton increment (Eq. 2c)
+    relaxation: str = "aitken"   # the master's accelerator of the implicit phase
     rigid: bool = False          # structure held fixed (the elliptic plates)
     notes: str = ""
     extra: dict = field(default_factory=dict)
@@ -92,7 +93,7 @@ def rectangular(nc=16, ns=16, Pi1=15.0, alpha_deg=15.0, nu=0.5, chordwise="unifo
     edge and both side edges fixed, trailing edge free."""
     return Case("rectangular", meshes.rectangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
                 {"leading_edge": "xyz", "side_edges": "xyz"}, span=2.0, S_ref=2.0, c_ref=1.0,
-                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200,
+                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, relaxation="iqn-ils",
                 notes="leading edge and side edges fixed (u = 0), trailing edge free")
 
 
@@ -106,6 +107,7 @@ def sail(nc=24, ns=24, Pi1=17.0, alpha_deg=20.0, nu=0.5, chordwise="uniform") ->
     return Case("sail", meshes.triangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
                 {"luff": "xz", "head": "xyz", "clew": "xyz"}, span=2.0, S_ref=1.0, c_ref=1.0,
                 Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, newton_relaxation=0.3,
+                relaxation="constant",
                 notes="luff pinned, sliding along the mast (u2 free); head held by the halyard "
                       "(u2 = 0); clew pinned; foot and leech free; no image sail")
 

@@ -1,0 +1,304 @@
+"""The ``memwing`` command: run the paper's cases through the FMUs and write the results.
+
+    memwing run sail --mesh 24x24 --out results/sail
+    memwing run rectangular
+    memwing run square            # Pi1 sweep 5, 10, 20, 40 (Fig. 4a)
+    memwing run elliptic          # aspect ratios 4, 6, 8 (Fig. 4b)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from memwing import cases, vortex_lattice
+
+from . import report
+from .fmu import build_or_reuse, load
+from .velocity_stepping import CouplingError, Settings, run
+
+SQUARE_PI1 = (5.0, 10.0, 20.0, 40.0)
+ELLIPTIC_ASPECT_RATIOS = (4.0, 6.0, 8.0)
+K_SQUARE = {0.3: 0.287}  # shared reference, nu = 0.3
+
+
+class Progress:
+    """One status line on stderr, redrawn after every exchange."""
+
+    def __init__(self, label: str, n_steps: int, stream=sys.stderr):
+        self.label, self.n_steps, self.stream = label, n_steps, stream
+        self.t0 = time.perf_counter()
+        self.interactive = stream.isatty()
+        self._last = 0.0
+
+    def __call__(self, row):
+        now = time.perf_counter()
+        final = row["phase"] == "implicit" and row["R_U"] < 1e-9
+        if not self.interactive and now - self._last < 2.0 and not final:
+            return
+        self._last = now
+        if row["phase"] == "explicit":
+            k = row["step"]
+            bar = "#" * int(30 * k / self.n_steps)
+            where = f"explicit [{bar:<30}] {k}/{self.n_steps}"
+        else:
+            where = f"implicit iteration {row['iteration']:>3}"
+        cl = f" CL={row['CL']:.5f}" if "CL" in row else ""
+        line = (f"{self.label}: {where} V={row['V_inf']:.3g} m/s R_U={row['R_U']:.2e}{cl} "
+                f"({now - self.t0:.1f} s)")
+        self.stream.write(("\r" + line + "\x1b[K") if self.interactive else line + "\n")
+        self.stream.flush()
+
+    def close(self):
+        if self.interactive:
+            self.stream.write("\n")
+
+
+def parse_mesh(text: str) -> tuple[int, int]:
+    try:
+        nc, ns = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"mesh must look like NCxNS, e.g. 24x24, got {text!r}") from None
+    if nc < 1 or ns < 1:
+        raise argparse.ArgumentTypeError(f"mesh sizes must be positive, got {text!r}")
+    return nc, ns
+
+
+def settings_from(args, case) -> Settings:
+    return Settings(n_steps=args.steps or case.n_steps, tol=args.tol, interface_tol=args.interface_tol,
+                    max_iterations=args.max_iterations, relaxation=args.relaxation or case.relaxation,
+                    omega=args.omega)
+
+
+def coupled(case, args, label, structure_parameters=None, aero_parameters=None):
+    """Build (or reuse) the case's FMUs, run velocity stepping, return (result, fmus)."""
+    paths = build_or_reuse(case.name, case.mesh.nc, case.mesh.ns, args.fmu_dir, extra=case.extra)
+    structure = load(paths["MembraneStructure"], {
+        "E": case.E, "nu": case.nu, "thickness": case.thickness, "prestrain": case.prestrain,
+        "relaxation": args.newton_relaxation or case.newton_relaxation, **(structure_parameters or {})})
+    aero = load(paths[case.aero], aero_parameters or {})
+    progress = Progress(label, args.steps or case.n_steps)
+    try:
+        return run(structure, aero, case.V_final, settings_from(args, case), progress)
+    finally:
+        progress.close()
+        structure.close()
+        aero.close()
+
+
+def lattice_result(case, positions):
+    """The library's lattice solve at the final shape, for the loading profiles."""
+    return vortex_lattice.VortexLattice(case.mesh.nc, case.mesh.ns).solve(
+        positions, case.V_final, alpha=case.alpha, rho=case.rho, S_ref=case.S_ref, c_ref=case.c_ref)
+
+
+def summary(case, result, wall):
+    last = result.history[-1]
+    return {
+        "case": case.name, "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": case.Pi1,
+        "alpha_deg": case.alpha_deg, "nu": case.nu,
+        "CL": result.coefficients.get("CL"), "CDi": result.coefficients.get("CDi"),
+        "CM_le": result.coefficients.get("CM_le"),
+        "converged": result.converged, "n_explicit_steps": result.n_explicit_steps,
+        "n_implicit_iterations": result.n_implicit_iterations,
+        "residual_history": [row["R_U"] for row in result.history],
+        "n_taut": last["n_taut"], "n_wrinkled": last["n_wrinkled"], "n_slack": last["n_slack"],
+        "wall_time_s": wall,
+        "time_split_s": {"aerodynamics": result.timings.aerodynamics,
+                         "structure": result.timings.structure, "exchange": result.timings.exchange},
+        "V_final": case.V_final, "q": case.q, "S_ref": case.S_ref, "c_ref": case.c_ref,
+        "span": case.span, "relaxation": None,
+    }
+
+
+def run_wing(case, args, out: Path) -> dict:
+    """sail / rectangular: the coupled run with every file and figure."""
+    t0 = time.perf_counter()
+    result = coupled(case, args, case.name, aero_parameters={
+        "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
+    wall = time.perf_counter() - t0
+    data = summary(case, result, wall)
+    data["relaxation"] = {"method": args.relaxation or case.relaxation, "omega": args.omega,
+                          "newton_relaxation": args.newton_relaxation or case.newton_relaxation}
+    membrane = case.membrane()
+    membrane.u = result.positions - case.mesh.nodes
+    gauss = membrane.gauss_state()
+    z = result.positions[:, 2] / case.c_ref
+    data["max_camber_z_over_c"] = float(np.abs(z).max())
+    aero = lattice_result(case, result.positions)
+    title = f"{case.name}, {case.mesh.nc}x{case.mesh.ns}, Pi1 = {case.Pi1:g}, alpha = {case.alpha_deg:g} deg, nu = {case.nu:g}"
+    stations = (0.1, 0.3, 0.5, 0.7, 0.9) if case.name == "sail" else (0.5, 0.7, 0.9)
+    report.write_loads(out / "loads.csv", case, aero)
+    span_load = vortex_lattice.spanwise_loading(aero)
+    keys = list(span_load)
+    report.write_csv(out / "spanwise.csv", keys, np.column_stack([span_load[k] for k in keys]).tolist())
+    report.write_history(out / "history.csv", result.history)
+    report.write_vtu(out / "shape.vtu", case, result.positions, gauss, aero.dp)
+    report.figure_stresses(out / "stresses.png", case, gauss, "principal stresses: " + title)
+    report.figure_shape(out / "shape.png", case, result.positions, "equilibrium shape: " + title)
+    report.figure_chordwise(out / "chordwise_loading.png", aero, stations, "chordwise loading: " + title)
+    report.figure_convergence(out / "convergence.png", result.history, "convergence path: " + title)
+    report.figure_sections(out / "sections.png", case, result.positions, stations, "cross sections: " + title)
+    report.write_json(out / "results.json", data)
+    return data
+
+
+def run_square(case, args, out: Path) -> dict:
+    """Fig. 4a through UniformPressure + MembraneStructure: centre deflection vs Pi1."""
+    sweep, first = [], None
+    centre = case.mesh.node(case.mesh.nc // 2, case.mesh.ns // 2)
+    for Pi1 in ([case.Pi1] if args.Pi1 else SQUARE_PI1):
+        c = cases.replace(case, Pi1=Pi1)
+        t0 = time.perf_counter()
+        result = coupled(c, args, f"square Pi1={Pi1:g}", aero_parameters={"p": c.q, "V_ref": c.V_final})
+        data = summary(c, result, time.perf_counter() - t0)
+        w = float(result.positions[centre, 2] - c.mesh.nodes[centre, 2])
+        data.update(w_centre_over_c=w / c.c_ref, k=w / c.c_ref * Pi1, k_reference=K_SQUARE.get(c.nu))
+        sweep.append(data)
+        if first is None:
+            first = (c, result)
+    c, result = first
+    membrane = c.membrane()
+    membrane.u = result.positions - c.mesh.nodes
+    report.write_vtu(out / "shape.vtu", c, result.positions, membrane.gauss_state(),
+                     np.full(c.mesh.n_panels, c.q))
+    report.write_history(out / "history.csv", result.history)
+    report.figure_shape(out / "shape.png", c, result.positions, f"clamped square, Pi1 = {c.Pi1:g}")
+    report.figure_convergence(out / "convergence.png", result.history, f"clamped square, Pi1 = {c.Pi1:g}")
+    report.write_csv(out / "deflection.csv", ["Pi1", "w_over_c", "k"],
+                     [(d["Pi1"], d["w_centre_over_c"], d["k"]) for d in sweep])
+    plt = report.pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    p = np.linspace(4, 42, 100)
+    if c.nu in K_SQUARE:
+        ax.plot(p, K_SQUARE[c.nu] / p, "k-", label=f"w/c = {K_SQUARE[c.nu]} / Pi1 (reference)")
+    ax.plot([d["Pi1"] for d in sweep], [d["w_centre_over_c"] for d in sweep], "o", label="memwing (FMUs)")
+    ax.set_xlabel("Pi1")
+    ax.set_ylabel("w / c")
+    ax.set_title(f"Fig. 4a: clamped square, {c.mesh.nc}x{c.mesh.ns}, nu = {c.nu:g}")
+    ax.legend()
+    report.write_png(out / "deflection.png", fig)
+    plt.close(fig)
+    data = dict(sweep[0], sweep=sweep)
+    report.write_json(out / "results.json", data)
+    return data
+
+
+def run_elliptic(case, args, out: Path) -> dict:
+    """Fig. 4b: the VortexLattice FMU alone on rigid flat elliptic plates."""
+    ratios = [case.extra["aspect_ratio"]] if args.aspect_ratio else ELLIPTIC_ASPECT_RATIOS
+    sweep = []
+    for A in ratios:
+        c = cases.get("elliptic", nc=case.mesh.nc, ns=case.mesh.ns, aspect_ratio=A, alpha_deg=case.alpha_deg)
+        t0 = time.perf_counter()
+        paths = build_or_reuse("elliptic", c.mesh.nc, c.mesh.ns, args.fmu_dir, extra=c.extra)
+        aero = load(paths["VortexLattice"], {"alpha": c.alpha, "rho": c.rho, "S_ref": c.S_ref, "c_ref": c.c_ref})
+        try:
+            for axis, values in zip("xyz", c.mesh.nodes.T):
+                aero.set(axis, values)
+            aero.set("V_inf", c.V_final)
+            aero.step(0.0, 1.0)
+            CL, CDi, CM = aero.get("CL"), aero.get("CDi"), aero.get("CM_le")
+        finally:
+            aero.close()
+        helmbold = 2 * math.pi * A / (2 + math.sqrt(A * A + 4))
+        sweep.append({"aspect_ratio": A, "CL": CL, "CDi": CDi, "CM_le": CM, "CL_alpha": CL / c.alpha,
+                      "CL_alpha_helmbold": helmbold, "CL_alpha_lifting_line": 2 * math.pi * A / (A + 2),
+                      "relative_to_helmbold": CL / c.alpha / helmbold - 1, "wall_time_s": time.perf_counter() - t0})
+    report.write_csv(out / "lift_slope.csv", list(sweep[0]), [list(d.values()) for d in sweep])
+    plt = report.pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    A = np.linspace(3, 9, 100)
+    ax.plot(A, 2 * np.pi * A / (2 + np.sqrt(A * A + 4)), "k-", label="Helmbold")
+    ax.plot(A, 2 * np.pi * A / (A + 2), "k--", label="lifting line")
+    ax.plot([d["aspect_ratio"] for d in sweep], [d["CL_alpha"] for d in sweep], "o", label="memwing (FMU)")
+    ax.set_xlabel("aspect ratio A")
+    ax.set_ylabel("CL_alpha [1/rad]")
+    ax.set_title(f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")
+    ax.legend()
+    report.write_png(out / "lift_slope.png", fig)
+    plt.close(fig)
+    data = {"case": "elliptic", "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": None,
+            "alpha_deg": case.alpha_deg, "nu": case.nu, "CL": sweep[0]["CL"], "CDi": sweep[0]["CDi"],
+            "CM_le": sweep[0]["CM_le"], "converged": True, "n_explicit_steps": 0,
+            "n_implicit_iterations": 0, "residual_history": [], "n_taut": None, "n_wrinkled": None,
+            "n_slack": None, "wall_time_s": sum(d["wall_time_s"] for d in sweep), "sweep": sweep}
+    report.write_json(out / "results.json", data)
+    return data
+
+
+RUNNERS = {"square": run_square, "elliptic": run_elliptic, "rectangular": run_wing, "sail": run_wing}
+
+
+def print_summary(data, stream=sys.stdout):
+    rows = data.get("sweep") or [data]
+    keys = [k for k in ("aspect_ratio", "Pi1", "CL", "CDi", "CM_le", "CL_alpha", "relative_to_helmbold",
+                        "k", "converged", "n_implicit_iterations", "n_taut", "n_wrinkled", "n_slack",
+                        "wall_time_s") if k in rows[0] and rows[0][k] is not None]
+    stream.write("  ".join(f"{k:>12}" for k in keys) + "\n")
+    for r in rows:
+        stream.write("  ".join(f"{r[k]:>12.6g}" if isinstance(r[k], float) else f"{str(r[k]):>12}"
+                               for k in keys) + "\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="memwing", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run one of the paper's cases through the FMUs",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("case", choices=sorted(cases.CASES), help="the configuration (paper Sec. III)")
+    r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
+    r.add_argument("--steps", type=int, help="explicit velocity steps (default: the case's, 200 for the wings)")
+    r.add_argument("--relaxation", choices=["constant", "aitken", "iqn-ils"],
+                   help="acceleration of the implicit phase on the exchanged pressures (default: the "
+                        "case's: iqn-ils for rectangular, constant for the sail, aitken for the square)")
+    r.add_argument("--omega", type=float, help="constant relaxation factor, or the first Aitken / IQN-ILS factor "
+                   "(defaults: 1 for constant, 0.5 otherwise)")
+    r.add_argument("--newton-relaxation", type=float,
+                   help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
+                        "(default: the case's, 0.3 for the sail, else 1)")
+    r.add_argument("--tol", type=float, default=1e-10, help="tolerance on R_U (Eq. 8), dimensionless")
+    r.add_argument("--interface-tol", type=float, default=1e-8,
+                   help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless")
+    r.add_argument("--max-iterations", type=int, default=300, help="implicit iterations at the final speed")
+    r.add_argument("--Pi1", type=float, help="aeroelastic parameter (E d / (q b))^(1/3), dimensionless "
+                   "(square: one value instead of the sweep 5, 10, 20, 40)")
+    r.add_argument("--alpha", type=float, help="angle of attack, degrees")
+    r.add_argument("--nu", type=float, help="Poisson's ratio, dimensionless")
+    r.add_argument("--aspect-ratio", type=float, help="elliptic only: one aspect ratio instead of 4, 6, 8")
+    r.add_argument("--out", type=Path, help="output folder (default results/CASE-NCxNS)")
+    r.add_argument("--fmu-dir", type=Path, default=Path("fmu-build"),
+                   help="where the FMUs are built and reused from")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    nc, ns = args.mesh or (None, None)
+    overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu)
+    if args.case == "elliptic":
+        overrides["aspect_ratio"] = args.aspect_ratio
+    try:
+        case = cases.get(args.case, **overrides)
+    except (ValueError, TypeError) as exc:
+        print(f"memwing: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
+    try:
+        data = RUNNERS[args.case](case, args, out)
+    except (CouplingError, ValueError) as exc:
+        print(f"memwing: {exc}", file=sys.stderr)
+        return 1
+    print_summary(data)
+    print(f"results in {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

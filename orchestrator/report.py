@@ -1,0 +1,234 @@
+"""Result files of a run: JSON, CSV, VTU and PNG figures like the paper's, written atomically.
+
+Stresses and wrinkle states are post-processed with the library from the structure
+FMU's final node positions (they are a function of the displacement alone); loads come
+from the aero FMU's panel pressures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from memwing import vortex_lattice, wrinkle
+
+STATE_COLOURS = {wrinkle.TAUT: "k", wrinkle.WRINKLED: "tab:blue", wrinkle.SLACK: "tab:red"}
+
+
+@contextlib.contextmanager
+def atomic(path: Path, mode: str = "w"):
+    """Open a temporary file next to ``path`` and move it into place only on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, data) -> None:
+    with atomic(path) as f:
+        json.dump(data, f, indent=2, default=_jsonable)
+        f.write("\n")
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def write_csv(path, header, rows) -> None:
+    with atomic(path, "w") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def write_png(path, fig) -> None:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=130, bbox_inches="tight")
+    with atomic(path, "wb") as f:
+        f.write(buffer.getvalue())
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# -- files ----------------------------------------------------------------------------
+
+def write_loads(path, case, result: vortex_lattice.VortexLatticeResult) -> None:
+    """Panel loads: index, (i, j), centroid, area, normal, dp and dp/q."""
+    nc = case.mesh.nc
+    centroids = result.nodes[case.mesh.quads].mean(axis=1)
+    rows = [(p, p % nc, p // nc, *centroids[p], result.areas[p], *result.normals[p],
+             result.dp[p], result.dp[p] / result.q) for p in range(case.mesh.n_panels)]
+    write_csv(path, ["panel", "i", "j", "x", "y", "z", "area", "nx", "ny", "nz", "dp_Pa", "dp_over_q"], rows)
+
+
+def write_history(path, history) -> None:
+    keys = list(history[0])
+    write_csv(path, keys, [[row[k] for k in keys] for row in history])
+
+
+def write_vtu(path, case, positions, gauss, dp) -> None:
+    """The deformed lattice as a VTK UnstructuredGrid (ParaView opens .vtu) with
+    displacement per node and, per element, dp, mean PK2 stresses, mean principal
+    stresses and the numbers of taut / wrinkled / slack Gauss points."""
+    quads = case.mesh.quads
+    cells = {
+        "dp": dp,
+        "S11": gauss.stress[..., 0].mean(1), "S22": gauss.stress[..., 1].mean(1),
+        "S12": gauss.stress[..., 2].mean(1),
+        "sigma1": gauss.principal_stress[..., 0].mean(1), "sigma2": gauss.principal_stress[..., 1].mean(1),
+        **{f"n_{name}": (gauss.state == code).sum(1) for code, name in enumerate(wrinkle.STATE_NAMES)},
+    }
+
+    def array(name, values, components=1):
+        kind = "Int32" if np.issubdtype(np.asarray(values).dtype, np.integer) else "Float64"
+        text = " ".join(repr(v) if kind == "Float64" else str(v) for v in np.ravel(values).tolist())
+        return (f'<DataArray type="{kind}" Name="{name}" NumberOfComponents="{components}" '
+                f'format="ascii">{text}</DataArray>')
+
+    xml = [
+        '<?xml version="1.0"?>',
+        '<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian">',
+        "<UnstructuredGrid>",
+        f'<Piece NumberOfPoints="{len(positions)}" NumberOfCells="{len(quads)}">',
+        "<Points>", array("Points", positions, 3), "</Points>",
+        "<Cells>", array("connectivity", quads.astype(np.int64)),
+        array("offsets", 4 * np.arange(1, len(quads) + 1)),
+        array("types", np.full(len(quads), 9)), "</Cells>",
+        "<PointData>", array("displacement", positions - case.mesh.nodes, 3), "</PointData>",
+        "<CellData>", *(array(name, v) for name, v in cells.items()), "</CellData>",
+        "</Piece>", "</UnstructuredGrid>", "</VTKFile>",
+    ]
+    with atomic(path) as f:
+        f.write("\n".join(xml))
+
+
+# -- figures --------------------------------------------------------------------------
+
+def figure_stresses(path, case, gauss, title):
+    """Principal-stress crosses at the Gauss points (paper Figs. 5a, 7a)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 6 * max(np.ptp(case.mesh.nodes[:, 1]), 1e-9)
+                                    / max(np.ptp(case.mesh.nodes[:, 0]), 1e-9) * 0.8 + 1))
+    c = case.c_ref
+    pos, s = gauss.position.reshape(-1, 3), gauss.principal_stress.reshape(-1, 2)
+    d1 = gauss.direction.reshape(-1, 3)
+    d2 = np.cross(np.tile([0, 0, 1.0], (len(d1), 1)), d1)
+    d2 /= np.maximum(np.linalg.norm(d2, axis=1, keepdims=True), 1e-300)
+    scale = 0.45 * c / max(case.mesh.nc, case.mesh.ns) / max(s.max(), 1e-300)
+    state = gauss.state.ravel()
+    for code, colour in STATE_COLOURS.items():
+        k = state == code
+        for d, sv in ((d1, s[:, 0]), (d2, s[:, 1])):
+            half = (d[k] * (scale * np.clip(sv[k], 0, None))[:, None])[:, :2]
+            seg = np.stack([pos[k, :2] - half, pos[k, :2] + half], axis=1) / c
+            ax.plot(seg[..., 0].T, seg[..., 1].T, color=colour, lw=0.6)
+        ax.plot([], [], color=colour, label=f"{wrinkle.STATE_NAMES[code]} ({k.sum()})")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x / c")
+    ax.set_ylabel("y / c")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    write_png(path, fig)
+    plt.close(fig)
+
+
+def figure_shape(path, case, positions, title):
+    """The equilibrium shape (paper Figs. 5b, 7b)."""
+    plt = pyplot()
+    g = case.mesh.grid(positions) / case.c_ref
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_surface(g[..., 0], g[..., 1], g[..., 2], cmap="viridis", edgecolor="k", lw=0.2, alpha=0.9)
+    ax.set_xlabel("x / c")
+    ax.set_ylabel("y / c")
+    ax.set_zlabel("z / c")
+    ranges = np.ptp(g.reshape(-1, 3), axis=0)
+    ax.set_box_aspect(np.maximum(ranges, 0.05 * ranges.max()))
+    ax.view_init(elev=25, azim=-120)
+    ax.set_title(title)
+    write_png(path, fig)
+    plt.close(fig)
+
+
+def figure_chordwise(path, result, stations, title):
+    """Chordwise loading dp/q at span stations (paper Figs. 6a, 8a)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for eta in stations:
+        xc, load = vortex_lattice.chordwise_loading(result, eta)
+        ax.plot(xc, load, "o-", ms=3, label=f"y/b = {eta:.2f}")
+    ax.set_xlabel("x / c (local chord)")
+    ax.set_ylabel("dp / q")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    write_png(path, fig)
+    plt.close(fig)
+
+
+def figure_convergence(path, history, title):
+    """The convergence path of the velocity stepping (paper Fig. 6b)."""
+    plt = pyplot()
+    n = np.arange(1, len(history) + 1)
+    fig, (ax, ax3) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True, height_ratios=[2, 1])
+    ax.semilogy(n, [max(r["R_U"], 1e-17) for r in history], "k-", lw=1, label="R_U (Eq. 8)")
+    implicit = [k for k, r in enumerate(history) if r["phase"] == "implicit"]
+    if implicit:
+        ax.axvline(implicit[0] + 1, color="0.6", ls="--", lw=0.8)
+        ax.text(implicit[0] + 1, ax.get_ylim()[1], " implicit", va="top", fontsize=8, color="0.4")
+    ax.set_ylabel("R_U")
+    if "CL" in history[0]:
+        ax2 = ax.twinx()
+        ax2.plot(n, [r["CL"] for r in history], "tab:orange", lw=1)
+        ax2.set_ylabel("C_L", color="tab:orange")
+    for key, colour in (("n_taut", "k"), ("n_wrinkled", "tab:blue"), ("n_slack", "tab:red")):
+        ax3.plot(n, [r[key] for r in history], color=colour, label=key[2:])
+    ax3.set_xlabel("exchange (velocity step, then implicit iteration)")
+    ax3.set_ylabel("Gauss points")
+    ax3.legend(fontsize=8)
+    ax.set_title(title)
+    write_png(path, fig)
+    plt.close(fig)
+
+
+def figure_sections(path, case, positions, stations, title):
+    """Membrane cross sections z(x) at span stations (paper Fig. 8b)."""
+    plt = pyplot()
+    g = case.mesh.grid(positions) / case.c_ref
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for eta in stations:
+        j = int(round(eta * case.mesh.ns))
+        ax.plot(g[j, :, 0], g[j, :, 2], "o-", ms=2.5, label=f"y/b = {j / case.mesh.ns:.2f}")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x / c")
+    ax.set_ylabel("z / c")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    write_png(path, fig)
+    plt.close(fig)
