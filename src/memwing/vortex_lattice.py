@@ -248,9 +248,7 @@ class VortexLattice:
         with this geometry's normals in the right-hand side and this geometry for the forces,
         an approximation of first order in the change of geometry since the factorization.
         """
-        for name, value in (("V_inf", V_inf), ("rho", rho)):
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         _check_angle(alpha)
         geo = self._geometry(positions, alpha)
         ref = self.reference(geo.grid)
@@ -286,7 +284,7 @@ class VortexLattice:
             CL=lift_far / (q * S_ref), CDi=drag_far / (q * S_ref),
             CL_near=lift / (q * S_ref), CD_near=drag / (q * S_ref),
             CM_le=moment / (q * S_ref * c_ref), lift=lift, drag=drag,
-            V_inf=float(V_inf), alpha=float(alpha), rho=float(rho), q=q,
+            V_inf=V_inf, alpha=float(alpha), rho=rho, q=q,
             S_ref=float(S_ref), c_ref=float(c_ref), moment_point=moment_point)
 
     # ------------------------------------------------------------------ far field
