@@ -24,7 +24,8 @@ r1 x r2 = p x (a - b) + a x b, so that each is one matrix product over (points x
 Coordinates are taken relative to the grid's centroid; the expansion then costs about
 eps (extent / distance)^2 in relative accuracy (1e-10 at a thousandth of the extent).
 Points are processed in row blocks (each (rows x grid points) temporary at most
-``chunk_bytes``), one thread per worker, each with its own reused work arrays.
+``chunk_bytes``; a worker holds about six), one thread per worker, each with its own reused
+work arrays, so memory stays bounded whatever the lattice size.
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ class Filaments:
         self._legs = x[-1]
         self._leg_core = 0.5 * core**2
         self.rows = max(1, int(chunk_bytes) // (8 * self._x5.shape[1]))
-        self.workers = workers or len(os.sched_getaffinity(0))
+        self.workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                   else os.cpu_count())
 
     def _blocks(self, n_points: int, fn):
         """Call fn(rows, work) over row blocks, each thread with its own work arrays."""
