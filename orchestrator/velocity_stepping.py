@@ -127,7 +127,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             for c, axis in enumerate("xyz"):
                 aero.set(axis, state["x"][:, c])
         with _Clock(timings, "aerodynamics"):
-            _step(aero, state["t"], history)
+            _step(aero, state["t"])
         with _Clock(timings, "exchange"):
             return aero.get("dp"), {name: aero.get(name) for name in outputs}
 
@@ -135,7 +135,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         with _Clock(timings, "exchange"):
             structure.set("dp", dp)
         with _Clock(timings, "structure"):
-            _step(structure, state["t"], history)
+            _step(structure, state["t"])
         with _Clock(timings, "exchange"):
             state["x"] = structure.positions()
             residual = structure.get("residual")
@@ -149,18 +149,32 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
                    interface_residual=interface, omega=omega, n_taut=counts[0],
                    n_wrinkled=counts[1], n_slack=counts[2], **coefficients)
         if not all(np.isfinite(v) for v in row.values() if isinstance(v, float)):
-            raise CouplingError(f"non-finite values at {phase} step {step} iteration {iteration}: "
-                                f"{row}", history)
+            raise CouplingError(f"non-finite values at {phase} step {step} iteration {iteration}: {row}")
         history.append(row)
         if progress is not None:
             progress(row)
 
-    for k in range(1, settings.n_steps + 1):
-        V = V_final * k / settings.n_steps
-        candidate, coefficients = aero_solve(V)
-        residual, counts = structure_iteration(candidate)
-        record("explicit", k, 1, V, residual, None, coefficients, counts, None)
+    advice = (f"take more velocity steps (now {settings.n_steps}) or relax more strongly "
+              "(a smaller --newton-relaxation or --omega, or --relaxation aitken)")
+    try:
+        for k in range(1, settings.n_steps + 1):
+            V = V_final * k / settings.n_steps
+            candidate, coefficients = aero_solve(V)
+            residual, counts = structure_iteration(candidate)
+            record("explicit", k, 1, V, residual, None, coefficients, counts, None)
+        converged, it, candidate, coefficients = _implicit(settings, accelerate, aero_solve,
+                                                          structure_iteration, record, state, V_final)
+    except CouplingError as exc:
+        last = history[-1] if history else {"phase": "explicit", "step": 0, "iteration": 0}
+        raise CouplingError(f"{exc} (after {last['phase']} step {last['step']}, iteration "
+                            f"{last['iteration']}); {advice}", history) from exc
+    timings.total = time.perf_counter() - t_start
+    return CouplingResult(converged, state["x"], candidate, coefficients, history,
+                          settings.n_steps, it, timings)
 
+
+def _implicit(settings, accelerate, aero_solve, structure_iteration, record, state, V_final):
+    """Iterations at V_final with the accelerator until R_U and the interface converge."""
     accelerate.reset()
     converged, best = False, math.inf
     for it in range(1, settings.max_iterations + 1):
@@ -176,19 +190,14 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             converged = True
             break
         if residual > settings.divergence_factor * best:
-            raise CouplingError(
-                f"coupled iteration diverged in the implicit phase at iteration {it} "
-                f"(R_U = {residual:.3g}, its minimum {best:.3g}); take more velocity steps "
-                f"(now {settings.n_steps}) or relax more strongly (--relaxation aitken or a "
-                "smaller --omega)", history)
-    timings.total = time.perf_counter() - t_start
-    return CouplingResult(converged, state["x"], candidate, coefficients, history,
-                          settings.n_steps, it, timings)
+            raise CouplingError(f"coupled iteration diverged: R_U = {residual:.3g}, "
+                                f"{residual / best:.3g} times its minimum {best:.3g}")
+    return converged, it, candidate, coefficients
 
 
-def _step(fmu, t, history):
+def _step(fmu, t):
     try:
         fmu.step(t, 1.0)
     except Exception as exc:  # fmpy raises on fmi2Error / fmi2Discard
         reasons = "; ".join(text for _, text in fmu.messages[-3:]) or str(exc)
-        raise CouplingError(f"{fmu.model_name} failed at pseudo-time {t:g}: {reasons}", history) from exc
+        raise CouplingError(f"{fmu.model_name} failed at pseudo-time {t:g}: {reasons}") from exc

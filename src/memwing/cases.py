@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from . import mesh as meshes
 from .membrane import Membrane
 from .nondim import dynamic_pressure
+from .wrinkle import check_material
 
 E_FILM = 1.0e9       # Pa, a polyester sailcloth film
 D_FILM = 2.0e-4      # m
@@ -46,6 +47,21 @@ class Case:
     rigid: bool = False          # structure held fixed (the elliptic plates)
     notes: str = ""
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_material(self.E, self.nu)
+        for name in ("thickness", "rho", "Pi1", "span", "S_ref", "c_ref"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        if not math.isfinite(self.alpha) or abs(self.alpha) >= math.pi / 2:
+            raise ValueError(f"alpha must be finite and below 90 degrees, got {math.degrees(self.alpha)!r} deg")
+        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
+            raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
+        if not 0.0 < self.newton_relaxation <= 1.0:
+            raise ValueError(f"newton_relaxation must lie in (0, 1], got {self.newton_relaxation!r}")
+        if self.prestrain < 0 or not math.isfinite(self.prestrain):
+            raise ValueError(f"prestrain must be finite and >= 0, got {self.prestrain!r}")
 
     @property
     def q(self) -> float:

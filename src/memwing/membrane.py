@@ -214,6 +214,7 @@ class Membrane:
     Constrained DOFs are eliminated; coincident nodes share their DOFs.
     ``span`` is the length b of Eq. (8) (default: the mesh's extent along y).
     ``consistent`` selects the exact wrinkled tangent (default) or the paper's C_W;
+    ``slack_tangent`` is the fraction of C_T slack points lend the tangent (default 0);
     ``load_stiffness`` adds the follower-pressure stiffness (non-symmetric) to the tangent.
     """
 
@@ -225,6 +226,7 @@ class Membrane:
     extra_constraints: tuple = ()
     span: float | None = None
     consistent: bool = True
+    slack_tangent: float = 0.0
     load_stiffness: bool = True
 
     def __post_init__(self):
@@ -338,10 +340,10 @@ class Membrane:
         F = deformation_gradient(x, self.geometry)
         e = green_strain(F, self.geometry)
         B = strain_matrix(F, self.geometry)
-        resp = wrinkle.respond(e, self.E, self.nu, self.consistent)
+        resp = wrinkle.respond(e, self.E, self.nu, self.consistent, self.slack_tangent)
         if prestrain:
             resp_k = wrinkle.respond(e + prestrain * np.array([1.0, 1.0, 0.0]), self.E, self.nu,
-                                     self.consistent)
+                                     self.consistent, self.slack_tangent)
         else:
             resp_k = resp
         Ke = material_stiffness(B, resp_k.tangent, self.geometry) + geometric_stiffness(resp_k.stress, self.geometry)

@@ -1,0 +1,146 @@
+"""The fmpy master: velocity stepping through the FMUs, relaxation, the memwing command."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from memwing import cases, membrane, vortex_lattice
+from orchestrator import cli
+from orchestrator.fmu import build_or_reuse, load
+from orchestrator.velocity_stepping import CouplingError, Settings, check_grids, run
+
+
+@pytest.fixture(scope="module")
+def fmu_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("fmus")
+
+
+def coupled_run(root, name, n, settings, **case_parameters):
+    case = cases.get(name, nc=n, ns=n, **case_parameters)
+    paths = build_or_reuse(name, n, n, root)
+    structure = load(paths["MembraneStructure"], {"nu": case.nu, "relaxation": case.newton_relaxation})
+    aero = load(paths["VortexLattice"], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref})
+    try:
+        return case, run(structure, aero, case.V_final, settings)
+    finally:
+        structure.close()
+        aero.close()
+
+
+def test_grids_must_match(fmu_root):
+    s = load(build_or_reuse("square", 4, 4, fmu_root)["MembraneStructure"])
+    a = load(build_or_reuse("square", 3, 4, fmu_root)["UniformPressure"])
+    try:
+        with pytest.raises(ValueError, match="mesh mismatch.*MembraneStructure is 4x4.*UniformPressure is 3x4"):
+            check_grids(s, a)
+    finally:
+        s.close()
+        a.close()
+
+
+def test_rectangular_wing_converges_and_matches_the_library(fmu_root):
+    settings = Settings(n_steps=50, relaxation="iqn-ils")
+    case, result = coupled_run(fmu_root, "rectangular", 8, settings)
+    assert result.converged and result.history[-1]["R_U"] < 1e-10
+    # the library's lattice on the FMU's final shape gives the FMU's coefficients
+    lib = vortex_lattice.VortexLattice(8, 8).solve(
+        result.positions, case.V_final, alpha=case.alpha, rho=case.rho, S_ref=case.S_ref,
+        c_ref=case.c_ref)
+    assert lib.CL == pytest.approx(result.coefficients["CL"], rel=1e-8)
+    # and the shape is an equilibrium of the library's membrane under those pressures
+    m = case.membrane()
+    m.u = result.positions - case.mesh.nodes
+    m.newton_iteration(lib.dp)
+    assert m.residual < 1e-8
+
+
+def test_converged_answer_does_not_depend_on_the_path(fmu_root):
+    CL = [coupled_run(fmu_root, "rectangular", 8, Settings(n_steps=n, relaxation="iqn-ils"))[1]
+          .coefficients["CL"] for n in (100, 200)]
+    assert abs(CL[0] - CL[1]) < 1e-6
+
+
+def test_aitken_converges_where_plain_iteration_stalls(fmu_root):
+    """Rectangular wing 10x10 at Pi1 = 4 after only 50 velocity steps: plain iteration
+    stalls, Aitken converges."""
+    plain = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, relaxation="constant",
+                                                               omega=1.0, max_iterations=300), Pi1=4.0)[1]
+    aitken = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, relaxation="aitken"), Pi1=4.0)[1]
+    print(f"implicit iterations: plain {plain.n_implicit_iterations} (converged {plain.converged}, "
+          f"last R_U {plain.history[-1]['R_U']:.2e}), Aitken {aitken.n_implicit_iterations}")
+    assert not plain.converged and plain.history[-1]["R_U"] > 1e-6
+    assert aitken.converged and aitken.n_implicit_iterations < 100
+
+
+def test_divergence_is_reported_with_step_history_and_advice(fmu_root):
+    with pytest.raises(CouplingError) as err:
+        coupled_run(fmu_root, "rectangular", 6, Settings(n_steps=2, relaxation="constant", omega=1.0),
+                    Pi1=1.5)
+    message = str(err.value)
+    assert "velocity steps" in message and err.value.history
+    assert all(np.isfinite(row["R_U"]) for row in err.value.history)
+
+
+@pytest.mark.parametrize("bad", [dict(n_steps=0), dict(tol=0.0), dict(relaxation="nope"),
+                                 dict(relaxation="constant", omega=1.5)])
+def test_bad_settings(bad):
+    with pytest.raises(ValueError):
+        Settings(**bad).check()
+
+
+# -- the memwing command --------------------------------------------------------------
+
+def test_memwing_run_rectangular_writes_every_file(tmp_path, fmu_root):
+    out = tmp_path / "rect"
+    code = cli.main(["run", "rectangular", "--mesh", "6x6", "--steps", "40", "--out", str(out),
+                     "--fmu-dir", str(fmu_root)])
+    assert code == 0
+    data = json.loads((out / "results.json").read_text())
+    for key in ("case", "mesh", "Pi1", "alpha_deg", "nu", "CL", "CDi", "CM_le", "converged",
+                "n_explicit_steps", "n_implicit_iterations", "residual_history", "n_taut",
+                "n_wrinkled", "n_slack", "wall_time_s"):
+        assert key in data
+    assert data["converged"] and data["residual_history"][-1] < 1e-10
+    assert data["n_taut"] + data["n_wrinkled"] + data["n_slack"] == 36 * 9
+    for name in ("loads.csv", "spanwise.csv", "history.csv", "shape.vtu", "stresses.png", "shape.png",
+                 "chordwise_loading.png", "convergence.png", "sections.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert not list(out.glob(".*.part"))
+    assert (out / "shape.vtu").read_text().startswith("<?xml")
+
+
+def test_memwing_run_square_reproduces_k(tmp_path, fmu_root):
+    out = tmp_path / "square"
+    assert cli.main(["run", "square", "--mesh", "16x16", "--Pi1", "10", "--out", str(out),
+                     "--fmu-dir", str(fmu_root)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert abs(data["k"] / 0.287 - 1) < 0.03
+    # the same as the library's load stepping to 1e-8
+    case = cases.get("square", nc=16, ns=16, Pi1=10.0)
+    m = case.membrane()
+    membrane.load_stepping(m, case.q, n_steps=10)
+    assert data["w_centre_over_c"] == pytest.approx(m.u[case.mesh.node(8, 8), 2], rel=1e-6)
+
+
+def test_memwing_run_elliptic_matches_library_and_helmbold(tmp_path, fmu_root):
+    out = tmp_path / "ell"
+    assert cli.main(["run", "elliptic", "--out", str(out), "--fmu-dir", str(fmu_root)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    for row in data["sweep"]:
+        A = row["aspect_ratio"]
+        case = cases.get("elliptic", aspect_ratio=A)
+        lib = vortex_lattice.VortexLattice(case.mesh.nc, case.mesh.ns).solve(
+            case.mesh.nodes, case.V_final, alpha=case.alpha, rho=case.rho, S_ref=case.S_ref,
+            c_ref=case.c_ref)
+        assert row["CL"] == pytest.approx(lib.CL, rel=1e-10)
+        helmbold = 2 * math.pi * A / (2 + math.sqrt(A * A + 4))
+        assert -0.04 < row["CL_alpha"] / helmbold - 1 < 0
+
+
+def test_memwing_rejects_bad_arguments(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["run", "sail", "--mesh", "ten"])
+    assert cli.main(["run", "sail", "--nu", "0.7", "--mesh", "4x4", "--fmu-dir", "/nonexistent"]) == 2
+    assert "Poisson" in capsys.readouterr().err
