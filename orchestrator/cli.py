@@ -297,6 +297,11 @@ def main(argv=None) -> int:
         return 1
     print_summary(data)
     print(f"results in {out}/")
+    if not data["converged"]:
+        print(f"memwing: not converged to R_U < {args.tol:g} in {args.max_iterations} implicit "
+              "iterations (results.json says converged: false); try more --steps, a smaller "
+              "--newton-relaxation or more --max-iterations", file=sys.stderr)
+        return 3
     return 0
 
 

@@ -132,19 +132,23 @@ def write_vtu(path, case, positions, gauss, dp) -> None:
 def figure_stresses(path, case, gauss, title):
     """Principal-stress crosses at the Gauss points (paper Figs. 5a, 7a)."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6, 6 * max(np.ptp(case.mesh.nodes[:, 1]), 1e-9)
-                                    / max(np.ptp(case.mesh.nodes[:, 0]), 1e-9) * 0.8 + 1))
+    aspect = np.ptp(case.mesh.nodes[:, 1]) / max(np.ptp(case.mesh.nodes[:, 0]), 1e-9)
+    fig, ax = plt.subplots(figsize=(6, min(4.8 * aspect + 1, 12)))
     c = case.c_ref
     pos, s = gauss.position.reshape(-1, 3), gauss.principal_stress.reshape(-1, 2)
     d1 = gauss.direction.reshape(-1, 3)
     d2 = np.cross(np.tile([0, 0, 1.0], (len(d1), 1)), d1)
     d2 /= np.maximum(np.linalg.norm(d2, axis=1, keepdims=True), 1e-300)
-    scale = 0.45 * c / max(case.mesh.nc, case.mesh.ns) / max(s.max(), 1e-300)
+    # lengths proportional to the stresses, scaled so the 90th percentile spans most of a
+    # cell; the few larger ones (head, clew) are clipped at two cells
+    cell = c / max(case.mesh.nc, case.mesh.ns)
+    scale = 0.4 * cell / max(np.percentile(s[:, 0], 90), 1e-300)
     state = gauss.state.ravel()
     for code, colour in STATE_COLOURS.items():
         k = state == code
         for d, sv in ((d1, s[:, 0]), (d2, s[:, 1])):
-            half = (d[k] * (scale * np.clip(sv[k], 0, None))[:, None])[:, :2]
+            length = np.minimum(scale * np.clip(sv[k], 0, None), cell)
+            half = (d[k] * length[:, None])[:, :2]
             seg = np.stack([pos[k, :2] - half, pos[k, :2] + half], axis=1) / c
             ax.plot(seg[..., 0].T, seg[..., 1].T, color=colour, lw=0.6)
         ax.plot([], [], color=colour, label=f"{wrinkle.STATE_NAMES[code]} ({k.sum()})")
@@ -168,9 +172,12 @@ def figure_shape(path, case, positions, title):
     ax.set_ylabel("y / c")
     ax.set_zlabel("z / c")
     ranges = np.ptp(g.reshape(-1, 3), axis=0)
-    ax.set_box_aspect(np.maximum(ranges, 0.05 * ranges.max()))
+    aspect = np.maximum(ranges, 0.3 * ranges.max())
+    exaggeration = aspect[2] / max(ranges[2], 1e-12)
+    ax.set_box_aspect(aspect)
+    ax.locator_params(axis="z", nbins=4)
     ax.view_init(elev=25, azim=-120)
-    ax.set_title(title)
+    ax.set_title(title + (f"\n(z exaggerated {exaggeration:.1f}x)" if exaggeration > 1.05 else ""))
     write_png(path, fig)
     plt.close(fig)
 
@@ -179,9 +186,9 @@ def figure_chordwise(path, result, stations, title):
     """Chordwise loading dp/q at span stations (paper Figs. 6a, 8a)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    for eta in stations:
-        xc, load = vortex_lattice.chordwise_loading(result, eta)
-        ax.plot(xc, load, "o-", ms=3, label=f"y/b = {eta:.2f}")
+    xc, load = vortex_lattice.chordwise_loading(result, stations)
+    for eta, x, p in zip(stations, xc, load):
+        ax.plot(x, p, "o-", ms=3, label=f"span station {eta:.2f}")
     ax.set_xlabel("x / c (local chord)")
     ax.set_ylabel("dp / q")
     ax.set_title(title)
@@ -224,9 +231,8 @@ def figure_sections(path, case, positions, stations, title):
     for eta in stations:
         j = int(round(eta * case.mesh.ns))
         ax.plot(g[j, :, 0], g[j, :, 2], "o-", ms=2.5, label=f"y/b = {j / case.mesh.ns:.2f}")
-    ax.set_aspect("equal")
     ax.set_xlabel("x / c")
-    ax.set_ylabel("z / c")
+    ax.set_ylabel("z / c (not to scale)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

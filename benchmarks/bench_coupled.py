@@ -1,0 +1,58 @@
+"""End-to-end wall time of a coupled case through the FMUs, split into aerodynamics,
+structure and exchange (issue goal: the 24 x 24 sail under 5 s on 2 cores).
+
+    python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 200] [--max-iterations 300]
+"""
+
+import argparse
+import tempfile
+import time
+
+from memwing import cases
+from orchestrator.cli import parse_mesh
+from orchestrator.fmu import build_or_reuse, load
+from orchestrator.velocity_stepping import Settings, run
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--case", default="sail")
+    ap.add_argument("--mesh", type=parse_mesh, default=(24, 24))
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--max-iterations", type=int, default=300)
+    ap.add_argument("--fmu-dir", default=None)
+    args = ap.parse_args()
+    nc, ns = args.mesh
+    case = cases.get(args.case, nc=nc, ns=ns)
+    root = args.fmu_dir or tempfile.mkdtemp(prefix="memwing-bench-")
+    t0 = time.perf_counter()
+    paths = build_or_reuse(case.name, nc, ns, root)
+    t_build = time.perf_counter() - t0
+    structure = load(paths["MembraneStructure"], {"relaxation": case.newton_relaxation})
+    aero = load(paths[case.aero], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref}
+                if case.aero == "VortexLattice" else {})
+    settings = Settings(n_steps=args.steps or case.n_steps, relaxation=case.relaxation,
+                        max_iterations=args.max_iterations)
+    try:
+        t0 = time.perf_counter()
+        result = run(structure, aero, case.V_final, settings)
+        wall = time.perf_counter() - t0
+    finally:
+        structure.close()
+        aero.close()
+    n = len(result.history)
+    t = result.timings
+    print(f"{case.name} {nc}x{ns}: {settings.n_steps} explicit steps + {result.n_implicit_iterations} "
+          f"implicit iterations ({settings.relaxation}, Newton relaxation {case.newton_relaxation}), "
+          f"converged: {result.converged}, last R_U {result.history[-1]['R_U']:.2e}")
+    print(f"  FMU build (not in the total): {t_build:.2f} s")
+    print(f"  total       {wall:8.3f} s   ({1e3 * wall / n:.2f} ms per exchange, {n} exchanges)")
+    for name in ("aerodynamics", "structure", "exchange"):
+        v = getattr(t, name)
+        print(f"  {name:<11} {v:8.3f} s   ({100 * v / wall:4.1f} %, {1e3 * v / n:.2f} ms per exchange)")
+    other = wall - t.aerodynamics - t.structure - t.exchange
+    print(f"  master      {other:8.3f} s   ({100 * other / wall:4.1f} %)")
+
+
+if __name__ == "__main__":
+    main()
