@@ -8,6 +8,7 @@ log messages are kept per instance. ``exchange``, ``jacobi_step`` and
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import re
 import shutil
@@ -120,12 +121,26 @@ class LoadedFMU:
                                exc.status) from exc
 
     def close(self):
+        """Terminate and free the instance. The FMU's shared library stays loaded: a
+        pythonfmu binary hands objects to this interpreter that the garbage collector may
+        still visit, and unloading it under them crashed the process."""
         try:
             self.fmu.terminate()
         finally:
-            self.fmu.freeInstance()
+            self.fmu.fmi2FreeInstance(self.fmu.component)
             _LOG_TARGETS.pop(self.instance_name, None)
-            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+            _KEPT_LIBRARIES.append(self.fmu.dll)
+            _UNZIPPED.append(self.unzip_dir)
+
+
+_KEPT_LIBRARIES: list = []
+_UNZIPPED: list = []
+
+
+@atexit.register
+def _remove_unzipped():
+    for path in _UNZIPPED:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def exchange(structure: LoadedFMU, aero: LoadedFMU):
