@@ -8,6 +8,8 @@ import argparse
 import tempfile
 import time
 
+from threadpoolctl import threadpool_limits
+
 from memwing import cases
 from orchestrator.cli import parse_mesh
 from orchestrator.fmu import build_or_reuse, load
@@ -21,6 +23,7 @@ def main():
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--max-iterations", type=int, default=300)
     ap.add_argument("--fmu-dir", default=None)
+    ap.add_argument("--blas-threads", type=int, default=1)
     args = ap.parse_args()
     nc, ns = args.mesh
     case = cases.get(args.case, nc=nc, ns=ns)
@@ -35,7 +38,8 @@ def main():
                         max_iterations=args.max_iterations)
     try:
         t0 = time.perf_counter()
-        result = run(structure, aero, case.V_final, settings)
+        with threadpool_limits(limits=args.blas_threads, user_api="blas"):
+            result = run(structure, aero, case.V_final, settings)
         wall = time.perf_counter() - t0
     finally:
         structure.close()

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from memwing import cases, vortex_lattice
 
@@ -273,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--nu", type=float, help="Poisson's ratio, dimensionless")
     r.add_argument("--aspect-ratio", type=float, help="elliptic only: one aspect ratio instead of 4, 6, 8")
     r.add_argument("--out", type=Path, help="output folder (default results/CASE-NCxNS)")
+    r.add_argument("--blas-threads", type=int, default=1,
+                   help="BLAS threads for the lattice's LU; one is fastest for the paper's lattice "
+                        "sizes, and a second thread on a busy 2-core machine slowed a 576-panel LU 20-fold")
     r.add_argument("--fmu-dir", type=Path, default=Path("fmu-build"),
                    help="where the FMUs are built and reused from")
     return parser
@@ -291,7 +295,8 @@ def main(argv=None) -> int:
         return 2
     out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
     try:
-        data = RUNNERS[args.case](case, args, out)
+        with threadpool_limits(limits=args.blas_threads, user_api="blas"):
+            data = RUNNERS[args.case](case, args, out)
     except (CouplingError, ValueError) as exc:
         print(f"memwing: {exc}", file=sys.stderr)
         return 1

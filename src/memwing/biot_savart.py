@@ -96,6 +96,8 @@ class Filaments:
                 fn(r, [w[: r.stop - r.start] for w in work])
 
         n = min(self.workers, len(blocks))
+        if n == 1:  # one block: no thread to start (small lattices, every coupled step)
+            return run(blocks)
         with ThreadPoolExecutor(n) as pool:
             list(pool.map(run, [blocks[k::n] for k in range(n)]))
 
