@@ -173,18 +173,11 @@ def run_square(case, args, out: Path) -> dict:
     report.figure_convergence(out / "convergence.png", result.history, f"clamped square, Pi1 = {c.Pi1:g}")
     report.write_csv(out / "deflection.csv", ["Pi1", "w_over_c", "k"],
                      [(d["Pi1"], d["w_centre_over_c"], d["k"]) for d in sweep])
-    plt = report.pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4))
     p = np.linspace(4, 42, 100)
-    if c.nu in K_SQUARE:
-        ax.plot(p, K_SQUARE[c.nu] / p, "k-", label=f"w/c = {K_SQUARE[c.nu]} / Pi1 (reference)")
-    ax.plot([d["Pi1"] for d in sweep], [d["w_centre_over_c"] for d in sweep], "o", label="memwing (FMUs)")
-    ax.set_xlabel("Pi1")
-    ax.set_ylabel("w / c")
-    ax.set_title(f"Fig. 4a: clamped square, {c.mesh.nc}x{c.mesh.ns}, nu = {c.nu:g}")
-    ax.legend()
-    report.write_png(out / "deflection.png", fig)
-    plt.close(fig)
+    curves = [(p, K_SQUARE[c.nu] / p, "k-", f"w/c = {K_SQUARE[c.nu]} / Pi1 (reference)")] if c.nu in K_SQUARE else []
+    report.figure_sweep(out / "deflection.png", [d["Pi1"] for d in sweep], [d["w_centre_over_c"] for d in sweep],
+                        "memwing (FMUs)", curves, "Pi1", "w / c",
+                        f"Fig. 4a: clamped square, {c.mesh.nc}x{c.mesh.ns}, nu = {c.nu:g}")
     data = dict(sweep[0], sweep=sweep)
     report.write_json(out / "results.json", data)
     return data
@@ -212,18 +205,12 @@ def run_elliptic(case, args, out: Path) -> dict:
                       "CL_alpha_helmbold": helmbold, "CL_alpha_lifting_line": 2 * math.pi * A / (A + 2),
                       "relative_to_helmbold": CL / c.alpha / helmbold - 1, "wall_time_s": time.perf_counter() - t0})
     report.write_csv(out / "lift_slope.csv", list(sweep[0]), [list(d.values()) for d in sweep])
-    plt = report.pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4))
     A = np.linspace(3, 9, 100)
-    ax.plot(A, 2 * np.pi * A / (2 + np.sqrt(A * A + 4)), "k-", label="Helmbold")
-    ax.plot(A, 2 * np.pi * A / (A + 2), "k--", label="lifting line")
-    ax.plot([d["aspect_ratio"] for d in sweep], [d["CL_alpha"] for d in sweep], "o", label="memwing (FMU)")
-    ax.set_xlabel("aspect ratio A")
-    ax.set_ylabel("CL_alpha [1/rad]")
-    ax.set_title(f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")
-    ax.legend()
-    report.write_png(out / "lift_slope.png", fig)
-    plt.close(fig)
+    curves = [(A, 2 * np.pi * A / (2 + np.sqrt(A * A + 4)), "k-", "Helmbold"),
+              (A, 2 * np.pi * A / (A + 2), "k--", "lifting line")]
+    report.figure_sweep(out / "lift_slope.png", [d["aspect_ratio"] for d in sweep], [d["CL_alpha"] for d in sweep],
+                        "memwing (FMU)", curves, "aspect ratio A", "CL_alpha [1/rad]",
+                        f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")
     data = {"case": "elliptic", "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": None,
             "alpha_deg": case.alpha_deg, "nu": case.nu, "CL": sweep[0]["CL"], "CDi": sweep[0]["CDi"],
             "CM_le": sweep[0]["CM_le"], "converged": True, "n_explicit_steps": 0,

@@ -238,3 +238,18 @@ def figure_sections(path, case, positions, stations, title):
     ax.legend(fontsize=8)
     write_png(path, fig)
     plt.close(fig)
+
+
+def figure_sweep(path, x, y, label, curves, xlabel, ylabel, title):
+    """Computed points against reference curves (x, y, style, label): Figs. 4a, 4b."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for cx, cy, style, clabel in curves:
+        ax.plot(cx, cy, style, label=clabel)
+    ax.plot(x, y, "o", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend()
+    write_png(path, fig)
+    plt.close(fig)
