@@ -73,7 +73,9 @@ def parse_mesh(text: str) -> tuple[int, int]:
 def settings_from(args, case) -> Settings:
     return Settings(n_steps=args.steps or case.n_steps, tol=args.tol, interface_tol=args.interface_tol,
                     max_iterations=args.max_iterations, relaxation=args.relaxation or case.relaxation,
-                    omega=args.omega)
+                    omega=args.omega,
+                    structure_iterations=args.structure_iterations or case.structure_iterations,
+                    implicit_newton_relaxation=case.implicit_newton_relaxation)
 
 
 def coupled(case, args, label, structure_parameters=None, aero_parameters=None):
@@ -245,12 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--steps", type=int, help="explicit velocity steps (default: the case's, 200 for the wings)")
     r.add_argument("--relaxation", choices=["constant", "aitken", "iqn-ils"],
                    help="acceleration of the implicit phase on the exchanged pressures (default: the "
-                        "case's: iqn-ils for rectangular, constant for the sail, aitken for the square)")
+                        "case's: iqn-ils for rectangular and the sail, aitken for the square)")
     r.add_argument("--omega", type=float, help="constant relaxation factor, or the first Aitken / IQN-ILS factor "
                    "(defaults: 1 for constant, 0.5 otherwise)")
     r.add_argument("--newton-relaxation", type=float,
                    help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
                         "(default: the case's, 0.3 for the sail, else 1)")
+    r.add_argument("--structure-iterations", type=int,
+                   help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
+                        "R_U < tol/10 (default: the case's, 50 for the sail, else 1)")
     r.add_argument("--tol", type=float, default=1e-10, help="tolerance on R_U (Eq. 8), dimensionless")
     r.add_argument("--interface-tol", type=float, default=1e-8,
                    help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless")

@@ -7,6 +7,13 @@ The loop follows the shape of a preCICE coupling loop, with the FMUs as particip
 * implicit phase at V_final: the same exchange, with the pressures sent to the structure
   relaxed by an accelerator (constant, Aitken, IQN-ILS), until R_U (Eq. 8) < ``tol`` and
   the interface residual |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``.
+  With ``structure_iterations`` > 1 the structure takes up to that many Newton iterations
+  (do_steps) per lattice solve, until its R_U < ``structure_tol``: the structure is then in
+  equilibrium with the pressures it was sent, so the exchange is a function dp -> dp_aero
+  that a quasi-Newton accelerator (IQN-ILS) can solve. The R_U of the first of those
+  iterations, taken from the equilibrium with the previous pressures, is the one recorded
+  and tested. A constant (or Aitken's scalar) relaxation cannot converge when the
+  Jacobian of that map has an eigenvalue with real part > 1 (the 24x24 sail).
 
 Pseudo-time advances by 1 per exchange (FMI needs a positive step size). The master
 only talks to the FMUs through fmpy (:class:`orchestrator.fmu.LoadedFMU`), so any aero
@@ -43,6 +50,9 @@ class Settings:
     relaxation: str = "aitken"         # constant, aitken, iqn-ils
     omega: float | None = None         # constant factor / first Aitken factor
     divergence_factor: float = 1e4     # R_U growth over its implicit minimum that is divergence
+    structure_iterations: int = 1      # structure do_steps per lattice solve, implicit phase
+    structure_tol: float | None = None  # stop them at R_U below this (default tol / 10)
+    implicit_newton_relaxation: float | None = None  # set the structure's relaxation for the implicit phase
 
     def check(self):
         if int(self.n_steps) != self.n_steps or self.n_steps < 1:
@@ -51,6 +61,13 @@ class Settings:
             raise ValueError("tolerances must be positive")
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
             raise ValueError(f"max_iterations must be a positive integer, got {self.max_iterations!r}")
+        if int(self.structure_iterations) != self.structure_iterations or self.structure_iterations < 1:
+            raise ValueError(f"structure_iterations must be a positive integer, got {self.structure_iterations!r}")
+        if self.structure_tol is not None and not self.structure_tol > 0:
+            raise ValueError("structure_tol must be positive")
+        w = self.implicit_newton_relaxation
+        if w is not None and not (math.isfinite(w) and 0.0 < w <= 1.0):
+            raise ValueError(f"implicit_newton_relaxation must lie in (0, 1], got {w!r}")
         acceleration.make(self.relaxation, self.omega)
 
 
@@ -144,9 +161,11 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         state["t"] += 1.0
         return residual, counts
 
-    def record(phase, step, iteration, V, residual, interface, coefficients, counts, omega):
+    def record(phase, step, iteration, V, residual, interface, coefficients, counts, omega,
+               structure_steps=1):
         row = dict(phase=phase, step=step, iteration=iteration, V_inf=V, R_U=residual,
-                   interface_residual=interface, omega=omega, n_taut=counts[0],
+                   interface_residual=interface, omega=omega, structure_steps=structure_steps,
+                   n_taut=counts[0],
                    n_wrinkled=counts[1], n_slack=counts[2], **coefficients)
         if not all(np.isfinite(v) for v in row.values() if isinstance(v, float)):
             raise CouplingError(f"non-finite values at {phase} step {step} iteration {iteration}: {row}")
@@ -163,7 +182,8 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             residual, counts = structure_iteration(candidate)
             record("explicit", k, 1, V, residual, None, coefficients, counts, None)
         converged, it, candidate, coefficients = _implicit(settings, accelerate, aero_solve,
-                                                          structure_iteration, record, state, V_final)
+                                                          structure_iteration, record, state, V_final,
+                                                          structure)
     except CouplingError as exc:
         last = history[-1] if history else {"phase": "explicit", "step": 0, "iteration": 0}
         raise CouplingError(f"{exc} (after {last['phase']} step {last['step']}, iteration "
@@ -173,9 +193,13 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
                           settings.n_steps, it, timings)
 
 
-def _implicit(settings, accelerate, aero_solve, structure_iteration, record, state, V_final):
+def _implicit(settings, accelerate, aero_solve, structure_iteration, record, state, V_final,
+              structure):
     """Iterations at V_final with the accelerator until R_U and the interface converge."""
     accelerate.reset()
+    if settings.implicit_newton_relaxation is not None:
+        structure.set("relaxation", settings.implicit_newton_relaxation)
+    structure_tol = settings.tol / 10 if settings.structure_tol is None else settings.structure_tol
     converged, best = False, math.inf
     for it in range(1, settings.max_iterations + 1):
         candidate, coefficients = aero_solve(V_final)
@@ -183,8 +207,12 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
         interface = float(np.linalg.norm(r) / max(np.linalg.norm(candidate), 1e-300))
         sent = accelerate(state["dp"], candidate)
         residual, counts = structure_iteration(sent)
+        steps, last = 1, residual
+        while steps < settings.structure_iterations and last >= structure_tol:
+            last, counts = structure_iteration(sent)
+            steps += 1
         record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
-               getattr(accelerate, "last_omega", accelerate.omega))
+               getattr(accelerate, "last_omega", accelerate.omega), steps)
         best = min(best, residual)
         if residual < settings.tol and interface < settings.interface_tol:
             converged = True

@@ -44,6 +44,8 @@ class Case:
     n_steps: int = 200           # explicit velocity steps
     newton_relaxation: float = 1.0  # factor on every Newton increment (Eq. 2c)
     relaxation: str = "aitken"   # the master's accelerator of the implicit phase
+    structure_iterations: int = 1  # structure Newton iterations per lattice solve (implicit phase)
+    implicit_newton_relaxation: float | None = None  # Newton relaxation of the implicit phase
     rigid: bool = False          # structure held fixed (the elliptic plates)
     notes: str = ""
     extra: dict = field(default_factory=dict)
@@ -123,9 +125,10 @@ def sail(nc=24, ns=24, Pi1=17.0, alpha_deg=20.0, nu=0.5, chordwise="uniform") ->
     return Case("sail", meshes.triangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
                 {"luff": "xz", "head": "xyz", "clew": "xyz"}, span=2.0, S_ref=1.0, c_ref=1.0,
                 Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, newton_relaxation=0.3,
-                relaxation="constant",
+                relaxation="iqn-ils", structure_iterations=50, implicit_newton_relaxation=1.0,
                 notes="luff pinned, sliding along the mast (u2 free); head held by the halyard "
-                      "(u2 = 0); clew pinned; foot and leech free; no image sail")
+                      "(u2 = 0); clew pinned; foot and leech free; no image sail; implicit phase: "
+                      "structure converged per lattice solve (full Newton steps), IQN-ILS on dp")
 
 
 CASES = {"square": square, "elliptic": elliptic, "rectangular": rectangular, "sail": sail}
