@@ -34,8 +34,7 @@ def main():
     structure = load(paths["MembraneStructure"], {"relaxation": case.newton_relaxation})
     aero = load(paths[case.aero], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref}
                 if case.aero == "VortexLattice" else {})
-    settings = Settings(n_steps=args.steps or case.n_steps, relaxation=case.relaxation,
-                        max_iterations=args.max_iterations)
+    settings = Settings.for_case(case, n_steps=args.steps, max_iterations=args.max_iterations)
     try:
         t0 = time.perf_counter()
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):

@@ -71,11 +71,9 @@ def parse_mesh(text: str) -> tuple[int, int]:
 
 
 def settings_from(args, case) -> Settings:
-    return Settings(n_steps=args.steps or case.n_steps, tol=args.tol, interface_tol=args.interface_tol,
-                    max_iterations=args.max_iterations, relaxation=args.relaxation or case.relaxation,
-                    omega=args.omega,
-                    structure_iterations=args.structure_iterations or case.structure_iterations,
-                    implicit_newton_relaxation=case.implicit_newton_relaxation)
+    return Settings.for_case(case, n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
+                             max_iterations=args.max_iterations, relaxation=args.relaxation,
+                             omega=args.omega, structure_iterations=args.structure_iterations)
 
 
 def coupled(case, args, label, structure_parameters=None, aero_parameters=None):

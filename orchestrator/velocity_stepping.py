@@ -54,6 +54,15 @@ class Settings:
     structure_tol: float | None = None  # stop them at R_U below this (default tol / 10)
     implicit_newton_relaxation: float | None = None  # set the structure's relaxation for the implicit phase
 
+    @classmethod
+    def for_case(cls, case, **changes) -> "Settings":
+        """The case's own master settings (memwing.cases.Case), with ``changes`` (None keeps)."""
+        base = dict(n_steps=case.n_steps, relaxation=case.relaxation,
+                    structure_iterations=case.structure_iterations,
+                    implicit_newton_relaxation=case.implicit_newton_relaxation)
+        base.update({k: v for k, v in changes.items() if v is not None})
+        return cls(**base)
+
     def check(self):
         if int(self.n_steps) != self.n_steps or self.n_steps < 1:
             raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")

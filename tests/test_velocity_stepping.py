@@ -17,14 +17,6 @@ def fmu_root(tmp_path_factory):
     return tmp_path_factory.mktemp("fmus")
 
 
-def case_settings(case, **changes):
-    """The master settings `memwing run` uses for this case."""
-    base = dict(n_steps=case.n_steps, relaxation=case.relaxation,
-                structure_iterations=case.structure_iterations,
-                implicit_newton_relaxation=case.implicit_newton_relaxation)
-    return Settings(**{**base, **changes})
-
-
 def coupled_run(root, name, n, settings, **case_parameters):
     case = cases.get(name, nc=n, ns=n, **case_parameters)
     paths = build_or_reuse(name, n, n, root)
@@ -87,10 +79,10 @@ def test_sail_schemes_agree_10x10(fmu_root):
     and the paper's plain iteration with every Newton increment relaxed by 0.3 reach the
     same equilibrium."""
     case = cases.get("sail", nc=10, ns=10)
-    default = coupled_run(fmu_root, "sail", 10, case_settings(case))[1]
-    plain = coupled_run(fmu_root, "sail", 10, case_settings(
+    default = coupled_run(fmu_root, "sail", 10, Settings.for_case(case))[1]
+    plain = coupled_run(fmu_root, "sail", 10, Settings.for_case(
         case, relaxation="constant", omega=1.0, structure_iterations=1,
-        implicit_newton_relaxation=None))[1]
+        implicit_newton_relaxation=case.newton_relaxation))[1]
     assert default.converged and plain.converged
     print(f"implicit iterations: default {default.n_implicit_iterations}, plain {plain.n_implicit_iterations}")
     for key in ("CL", "CDi", "CM_le"):
@@ -100,7 +92,7 @@ def test_sail_schemes_agree_10x10(fmu_root):
 @pytest.mark.slow
 def test_sail_24x24_converges(fmu_root):
     case = cases.get("sail")
-    _, result = coupled_run(fmu_root, "sail", 24, case_settings(case))
+    _, result = coupled_run(fmu_root, "sail", 24, Settings.for_case(case))
     assert result.converged and result.history[-1]["R_U"] < 1e-10
     assert result.history[-1]["interface_residual"] < 1e-8
     assert 1.0 < result.coefficients["CL"] < 1.05
