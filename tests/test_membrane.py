@@ -37,6 +37,7 @@ def test_clamped_square_centre_deflection_16x16(Pi1):
     corner_distance = np.min([np.hypot(x - a, y - b) for a in (0, 1) for b in (0, 1)], axis=0)
     assert np.all(g.state[corner_distance > 0.08] == wrinkle.TAUT)
     assert g.counts()[0] / g.state.size > 0.98
+    assert M.counts() == g.counts()
 
 
 def test_clamped_square_refined_32x32_within_one_percent():

@@ -430,7 +430,10 @@ class Membrane:
 
     def counts(self) -> tuple[int, int, int]:
         """Numbers of taut, wrinkled and slack Gauss points at the current state."""
-        return self.gauss_state().counts()
+        F = deformation_gradient(self._element_positions(), self.geometry)
+        e1, e2, _ = wrinkle.principal(green_strain(F, self.geometry))
+        c = np.bincount(wrinkle.classify(e1, e2, self.nu).ravel(), minlength=3)
+        return int(c[0]), int(c[1]), int(c[2])
 
     def get_state(self) -> dict:
         """Everything the membrane's future depends on (stresses follow from u)."""
