@@ -5,7 +5,7 @@ One ``do_step`` = one lattice solve at the node positions and the speed it holds
 jumps and the coefficients CL, CDi and CM_le.
 """
 
-from memwing_fmi import AeroSlave, Fmi2Causality
+from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
 
 
 class VortexLattice(AeroSlave):
@@ -25,23 +25,37 @@ class VortexLattice(AeroSlave):
         self.add_real("CDi", None, 0.0, "1", "induced drag coefficient of the last solve", **out)
         self.add_real("CM_le", None, 0.0, "1",
                       "pitching moment about the root leading edge, nose-up positive", **out)
+        self.refactor_interval = 1
+        self.solves_on_factorization = 0
+        self.add_integer("refactor_interval",
+                         "assemble and factorize the influence matrix every this many solves and "
+                         "reuse the last LU in between (1 = every solve, exact)",
+                         causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
 
     def initialize_model(self):
-        case = self.case()
-        if hasattr(case, "lattice"):
-            self.model = case.lattice()
-        else:
-            from memwing.vortex_lattice import VortexLattice as Lattice
+        from memwing.vortex_lattice import VortexLattice as Lattice
 
-            self.model = Lattice(self.nc, self.ns)
+        case = self.case()
+        self.model = Lattice(self.nc, self.ns)
         # moments about the undeformed root leading edge, whatever the deformation
         self.moment_point = self.model.reference(self.model.grid(case.mesh.nodes))["moment_point"]
 
     def step(self, current_time, step_size):
+        if self.refactor_interval < 1:
+            raise ValueError(f"refactor_interval must be >= 1, got {self.refactor_interval}")
+        reuse = 0 < self.solves_on_factorization < self.refactor_interval
         result = self.model.solve(self.positions(), self.speed(current_time, step_size),
                                   alpha=self.value("alpha"), rho=self.value("rho"),
                                   S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
-                                  moment_point=self.moment_point)
+                                  moment_point=self.moment_point, reuse_factorization=reuse)
+        self.solves_on_factorization = self.solves_on_factorization + 1 if reuse else 1
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):
             self.put(name, getattr(result, name))
+
+    def model_state(self):
+        return {"lattice": self.model.get_state(), "solves": self.solves_on_factorization}
+
+    def restore_model(self, state):
+        self.model.set_state(state["lattice"])
+        self.solves_on_factorization = int(state["solves"])

@@ -105,6 +105,9 @@ class LoadedFMU:
     def get_integer(self, name):
         return self.fmu.getInteger([self.variables[name].valueReference])[0]
 
+    def set_integer(self, name, value):
+        self.fmu.setInteger([self.variables[name].valueReference], [int(value)])
+
     def positions(self):
         return self._np.stack([self.get("x"), self.get("y"), self.get("z")], axis=1)
 

@@ -53,6 +53,7 @@ class Settings:
     structure_iterations: int = 1      # structure do_steps per lattice solve, implicit phase
     structure_tol: float | None = None  # stop them at R_U below this (default tol / 10)
     implicit_newton_relaxation: float | None = None  # set the structure's relaxation for the implicit phase
+    explicit_refactor_interval: int = 10  # aero FMU's refactor_interval in the explicit phase, if it has one
 
     @classmethod
     def for_case(cls, case, **changes) -> "Settings":
@@ -77,6 +78,9 @@ class Settings:
         w = self.implicit_newton_relaxation
         if w is not None and not (math.isfinite(w) and 0.0 < w <= 1.0):
             raise ValueError(f"implicit_newton_relaxation must lie in (0, 1], got {w!r}")
+        k = self.explicit_refactor_interval
+        if int(k) != k or k < 1:
+            raise ValueError(f"explicit_refactor_interval must be a positive integer, got {k!r}")
         acceleration.make(self.relaxation, self.omega)
 
 
@@ -184,12 +188,17 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
 
     advice = (f"take more velocity steps (now {settings.n_steps}) or relax more strongly "
               "(a smaller --newton-relaxation or --omega, or --relaxation aitken)")
+    reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
     try:
+        if reuses:
+            aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
         for k in range(1, settings.n_steps + 1):
             V = V_final * k / settings.n_steps
             candidate, coefficients = aero_solve(V)
             residual, counts = structure_iteration(candidate)
             record("explicit", k, 1, V, residual, None, coefficients, counts, None)
+        if reuses:
+            aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
         converged, it, candidate, coefficients = _implicit(settings, accelerate, aero_solve,
                                                           structure_iteration, record, state, V_final,
                                                           structure)

@@ -176,7 +176,8 @@ def couple_jacobi(S, A, t0, n, h=1.0):
 def test_state_round_trip_is_bit_identical(built, instances, serialize):
     aero = "VortexLattice" if HAVE_LATTICE else "UniformPressure"
     S = instances(built["sail"]["MembraneStructure"]).initialize()
-    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0})
+    reuse = {"refactor_interval": 2} if aero == "VortexLattice" else {}  # the stored LU is state too
+    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0, **reuse})
     couple_jacobi(S, A, 0.0, 3)
     states = [fmu.fmu.getFMUstate() for fmu in (S, A)]
     if serialize:

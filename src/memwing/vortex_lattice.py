@@ -211,6 +211,16 @@ class VortexLattice:
         _check_angle(alpha)
         self._factorize(self._geometry(positions, alpha))
 
+    def get_state(self) -> dict:
+        """The stored factorization (what a later reuse depends on), for checkpoints."""
+        if self._lu is None:
+            return {"lu": None, "piv": None}
+        return {"lu": self._lu[0].copy(), "piv": self._lu[1].copy()}
+
+    def set_state(self, state: dict) -> None:
+        no_lu = state["lu"] is None
+        self._lu = None if no_lu else (np.array(state["lu"]), np.array(state["piv"]))
+
     def _factorize(self, geo: _Geometry):
         # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
         self._lu = scipy.linalg.lu_factor(self._ring_influence(geo).T, overwrite_a=True, check_finite=False)
