@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from build_fmus import parse_mesh
 from memwing import cases, vortex_lattice
 
 from . import report
@@ -58,16 +59,6 @@ class Progress:
     def close(self):
         if self.interactive:
             self.stream.write("\n")
-
-
-def parse_mesh(text: str) -> tuple[int, int]:
-    try:
-        nc, ns = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"mesh must look like NCxNS, e.g. 24x24, got {text!r}") from None
-    if nc < 1 or ns < 1:
-        raise argparse.ArgumentTypeError(f"mesh sizes must be positive, got {text!r}")
-    return nc, ns
 
 
 def settings_from(args, case) -> Settings:
@@ -113,7 +104,7 @@ def summary(case, result, wall):
         "time_split_s": {"aerodynamics": result.timings.aerodynamics,
                          "structure": result.timings.structure, "exchange": result.timings.exchange},
         "V_final": case.V_final, "q": case.q, "S_ref": case.S_ref, "c_ref": case.c_ref,
-        "span": case.span, "relaxation": None,
+        "span": case.span, "boundary_conditions": case.notes, "relaxation": None,
     }
 
 

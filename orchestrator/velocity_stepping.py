@@ -105,9 +105,6 @@ class CouplingResult:
     n_implicit_iterations: int = 0
     timings: Timings = field(default_factory=Timings)
 
-    def column(self, key):
-        return np.array([row[key] for row in self.history])
-
 
 def check_grids(structure, aero) -> tuple[int, int]:
     """The FMUs' (nc, ns); ValueError naming both if they differ."""

@@ -46,7 +46,6 @@ class Case:
     relaxation: str = "aitken"   # the master's accelerator of the implicit phase
     structure_iterations: int = 1  # structure Newton iterations per lattice solve (implicit phase)
     implicit_newton_relaxation: float | None = None  # Newton relaxation of the implicit phase
-    rigid: bool = False          # structure held fixed (the elliptic plates)
     notes: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -101,7 +100,7 @@ def elliptic(nc=8, ns=40, aspect_ratio=6.0, alpha_deg=1.0, nu=0.3, Pi1=10.0,
     span = math.pi * aspect_ratio / 4.0
     return Case("elliptic", meshes.ellipse(1.0, span, nc, ns, chordwise, "cosine"),
                 {"perimeter": "xyz"}, span=span, S_ref=math.pi * span / 4.0, c_ref=1.0, Pi1=Pi1,
-                alpha=math.radians(alpha_deg), nu=nu, n_steps=1, rigid=True,
+                alpha=math.radians(alpha_deg), nu=nu, n_steps=1,
                 notes=f"rigid flat plate, aspect ratio {aspect_ratio:g}",
                 extra={"aspect_ratio": aspect_ratio})
 
