@@ -65,14 +65,15 @@ def fmu_iterations(fmus, case, n_iter):
 
 def library_iterations(case, n_iter):
     m = case.membrane()
-    lattice = case.lattice() if hasattr(case, "lattice") else VortexLattice(case.mesh.nc, case.mesh.ns)
+    lattice = VortexLattice(case.mesh.nc, case.mesh.ns)
     moment_point = lattice.reference(lattice.grid(case.mesh.nodes))["moment_point"]
     t0 = time.perf_counter()
     for k in range(n_iter):
         positions = m.positions
         r = lattice.solve(np.ascontiguousarray(positions), case.V_final, alpha=case.alpha, rho=case.rho,
                           S_ref=case.S_ref, c_ref=case.c_ref, moment_point=moment_point)
-        m.newton_iteration(r.dp, prestrain=case.prestrain if m.iteration == 0 else 0.0, relaxation=1.0)
+        prestrain = (case.prestrain or m.scaled_prestrain(r.dp)) if m.iteration == 0 else 0.0
+        m.newton_iteration(r.dp, prestrain=prestrain, relaxation=1.0)
         m.counts()
     elapsed = time.perf_counter() - t0
     return elapsed / n_iter, m.positions
