@@ -8,6 +8,7 @@ Its master knows nothing of velocity stepping: the aero FMU's ramp_time ramps V_
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -21,16 +22,13 @@ import build_fmus  # noqa: E402
 from orchestrator import fmu as driver  # noqa: E402
 from orchestrator.fmu import LoadedFMU  # noqa: E402
 
-libcosim = pytest.importorskip("libcosimpy.CosimExecution")
-from libcosimpy.CosimLogging import CosimLogLevel, log_output_level  # noqa: E402
-from libcosimpy.CosimObserver import CosimObserver  # noqa: E402
+import libcosimpy.CosimExecution  # noqa: E402,F401  (the test extra installs it)
 
 # case -> (mesh, aero model, aero parameters, structure parameters, steps)
 SETUPS = {
     "square": ((6, 6), "UniformPressure", {"ramp_time": 10.0}, {"relaxation": 1.0}, 25),
-    # The 10x10 sail of the current library folds on its second iteration whenever the
-    # first loaded iteration sees less than the full speed, so its ramp is one step long.
-    "sail": ((10, 10), "VortexLattice", {"ramp_time": 1.0}, {"relaxation": 1.0}, 30),
+    # the sail ramps over 20 steps with every Newton increment relaxed by 0.3 (Eq. 2c)
+    "sail": ((10, 10), "VortexLattice", {"ramp_time": 20.0}, {"relaxation": 0.3}, 40),
 }
 STEP = 1.0
 
@@ -47,26 +45,15 @@ def setup(request, tmp_path_factory):
                 steps=steps, fmus=fmus, ssp=ssp)
 
 
-def run_libcosim(ssp, steps, watch=("V_used",)):
-    """Run the SSP for ``steps`` fixed steps; returns the final structure outputs and, per
-    step, the aero values named in ``watch``."""
-    log_output_level(CosimLogLevel.ERROR)
-    ex = libcosim.CosimExecution.from_ssp_file(str(ssp), step_size=int(STEP * 1e9))
-    observer = CosimObserver.create_last_value()
-    ex.add_observer(observer)
-    s = ex.slave_index_from_instance_name("structure")
-    a = ex.slave_index_from_instance_name("aero")
-    refs = {i: {v.name.decode(): v.reference for v in ex.slave_variables(i)} for i in (s, a)}
-    history = []
-    for _ in range(steps):
-        assert ex.step(1), "libcosim step failed"
-        history.append([observer.last_real_values(a, [refs[a][w]])[0] for w in watch])
-    sr = refs[s]
-    n_nodes = sum(1 for name in sr if name.startswith("z["))
-    names = [f"{axis}[{k}]" for axis in "xyz" for k in range(1, n_nodes + 1)] + ["residual"]
-    values = np.array(observer.last_real_values(s, [sr[n] for n in names]))
-    iteration = observer.last_integer_values(s, [sr["iteration"]])[0]
-    return values, iteration, np.array(history)
+def run_libcosim(ssp, steps):
+    """Run the SSP for ``steps`` fixed steps in a separate process (tests/libcosim_runner.py);
+    returns the final structure outputs, its iteration count and the aero speed per step."""
+    out = Path(ssp).with_suffix(".npz")
+    run = subprocess.run([sys.executable, str(ROOT / "tests" / "libcosim_runner.py"), str(ssp), str(steps),
+                          str(out)], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    data = np.load(out)
+    return data["values"], int(data["iteration"]), data["speeds"][:, None]
 
 
 def run_fmpy_jacobi(fmus, aero, struct_par, aero_par, steps):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -18,10 +17,9 @@ from orchestrator import fmu as driver  # noqa: E402
 from orchestrator.fmu import FMUStepError, LoadedFMU  # noqa: E402
 from memwing import cases, membrane  # noqa: E402
 
-fmpy_validation = pytest.importorskip("fmpy.validation")
+from fmpy import validation as fmpy_validation  # noqa: E402
 
 MESHES = {"square": (6, 6), "elliptic": (4, 6), "rectangular": (4, 4), "sail": (10, 10)}
-HAVE_LATTICE = importlib.util.find_spec("memwing.vortex_lattice") is not None
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +147,6 @@ def test_uniform_pressure_scales_with_speed_and_ramps(built, instances):
     np.testing.assert_array_equal(A.get("dp"), 800.0)
 
 
-@pytest.mark.skipif(not HAVE_LATTICE, reason="memwing.vortex_lattice has not landed yet")
 def test_vortex_lattice_on_flat_sail_matches_library(built, instances):
     nc, ns = MESHES["sail"]
     case = cases.get("sail", nc=nc, ns=ns)
@@ -174,10 +171,10 @@ def couple_jacobi(S, A, t0, n, h=1.0):
 
 @pytest.mark.parametrize("serialize", [False, True], ids=["get-set", "serialize"])
 def test_state_round_trip_is_bit_identical(built, instances, serialize):
-    aero = "VortexLattice" if HAVE_LATTICE else "UniformPressure"
+    aero = "VortexLattice"
     S = instances(built["sail"]["MembraneStructure"]).initialize()
-    reuse = {"refactor_interval": 2} if aero == "VortexLattice" else {}  # the stored LU is state too
-    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0, **reuse})
+    # refactor_interval 2: the stored LU is part of the state too
+    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0, "refactor_interval": 2})
     couple_jacobi(S, A, 0.0, 3)
     states = [fmu.fmu.getFMUstate() for fmu in (S, A)]
     if serialize:
@@ -245,7 +242,6 @@ def test_non_finite_input_is_discarded_and_state_kept(built, instances):
     assert S.get_integer("iteration") == 1
 
 
-@pytest.mark.skipif(not HAVE_LATTICE, reason="memwing.vortex_lattice has not landed yet")
 def test_degenerate_panel_is_discarded_with_reason(built, instances):
     A = instances(built["square"]["VortexLattice"]).initialize()
     A.set("x", 0.0)                    # every node on one line: zero-area panels
