@@ -5,8 +5,14 @@
 Writes the structure's final x, y, z and residual, its iteration count and, per step, the
 aero FMU's V_used. Kept apart from the test process so that neither engine's native
 teardown can disturb the other.
+
+The process leaves with os._exit once the results are on disk: when libcosim unloads a
+pythonfmu binary, Python objects that binary made outlive it, and the interpreter's
+clean-up at exit then corrupted the heap now and then (glibc: "corrupted double-linked
+list"), after every result was right. docs/fmus.md tells hosts the same.
 """
 
+import os
 import sys
 
 import numpy as np
@@ -37,3 +43,6 @@ def main(ssp, steps, out):
 
 if __name__ == "__main__":
     main(sys.argv[1], int(sys.argv[2]), sys.argv[3])
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
