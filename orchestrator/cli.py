@@ -225,12 +225,19 @@ def print_summary(data, stream=sys.stdout):
                                for k in keys) + "\n")
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Show a default only where there is one (the case's defaults are named in the text)."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="memwing", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run one of the paper's cases through the FMUs",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help)
     r.add_argument("case", choices=sorted(cases.CASES), help="the configuration (paper Sec. III)")
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
     r.add_argument("--steps", type=int, help="explicit velocity steps (default: the case's, 200 for the wings)")
