@@ -95,19 +95,18 @@ def respond(e: np.ndarray, E: float, nu: float, consistent: bool = True,
     D[state == TAUT] = CT
     if slack_tangent:
         D[state == SLACK] = slack_tangent * CT
+    S = np.zeros_like(e)
+    S[state == TAUT] = e[state == TAUT] @ CT.T
     w = state == WRINKLED
     if np.any(w):
         th, p1, p2 = theta[w], e1[w], e2[w]
+        c, s = np.cos(th), np.sin(th)
+        a = np.stack([c * c, s * s, c * s], axis=-1)       # n (x) n in Voigt form
+        S[w] = E * p1[:, None] * a                         # Eq. 9a, equal to C_W e
         if consistent:
-            c, s = np.cos(th), np.sin(th)
-            a = np.stack([c * c, s * s, c * s], axis=-1)
             b = np.stack([-c * s, s * c, 0.5 * (c * c - s * s)], axis=-1)
             ratio = (2.0 * E * p1 / (p1 - p2))[:, None, None]
             D[w] = E * a[:, :, None] * a[:, None, :] + ratio * b[:, :, None] * b[:, None, :]
         else:
             D[w] = wrinkled_matrix(th, E)
-    S = np.zeros_like(e)
-    S[state == TAUT] = e[state == TAUT] @ CT.T
-    if np.any(w):
-        S[w] = np.einsum("nij,nj->ni", wrinkled_matrix(theta[w], E), e[w])
     return Response(S, D, state)
