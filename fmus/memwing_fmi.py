@@ -214,17 +214,19 @@ class BufferedSlave(Fmi2Slave):
 
     # ----------------------------------------------------------- fast accessors
     def _real_index(self, vrs):
+        """Buffer positions of value references; -1 (logged at fmi2Error) for those that do
+        not exist or are not Real. Never raises: an exception escaping into pythonfmu 0.7's
+        accessors becomes fmi2Fatal and corrupted the host interpreter (a later garbage
+        collection segfaulted)."""
         vrs = np.fromiter(vrs, dtype=np.int64, count=len(vrs))  # faster than asarray on lists
         table = self._vr_table
-        if vrs.size and (vrs.min() < 0 or vrs.max() >= table.size):
-            bad = vrs[(vrs < 0) | (vrs >= table.size)].tolist()
-            self.log(f"value references {bad} do not exist", Fmi2Status.error)
-            raise IndexError(f"{self.modelName}: value references {bad} do not exist")
-        idx = table[vrs]
-        if idx.size and idx.min() < 0:
-            bad = vrs[idx < 0].tolist()
-            self.log(f"value references {bad} are not Real variables", Fmi2Status.error)
-            raise TypeError(f"{self.modelName}: value references {bad} are not Real variables")
+        idx = np.full(vrs.size, -1, dtype=np.int64)
+        known = (vrs >= 0) & (vrs < table.size)
+        idx[known] = table[vrs[known]]
+        if (idx < 0).any():
+            missing, not_real = vrs[~known].tolist(), vrs[known & (idx < 0)].tolist()
+            self.log(f"a master asked for value references that do not exist {missing} or are "
+                     f"not Real variables {not_real}: ignored (NaN when read)", Fmi2Status.error)
         return idx
 
     @property
@@ -235,11 +237,14 @@ class BufferedSlave(Fmi2Slave):
         return table
 
     def get_real(self, vrs):
-        return self._buf[self._real_index(vrs)].tolist()
+        idx = self._real_index(vrs)
+        return np.where(idx >= 0, self._buf[np.maximum(idx, 0)], np.nan).tolist()
 
     def set_real(self, vrs, values):
         idx = self._real_index(vrs)
         values = np.fromiter(values, dtype=float, count=len(values))
+        keep = idx >= 0
+        vrs, idx, values = [vr for vr, k in zip(vrs, keep) if k], idx[keep], values[keep]
         if self._frozen is not None:
             frozen = self._frozen[idx]
             if frozen.any():

@@ -313,10 +313,15 @@ def test_reset_gives_a_fresh_instance(built, instances):
 
 
 def test_master_programming_error_is_explained(built, instances):
-    from fmpy.fmi1 import FMICallException
+    """A wrong value reference is logged at fmi2Error and ignored (NaN when read): an
+    exception raised into pythonfmu's accessors would be fmi2Fatal and corrupted the host
+    interpreter, whose next garbage collection crashed."""
+    import gc
 
     S = instances(built["square"]["MembraneStructure"]).initialize()
-    with pytest.raises(FMICallException):
-        S.fmu.getReal([S.variables["n_taut"].valueReference])     # an Integer, asked as Real
-    assert any("not Real variables" in text for text in errors(S))
+    vr = S.variables["n_taut"].valueReference                     # an Integer, asked as Real
+    assert np.isnan(S.fmu.getReal([vr])[0])
+    S.fmu.setReal([vr, 10**6], [1.0, 2.0])                        # not Real, and not existing
+    assert any("not Real variables" in text and "do not exist" in text for text in errors(S))
+    gc.collect()
     assert S.get_integer("iteration") == 0                         # the host lives on
