@@ -115,10 +115,16 @@ def strain_matrix(F: np.ndarray, geo: Geometry) -> np.ndarray:
     return B.reshape(F.shape[:2] + (3, 12))
 
 
-def internal_force(B: np.ndarray, S: np.ndarray, geo: Geometry) -> np.ndarray:
-    """F = int B_L^T S dV (Eq. A2c), (ne, 12)."""
-    ne = B.shape[0]
-    return ((S * geo.dV[..., None]).reshape(ne, 1, -1) @ B.reshape(ne, -1, 12))[:, 0]
+def stress_matrix(S: np.ndarray) -> np.ndarray:
+    """The 2 x 2 tensor of Voigt stresses S (..., 3): shape (..., 2, 2)."""
+    return np.stack([S[..., 0], S[..., 2], S[..., 2], S[..., 1]], axis=-1).reshape(S.shape[:-1] + (2, 2))
+
+
+def internal_force(F: np.ndarray, S: np.ndarray, geo: Geometry) -> np.ndarray:
+    """F = int B_L^T S dV (Eq. A2c), (ne, 12), evaluated as int dN_ka (F S)_ia dV: row
+    (k, i) of B_L^T S is dN_ka F_ib S_ba (Eq. A4a-d), without forming B_L."""
+    P = (F @ stress_matrix(S)) * geo.dV[..., None, None]            # (ne, 9, 3, 2)
+    return np.einsum("egka,egia->eki", geo.dN, P, optimize=True).reshape(-1, 12)
 
 
 def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarray:
@@ -131,8 +137,7 @@ def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarra
 def geometric_stiffness(S: np.ndarray, geo: Geometry) -> np.ndarray:
     """K_NL = int B_NL^T S B_NL dV (Eq. A2b, A3a, A4e), (ne, 12, 12)."""
     ne = S.shape[0]
-    Smat = np.stack([S[..., 0], S[..., 2], S[..., 2], S[..., 1]], axis=-1).reshape(S.shape[:2] + (2, 2))
-    G = np.einsum("egka,egla->ekl", (geo.dN @ Smat) * geo.dV[..., None, None], geo.dN, optimize=True)
+    G = np.einsum("egka,egla->ekl", (geo.dN @ stress_matrix(S)) * geo.dV[..., None, None], geo.dN, optimize=True)
     K = np.zeros((ne, 4, 3, 4, 3))
     for i in range(3):  # B_NL^T S B_NL repeats G on each displacement component
         K[:, :, i, :, i] = G
@@ -319,10 +324,9 @@ class Membrane:
 
     def internal_force(self, u=None) -> np.ndarray:
         """Assembled internal force F on the free DOFs at displacement u (Eq. A2c)."""
-        x = self._element_positions(u)
-        F = deformation_gradient(x, self.geometry)
+        F = deformation_gradient(self._element_positions(u), self.geometry)
         S = wrinkle.respond(green_strain(F, self.geometry), self.E, self.nu, self.consistent).stress
-        return self.assemble_vector(internal_force(strain_matrix(F, self.geometry), S, self.geometry))
+        return self.assemble_vector(internal_force(F, S, self.geometry))
 
     def load(self, dp, u=None) -> np.ndarray:
         """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
@@ -349,7 +353,7 @@ class Membrane:
         Ke = material_stiffness(B, resp_k.tangent, self.geometry) + geometric_stiffness(resp_k.stress, self.geometry)
         if self.load_stiffness:
             Ke -= pressure_stiffness(x, dp)
-        rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(B, resp.stress, self.geometry))
+        rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
         return self.assemble_matrix(Ke), rhs
 
     def _solve(self, K: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
@@ -365,7 +369,8 @@ class Membrane:
         Kc = K.tocsc()
         try:
             for threshold in (1e-3, 1.0):
-                U = spla.splu(Kc, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=threshold).solve(rhs)
+                U = spla.splu(Kc, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=threshold,
+                              options={"SymmetricMode": True}).solve(rhs)
                 if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
                     break
         except RuntimeError as exc:
