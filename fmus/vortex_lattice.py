@@ -47,7 +47,8 @@ class VortexLattice(AeroSlave):
         result = self.model.solve(self.positions(), self.speed(current_time, step_size),
                                   alpha=self.value("alpha"), rho=self.value("rho"),
                                   S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
-                                  moment_point=self.moment_point, reuse_factorization=reuse)
+                                  moment_point=self.moment_point, reuse_factorization=reuse,
+                                  prepare_reuse=self.refactor_interval > 1)
         self.solves_on_factorization = self.solves_on_factorization + 1 if reuse else 1
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):

@@ -5,7 +5,7 @@ import pytest
 
 from memwing import mesh
 from memwing.biot_savart import Filaments
-from memwing.vortex_lattice import VortexLattice, chordwise_loading, spanwise_loading
+from memwing.vortex_lattice import VELOCITY_POINTS, VortexLattice, chordwise_loading, spanwise_loading
 
 ALPHA = np.radians(1.0)
 
@@ -63,7 +63,7 @@ def test_kernel_matches_textbook_biot_savart(step):
     n = rng.normal(size=(6, 3))
     n /= np.linalg.norm(n, axis=1)[:, None]
     got = {}
-    fil.normal_wash(p, n, lambda r, *w: got.setdefault(r.start, [np.copy(v).reshape(len(v), -1) for v in w]))
+    fil.normal_wash(p, n, lambda r, d, *w: got.setdefault(r.start, [np.copy(v).reshape(len(v), -1) for v in w]))
     wash = np.concatenate([np.concatenate(got[k], axis=1) for k in sorted(got)])
     assert np.allclose(wash, np.einsum("psk,pk->ps", direct_segment(p, a, b), n), rtol=0, atol=1e-9)
 
@@ -103,7 +103,7 @@ def test_kernel_is_invariant_under_rotation_and_translation():
 
     def wash(x, u, p, n):
         got = []
-        Filaments(x, u, core=1e-6).normal_wash(p, n, lambda r, *w: got.extend(np.ravel(v) for v in w))
+        Filaments(x, u, core=1e-6).normal_wash(p, n, lambda r, d, *w: got.extend(np.ravel(v) for v in w))
         return np.concatenate(got)
 
     assert np.allclose(wash(x @ R.T + shift, R @ u, p @ R.T + shift, n @ R.T), wash(x, u, p, n),
@@ -277,6 +277,34 @@ def test_factorization_reuse():
     assert abs(reused.CL - fresh.CL) < 0.1 * abs(fresh.CL - flat_cl)
     same = lattice.solve(flat.nodes, 10.0, ALPHA, reuse_factorization=True)
     assert same.CL == pytest.approx(flat_cl, rel=1e-12)
+
+
+@pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
+def test_prepared_reuse_takes_the_force_velocity_from_the_stored_matrix(velocity_at):
+    flat = mesh.rectangle(1.0, 5.0, 6, 16)
+    lattice = VortexLattice(6, 16, velocity_at=velocity_at)
+    exact = lattice.solve(flat.nodes, 10.0, ALPHA, prepare_reuse=True)
+    same = lattice.solve(flat.nodes, 10.0, ALPHA, reuse_factorization=True)
+    scale = np.abs(exact.velocity).max()
+    np.testing.assert_allclose(same.velocity, exact.velocity, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(same.dp, exact.dp, rtol=0, atol=1e-12 * np.abs(exact.dp).max())
+    assert same.CM_le == pytest.approx(exact.CM_le, rel=1e-12)
+    state = lattice.get_state()
+    # on a bent geometry the reuse error vanishes (at least) linearly with the change of shape
+    errors = []
+    for amplitude in (0.01, 0.005):
+        bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: amplitude * np.sin(np.pi * t))
+        lattice.set_state(state)
+        reused = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+        fresh = VortexLattice(6, 16, velocity_at=velocity_at).solve(bent.nodes, 10.0, ALPHA)
+        errors.append(np.abs(reused.dp - fresh.dp).max() / np.abs(fresh.dp).max())
+    assert errors[0] / errors[1] > 1.8
+    assert errors[0] < 0.1
+    # the matrix is part of the state: a restored lattice reuses it again
+    lattice.set_state(state)
+    again = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+    np.testing.assert_array_equal(again.dp, reused.dp)
+    assert VortexLattice(6, 16).get_state()["velocity"] is None
 
 
 def test_spanwise_and_chordwise_loading():

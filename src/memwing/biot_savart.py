@@ -143,24 +143,28 @@ class Filaments:
         return kernels, free
 
     def normal_wash(self, p, n, combine):
-        """v . n per unit strength at points p (M, 3) with unit normals n (M, 3).
+        """v . n per unit strength at points p (M, 3) along unit vectors n: (M, 3), or
+        (D, M, 3) for D directions at each point, which share one kernel evaluation.
 
-        For each row block, ``combine(rows, along, across, legs)`` receives the normal
-        velocities of every along (m, A-1, B) and across segment (m, A/step, B-1) and every
-        leg (m, B); the arrays are reused after it returns."""
+        For each row block and direction d, ``combine(rows, d, along, across, legs)``
+        receives the velocities along n[d] of every along (m, A-1, B) and across segment
+        (m, A/step, B-1) and every leg (m, B); the arrays are reused after it returns."""
         p = np.asarray(p, dtype=float) - self.origin
+        n = np.asarray(n, dtype=float)
+        n = n[None] if n.ndim == 2 else n
         n_a, n_b = self.shape
 
         def block(r, work):
-            pr, nr = p[r], n[r]
+            pr, m = p[r], len(p[r])
             (k_along, k_across, k_leg), free = self._kernels(pr, work)
-            left = np.column_stack([np.cross(nr, pr), nr])
-            for k, seg, out in ((k_along, self._along, free[0]), (k_across, self._across, free[1])):
-                k *= self._matmul(left, seg.cross6, out)
-            w = np.cross(nr, self.u) / FOUR_PI  # (u x r).n = (n x u).(p - c)
-            k_leg *= np.einsum("ij,ij->i", w, pr)[:, None] - w @ self._legs.T
-            m = len(pr)
-            combine(r, k_along.reshape(m, n_a - 1, n_b), k_across.reshape(m, -1, n_b - 1), k_leg)
+            for d, nr in enumerate(n[:, r]):
+                left = np.column_stack([np.cross(nr, pr), nr])
+                washes = []
+                for k, seg, out in ((k_along, self._along, free[0]), (k_across, self._across, free[1])):
+                    washes.append(np.multiply(self._matmul(left, seg.cross6, out), k, out=out))
+                w = np.cross(nr, self.u) / FOUR_PI  # (u x r).n = (n x u).(p - c)
+                leg = k_leg * (np.einsum("ij,ij->i", w, pr)[:, None] - w @ self._legs.T)
+                combine(r, d, washes[0].reshape(m, n_a - 1, n_b), washes[1].reshape(m, -1, n_b - 1), leg)
 
         self._blocks(len(p), block)
 

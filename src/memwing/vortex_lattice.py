@@ -119,6 +119,7 @@ class VortexLattice:
         self.chunk_bytes = int(chunk_bytes)
         self.workers = workers
         self._lu = None
+        self._velocity = None
 
     @property
     def n_panels(self) -> int:
@@ -171,25 +172,47 @@ class VortexLattice:
         """Panel p = j*nc + i of each ring-system index q = i*ns + j."""
         return np.arange(self.n_panels).reshape(self.ns, self.nc).T.ravel()
 
-    def _ring_influence(self, geo: _Geometry) -> np.ndarray:
-        nc, ns, n_p = self.nc, self.ns, self.n_panels
-        a = np.empty((n_p, n_p))
+    def _ring_wash(self, geo: _Geometry, points, directions, own_bound=None) -> np.ndarray:
+        """(D, M, Np): velocity along ``directions`` (D, M, 3) at ``points`` (M, 3) per unit
+        ring circulation, columns in ring order q. ``own_bound[m]`` = (i, j) of a bound
+        segment that point m lies on, left out (its velocity there is zero)."""
+        nc, ns = self.nc, self.ns
+        a = np.empty((len(directions), len(points), self.n_panels))
 
-        def combine(r, side, bound, leg):
+        def combine(r, d, side, bound, leg):
             # side (m, 2nc-1, ns+1), bound (m, nc, ns), leg (m, ns+1): the pieces from Q_i to
             # Q_{i+1} on each line, and from Q_{nc-1} to infinity
+            if own_bound is not None:
+                bound[np.arange(len(bound)), own_bound[r, 0], own_bound[r, 1]] = 0.0
             pieces = np.empty((len(bound), nc, ns + 1))
             np.add(side[:, 0:-1:2], side[:, 1::2], out=pieces[:, :-1])
             np.add(side[:, -1], leg, out=pieces[:, -1])
             # ring (i, j): out along line j+1, bound i+1 reversed, back along line j, bound i
-            out = a[r].reshape(-1, nc, ns)
+            out = a[d, r].reshape(-1, nc, ns)
             np.subtract(pieces[:, :, 1:], pieces[:, :, :-1], out=out)
             out += bound
             out[:, :-1] -= bound[:, 1:]
 
-        order = self._ring_order()
-        geo.filaments.normal_wash(geo.control_points[order], geo.normals[order], combine)
+        geo.filaments.normal_wash(points, directions, combine)
         return a
+
+    def _ring_influence(self, geo: _Geometry) -> np.ndarray:
+        order = self._ring_order()
+        return self._ring_wash(geo, geo.control_points[order], geo.normals[None, order])[0]
+
+    def _force_points(self, geo: _Geometry):
+        """Where Eq. 10b takes the velocity, and the bound segment (i, j) each lies on."""
+        if self.velocity_at == "control_point":
+            return geo.control_points, None
+        p = np.arange(self.n_panels)  # panel p = j*nc + i lies on bound segment (i, j)
+        return (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3), np.column_stack([p % self.nc, p // self.nc])
+
+    def _velocity_matrix(self, geo: _Geometry) -> np.ndarray:
+        """(3 Np, Np): the induced velocity components (rows c*Np + p) at the force points
+        per unit ring circulation (columns in ring order q)."""
+        points, own = self._force_points(geo)
+        axes = np.broadcast_to(np.eye(3)[:, None], (3,) + points.shape)
+        return self._ring_wash(geo, points, axes, own).reshape(-1, self.n_panels)
 
     def system_matrix(self, positions, alpha: float) -> np.ndarray:
         """The matrix :meth:`solve` factors: Eq. 10a in vortex-ring form, order q = i*ns + j."""
@@ -205,34 +228,38 @@ class VortexLattice:
         back = np.argsort(self._ring_order())
         return horseshoes[np.ix_(back, back)]
 
-    def factorize(self, positions, alpha: float) -> None:
+    def factorize(self, positions, alpha: float, prepare_reuse: bool = False) -> None:
         """Assemble the system at these positions and store its LU for
-        ``solve(..., reuse_factorization=True)``."""
+        ``solve(..., reuse_factorization=True)`` (see :meth:`solve` for ``prepare_reuse``)."""
         _check_angle(alpha)
-        self._factorize(self._geometry(positions, alpha))
+        self._factorize(self._geometry(positions, alpha), prepare_reuse)
 
     def get_state(self) -> dict:
-        """The stored factorization (what a later reuse depends on), for checkpoints."""
-        if self._lu is None:
-            return {"lu": None, "piv": None}
-        return {"lu": self._lu[0].copy(), "piv": self._lu[1].copy()}
+        """The stored factorization and force-velocity matrix (what a later reuse depends
+        on), for checkpoints."""
+        copy = lambda a: None if a is None else a.copy()  # noqa: E731
+        lu, piv = self._lu if self._lu is not None else (None, None)
+        return {"lu": copy(lu), "piv": copy(piv), "velocity": copy(self._velocity)}
 
     def set_state(self, state: dict) -> None:
         no_lu = state["lu"] is None
         self._lu = None if no_lu else (np.array(state["lu"]), np.array(state["piv"]))
+        v = state.get("velocity")
+        self._velocity = None if no_lu or v is None else np.array(v)
 
-    def _factorize(self, geo: _Geometry):
+    def _factorize(self, geo: _Geometry, prepare_reuse: bool):
         # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
         self._lu = scipy.linalg.lu_factor(self._ring_influence(geo).T, overwrite_a=True, check_finite=False)
+        self._velocity = self._velocity_matrix(geo) if prepare_reuse else None
 
-    def _circulation(self, normals: np.ndarray, v_inf: np.ndarray) -> np.ndarray:
-        """gamma (Np,) in panel order from the stored LU and the right-hand side of Eq. 10a."""
+    def _circulation(self, normals: np.ndarray, v_inf: np.ndarray):
+        """Ring strengths (ring order q) from the stored LU and the right-hand side of
+        Eq. 10a, and the horseshoe circulations gamma (Np,) in panel order."""
         order = self._ring_order()
         rings = scipy.linalg.lu_solve(self._lu, -normals[order] @ v_inf, trans=1, check_finite=False)
-        rings = rings.reshape(self.nc, self.ns)
-        gamma = rings.copy()
-        gamma[1:] -= rings[:-1]
-        return gamma.T.ravel()
+        gamma = rings.reshape(self.nc, self.ns).copy()
+        gamma[1:] -= rings.reshape(self.nc, self.ns)[:-1]
+        return rings, gamma.T.ravel()
 
     # ------------------------------------------------------------------ Eq. 10b
     def _segment_strengths(self, gamma: np.ndarray):
@@ -249,14 +276,18 @@ class VortexLattice:
 
     def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
               S_ref: float | None = None, c_ref: float | None = None, moment_point=None,
-              reuse_factorization: bool = False) -> VortexLatticeResult:
+              reuse_factorization: bool = False, prepare_reuse: bool = False) -> VortexLatticeResult:
         """Circulations (Eq. 10a), panel forces and pressures (Eq. 10b) and coefficients.
 
         S_ref, c_ref and moment_point default to :meth:`reference` of these positions; pass
         the undeformed values when the geometry deforms. Each solve stores its LU; with
         ``reuse_factorization=True`` the stored LU (of an earlier, nearby geometry) is used
-        with this geometry's normals in the right-hand side and this geometry for the forces,
-        an approximation of first order in the change of geometry since the factorization.
+        with this geometry's normals in the right-hand side and this geometry's bound
+        segments for the forces, an approximation of first order in the change of geometry
+        since the factorization. ``prepare_reuse=True`` also stores, with a new LU, the
+        induced velocity at the force points per unit circulation (3 Np^2 numbers, about three
+        times the cost of the system matrix); reuse solves then take the velocity of Eq. 10b
+        from it (the same first-order approximation) instead of evaluating Biot–Savart again.
         """
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         _check_angle(alpha)
@@ -265,20 +296,20 @@ class VortexLattice:
         S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
         c_ref = ref["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
         moment_point = ref["moment_point"] if moment_point is None else np.asarray(moment_point, float)
-        if not reuse_factorization or self._lu is None:
-            self._factorize(geo)
+        reuse = reuse_factorization and self._lu is not None
+        if not reuse:
+            self._factorize(geo, prepare_reuse)
         v_inf = V_inf * freestream_direction(alpha)
-        gamma = self._circulation(geo.normals, v_inf)
+        rings, gamma = self._circulation(geo.normals, v_inf)
 
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
-        strengths = self._segment_strengths(gamma)
-        if self.velocity_at == "midpoint":
-            p = np.arange(self.n_panels)  # panel (i, j) lies on its bound segment, across i*ns + j
-            own = (p % self.nc) * self.ns + p // self.nc
-            v = v_inf + geo.filaments.velocity(mid, *strengths, on_across=own)
+        points, own = self._force_points(geo)
+        if reuse and self._velocity is not None:
+            v = v_inf + (self._velocity @ rings).reshape(3, -1).T
         else:
-            v = v_inf + geo.filaments.velocity(geo.control_points, *strengths)
+            on_across = None if own is None else own[:, 0] * self.ns + own[:, 1]
+            v = v_inf + geo.filaments.velocity(points, *self._segment_strengths(gamma), on_across=on_across)
         forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
         dp = np.einsum("ij,ij->i", forces, geo.normals) / geo.areas
 
