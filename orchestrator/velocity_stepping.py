@@ -12,7 +12,9 @@ The loop follows the shape of a preCICE coupling loop, with the FMUs as particip
   equilibrium with the pressures it was sent, so the exchange is a function dp -> dp_aero
   that a quasi-Newton accelerator (IQN-ILS) can solve. The R_U of the first of those
   iterations, taken from the equilibrium with the previous pressures, is the one recorded
-  and tested. A constant (or Aitken's scalar) relaxation cannot converge when the
+  and tested. Iteration 0 brings the shape the explicit phase leaves (which lags behind its
+  pressures) into that equilibrium first, so that every residual the accelerator sees is
+  one of that map. A constant (or Aitken's scalar) relaxation cannot converge when the
   Jacobian of that map has an eigenvalue with real part > 1 (the 24x24 sail).
 
 Pseudo-time advances by 1 per exchange (FMI needs a positive step size). The master
@@ -198,7 +200,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
         converged, it, candidate, coefficients = _implicit(settings, accelerate, aero_solve,
                                                           structure_iteration, record, state, V_final,
-                                                          structure)
+                                                          structure, coefficients)
     except CouplingError as exc:
         last = history[-1] if history else {"phase": "explicit", "step": 0, "iteration": 0}
         raise CouplingError(f"{exc} (after {last['phase']} step {last['step']}, iteration "
@@ -209,23 +211,35 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
 
 
 def _implicit(settings, accelerate, aero_solve, structure_iteration, record, state, V_final,
-              structure):
+              structure, coefficients):
     """Iterations at V_final with the accelerator until R_U and the interface converge."""
     accelerate.reset()
     if settings.implicit_newton_relaxation is not None:
         structure.set("relaxation", settings.implicit_newton_relaxation)
     structure_tol = settings.tol / 10 if settings.structure_tol is None else settings.structure_tol
+
+    def equilibrium(dp):
+        """Structure iterations with dp until R_U < structure_tol (at most structure_iterations);
+        the R_U of the first, the wrinkle counts of the last and the number taken."""
+        residual, counts = structure_iteration(dp)
+        steps, last = 1, residual
+        while steps < settings.structure_iterations and last >= structure_tol:
+            last, counts = structure_iteration(dp)
+            steps += 1
+        return residual, counts, steps
+
+    if settings.structure_iterations > 1:
+        # Iteration 0: the explicit phase leaves the shape lagging behind its pressures.
+        # Bring it into equilibrium with them first, so that the accelerator's first residual,
+        # and every secant pair after it, belongs to the map dp -> dp_aero it solves.
+        residual, counts, steps = equilibrium(state["dp"])
+        record("implicit", settings.n_steps, 0, V_final, residual, None, coefficients, counts, None, steps)
     converged, best = False, math.inf
     for it in range(1, settings.max_iterations + 1):
         candidate, coefficients = aero_solve(V_final)
         r = candidate - state["dp"]
         interface = float(np.linalg.norm(r) / max(np.linalg.norm(candidate), 1e-300))
-        sent = accelerate(state["dp"], candidate)
-        residual, counts = structure_iteration(sent)
-        steps, last = 1, residual
-        while steps < settings.structure_iterations and last >= structure_tol:
-            last, counts = structure_iteration(sent)
-            steps += 1
+        residual, counts, steps = equilibrium(accelerate(state["dp"], candidate))
         record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
                getattr(accelerate, "last_omega", accelerate.omega), steps)
         best = min(best, residual)

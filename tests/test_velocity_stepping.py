@@ -85,6 +85,13 @@ def test_sail_schemes_agree_10x10(fmu_root):
         implicit_newton_relaxation=case.newton_relaxation))[1]
     assert default.converged and plain.converged
     print(f"implicit iterations: default {default.n_implicit_iterations}, plain {plain.n_implicit_iterations}")
+    # iteration 0 brings the explicit phase's shape into equilibrium with its pressures
+    # before IQN-ILS starts; without it the first secant pair is of another map and this
+    # case took 285 iterations (17 with it)
+    zero = next(row for row in default.history if row["phase"] == "implicit")
+    assert zero["iteration"] == 0 and zero["interface_residual"] is None
+    assert 1 < zero["structure_steps"] < case.structure_iterations
+    assert default.n_implicit_iterations <= 30
     for key in ("CL", "CDi", "CM_le"):
         assert default.coefficients[key] == pytest.approx(plain.coefficients[key], abs=1e-6)
 
