@@ -1,7 +1,11 @@
 """End-to-end wall time of a coupled case through the FMUs, split into aerodynamics,
 structure and exchange (issue goal: the 24 x 24 sail under 5 s on 2 cores).
 
-    python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 200] [--max-iterations 300]
+    python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 200]
+        [--max-iterations 300] [--explicit-refactor-interval 10] [--blas-threads 1]
+
+Besides the split it counts the structure's Newton iterations and the lattice solves.
+The machine's speed drifts (a shared VM): compare configurations in interleaved runs.
 """
 
 import argparse
@@ -24,6 +28,7 @@ def main():
     ap.add_argument("--max-iterations", type=int, default=300)
     ap.add_argument("--fmu-dir", default=None)
     ap.add_argument("--blas-threads", type=int, default=1)
+    ap.add_argument("--explicit-refactor-interval", type=int, default=None)
     args = ap.parse_args()
     nc, ns = args.mesh
     case = cases.get(args.case, nc=nc, ns=ns)
@@ -34,7 +39,8 @@ def main():
     structure = load(paths["MembraneStructure"], {"relaxation": case.newton_relaxation})
     aero = load(paths[case.aero], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref}
                 if case.aero == "VortexLattice" else {})
-    settings = Settings.for_case(case, n_steps=args.steps, max_iterations=args.max_iterations)
+    settings = Settings.for_case(case, n_steps=args.steps, max_iterations=args.max_iterations,
+                                 explicit_refactor_interval=args.explicit_refactor_interval)
     try:
         t0 = time.perf_counter()
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):
@@ -55,6 +61,10 @@ def main():
         print(f"  {name:<11} {v:8.3f} s   ({100 * v / wall:4.1f} %, {1e3 * v / n:.2f} ms per exchange)")
     other = wall - t.aerodynamics - t.structure - t.exchange
     print(f"  master      {other:8.3f} s   ({100 * other / wall:4.1f} %)")
+    newton = sum(row["structure_steps"] for row in result.history)
+    print(f"  structure: {newton} Newton iterations ({1e3 * t.structure / newton:.1f} ms each); "
+          f"lattice: {settings.n_steps} explicit solves (one in {settings.explicit_refactor_interval} "
+          f"factorized), {result.n_implicit_iterations} exact ones at V_final")
 
 
 if __name__ == "__main__":
