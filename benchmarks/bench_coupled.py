@@ -2,7 +2,7 @@
 structure and exchange (issue goal: the 24 x 24 sail under 5 s on 2 cores).
 
     python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 200]
-        [--max-iterations 300] [--explicit-refactor-interval 10] [--blas-threads 1]
+        [--max-iterations 300] [--explicit-refactor-interval 20] [--blas-threads 1]
 
 Besides the split it counts the structure's Newton iterations and the lattice solves.
 The machine's speed drifts (a shared VM): compare configurations in interleaved runs.

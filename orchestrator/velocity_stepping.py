@@ -55,7 +55,7 @@ class Settings:
     structure_iterations: int = 1      # structure do_steps per lattice solve, implicit phase
     structure_tol: float | None = None  # stop them at R_U below this (default tol / 10)
     implicit_newton_relaxation: float | None = None  # set the structure's relaxation for the implicit phase
-    explicit_refactor_interval: int = 10  # aero FMU's refactor_interval in the explicit phase, if it has one
+    explicit_refactor_interval: int = 20  # aero FMU's refactor_interval in the explicit phase, if it has one
 
     @classmethod
     def for_case(cls, case, **changes) -> "Settings":
