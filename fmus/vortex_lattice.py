@@ -7,6 +7,11 @@ jumps and the coefficients CL, CDi and CM_le.
 
 from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
 
+# With refactor_interval > 1 each factorization also stores the force-point velocity matrix
+# (3 Np^2 doubles) for the reuse solves, up to this size (Np <= 6689 panels); larger lattices
+# evaluate Biot-Savart at every reuse solve instead.
+VELOCITY_MATRIX_BYTES = 2**30
+
 
 class VortexLattice(AeroSlave):
     description = "memwing vortex lattice: one lattice solve per step"
@@ -48,7 +53,8 @@ class VortexLattice(AeroSlave):
                                   alpha=self.value("alpha"), rho=self.value("rho"),
                                   S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
                                   moment_point=self.moment_point, reuse_factorization=reuse,
-                                  prepare_reuse=self.refactor_interval > 1)
+                                  prepare_reuse=self.refactor_interval > 1 and
+                                  24 * self.n_panels**2 <= VELOCITY_MATRIX_BYTES)
         self.solves_on_factorization = self.solves_on_factorization + 1 if reuse else 1
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):
