@@ -266,9 +266,14 @@ def test_unconstrained_and_singular_systems_are_named():
     with pytest.raises(ValueError, match="unconstrained.*z"):
         mb.Membrane(m, E, 0.3, D, {"perimeter": "xy"})
     M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
-    with pytest.raises(ValueError, match=r"singular system: no stiffness at node \d+ [xyz]"):
+    with pytest.raises(ValueError, match=r"singular system: no stiffness at node \d+ [xyz].*prestrain"):
         M.newton_iteration(1.0)  # flat and unstressed, no prestrain
     assert np.all(M.u == 0)
+    M.iteration = 1                # later on: shrunk in its plane, every point is slack
+    M.u = -0.1 * (m.nodes - m.nodes.mean(axis=0)) * np.array([1.0, 1.0, 0.0])
+    assert M.counts()[2] == 81
+    with pytest.raises(ValueError, match=r"no stiffness at node \d+ [xyz].*slack.*steps"):
+        M.newton_iteration(1.0)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])

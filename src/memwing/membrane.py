@@ -360,8 +360,10 @@ class Membrane:
         diag = np.abs(K.diagonal())
         dead = np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
         if dead.size:
-            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} "
-                             "(a flat, unstressed membrane needs the artificial prestrain)")
+            why = ("a flat, unstressed membrane needs the artificial prestrain" if self.iteration == 0
+                   else "all the material around it is slack; take more load or velocity steps, "
+                   "or relax the Newton increments more")
+            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} ({why})")
         # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K and a
         # weak diagonal-pivot threshold keep the fill low. In-plane and transverse
         # stiffnesses differ by orders of magnitude, so strict partial pivoting would wreck
