@@ -107,12 +107,7 @@ def strain_matrix(F: np.ndarray, geo: Geometry) -> np.ndarray:
     """B_L = B_L0 + B_L1 (Eq. A4a-d): d(Voigt strain)/d(nodal displacement), (ne, 9, 3, 12)."""
     d1, d2 = geo.dN[..., 0, None], geo.dN[..., 1, None]      # (ne, 9, 4, 1)
     F1, F2 = F[..., None, :, 0], F[..., None, :, 1]          # (ne, 9, 1, 3)
-    B = np.empty(F.shape[:2] + (3, 4, 3))
-    np.multiply(d1, F1, out=B[:, :, 0])
-    np.multiply(d2, F2, out=B[:, :, 1])
-    np.multiply(d1, F2, out=B[:, :, 2])
-    B[:, :, 2] += d2 * F1
-    return B.reshape(F.shape[:2] + (3, 12))
+    return np.stack([d1 * F1, d2 * F2, d1 * F2 + d2 * F1], axis=2).reshape(F.shape[:2] + (3, 12))
 
 
 def stress_matrix(S: np.ndarray) -> np.ndarray:
@@ -124,7 +119,7 @@ def internal_force(F: np.ndarray, S: np.ndarray, geo: Geometry) -> np.ndarray:
     """F = int B_L^T S dV (Eq. A2c), (ne, 12), evaluated as int dN_ka (F S)_ia dV: row
     (k, i) of B_L^T S is dN_ka F_ib S_ba (Eq. A4a-d), without forming B_L."""
     P = (F @ stress_matrix(S)) * geo.dV[..., None, None]            # (ne, 9, 3, 2)
-    return np.einsum("egka,egia->eki", geo.dN, P, optimize=True).reshape(-1, 12)
+    return (geo.dN_rows @ P.swapaxes(-1, -2).reshape(len(P), 18, 3)).reshape(-1, 12)
 
 
 def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarray:
@@ -137,11 +132,10 @@ def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarra
 def geometric_stiffness(S: np.ndarray, geo: Geometry) -> np.ndarray:
     """K_NL = int B_NL^T S B_NL dV (Eq. A2b, A3a, A4e), (ne, 12, 12)."""
     ne = S.shape[0]
-    G = np.einsum("egka,egla->ekl", (geo.dN @ stress_matrix(S)) * geo.dV[..., None, None], geo.dN, optimize=True)
-    K = np.zeros((ne, 4, 3, 4, 3))
-    for i in range(3):  # B_NL^T S B_NL repeats G on each displacement component
-        K[:, :, i, :, i] = G
-    return K.reshape(ne, 12, 12)
+    dNS = (geo.dN @ stress_matrix(S)) * geo.dV[..., None, None]        # (ne, 9, 4, 2)
+    G = dNS.swapaxes(1, 2).reshape(ne, 4, 18) @ geo.dN_rows.swapaxes(1, 2)
+    # B_NL^T S B_NL repeats G on each displacement component
+    return (G[:, :, None, :, None] * np.eye(3)[:, None, :]).reshape(ne, 12, 12)
 
 
 _DH_ROWS = DH_GAUSS.transpose(0, 2, 1).reshape(18, 4)
