@@ -65,6 +65,7 @@ class LoadedFMU:
                              modelIdentifier=self.description.coSimulation.modelIdentifier,
                              instanceName=name)
         self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+        _LIBRARIES.append(self.fmu.dll)
 
     def _log(self, status, text):
         self.messages.append((int(status), text))
@@ -132,18 +133,41 @@ class LoadedFMU:
         finally:
             self.fmu.fmi2FreeInstance(self.fmu.component)
             _LOG_TARGETS.pop(self.instance_name, None)
-            _KEPT_LIBRARIES.append(self.fmu.dll)
             _UNZIPPED.append(self.unzip_dir)
 
 
-_KEPT_LIBRARIES: list = []
+_LIBRARIES: list = []   # every FMU binary loaded in this process; none is ever unloaded
 _UNZIPPED: list = []
 
 
 @atexit.register
-def _remove_unzipped():
+def _at_exit():
+    release_pythonfmu_state(_LIBRARIES)
     for path in _UNZIPPED:
         shutil.rmtree(path, ignore_errors=True)
+
+
+def release_pythonfmu_state(libraries) -> int:
+    """Release the interpreter guard of each pythonfmu binary while the process is whole;
+    returns how many were released.
+
+    A pythonfmu 0.7 binary keeps its guard in a static ``std::shared_ptr``. At exit the
+    C++ runtime destroys that pointer, and afterwards the library's unload hook
+    (``finalizePythonInterpreter``) assigns ``nullptr`` to the destroyed pointer, which
+    releases its control block a second time: that decrements a word of a freed heap
+    chunk, glibc's free-list link when the chunk sits in a bin, and exit then aborts with
+    "corrupted double-linked list" (about one run of the 24 x 24 sail in four, with every
+    result already written). Calling the hook first leaves both teardown paths a null
+    pointer; the guard only matters to hosts that pythonfmu itself started Python in.
+    """
+    released = 0
+    for dll in libraries:
+        hook = getattr(dll, "finalizePythonInterpreter", None)
+        if hook is not None:
+            hook.restype = None
+            hook()
+            released += 1
+    return released
 
 
 def exchange(structure: LoadedFMU, aero: LoadedFMU):

@@ -325,3 +325,18 @@ def test_master_programming_error_is_explained(built, instances):
     assert any("not Real variables" in text and "do not exist" in text for text in errors(S))
     gc.collect()
     assert S.get_integer("iteration") == 0                         # the host lives on
+
+
+# ------------------------------------------------------------------ process teardown
+def test_pythonfmu_guard_is_released_before_exit_and_instances_keep_working(built, instances):
+    """pythonfmu 0.7 double-releases a static shared_ptr at exit (heap corruption, see
+    orchestrator.fmu.release_pythonfmu_state); the driver releases it first at exit. The
+    hook must exist in our binaries and be harmless to call, even twice and while an
+    instance is alive."""
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    assert S.fmu.dll in driver._LIBRARIES
+    assert driver.release_pythonfmu_state([S.fmu.dll, S.fmu.dll]) == 2
+    S.set("dp", np.full(S.refs("dp").size, 10.0))
+    S.step(0.0, 1.0)
+    assert S.get_integer("iteration") == 1 and not errors(S)
+    assert driver.release_pythonfmu_state([object()]) == 0   # not a pythonfmu binary
