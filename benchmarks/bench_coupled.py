@@ -62,9 +62,10 @@ def main():
     other = wall - t.aerodynamics - t.structure - t.exchange
     print(f"  master      {other:8.3f} s   ({100 * other / wall:4.1f} %)")
     newton = sum(row["structure_steps"] for row in result.history)
+    reuse = (f" (one in {settings.explicit_refactor_interval} factorized)"
+             if "refactor_interval" in aero.variables else "")
     print(f"  structure: {newton} Newton iterations ({1e3 * t.structure / newton:.1f} ms each); "
-          f"lattice: {settings.n_steps} explicit solves (one in {settings.explicit_refactor_interval} "
-          f"factorized), {result.n_implicit_iterations} exact ones at V_final")
+          f"aero: {settings.n_steps} explicit solves{reuse}, {result.n_implicit_iterations} at V_final")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ jumps and the coefficients CL, CDi and CM_le.
 from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
 
 # With refactor_interval > 1 each factorization also stores the force-point velocity matrix
-# (3 Np^2 doubles) for the reuse solves, up to this size (Np <= 6689 panels); larger lattices
+# (3 Np^2 doubles) for the reuse solves, up to this size (Np <= 6688 panels); larger lattices
 # evaluate Biot-Savart at every reuse solve instead.
 VELOCITY_MATRIX_BYTES = 2**30
 
@@ -48,13 +48,16 @@ class VortexLattice(AeroSlave):
     def step(self, current_time, step_size):
         if self.refactor_interval < 1:
             raise ValueError(f"refactor_interval must be >= 1, got {self.refactor_interval}")
-        reuse = 0 < self.solves_on_factorization < self.refactor_interval
+        prepare = self.refactor_interval > 1 and 24 * self.n_panels**2 <= VELOCITY_MATRIX_BYTES
+        # an LU stored without the matrix (the interval was 1 then) is not reused: it would
+        # cost a Biot-Savart evaluation per solve until the next factorization
+        reuse = (0 < self.solves_on_factorization < self.refactor_interval
+                 and (self.model.prepared or not prepare))
         result = self.model.solve(self.positions(), self.speed(current_time, step_size),
                                   alpha=self.value("alpha"), rho=self.value("rho"),
                                   S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
                                   moment_point=self.moment_point, reuse_factorization=reuse,
-                                  prepare_reuse=self.refactor_interval > 1 and
-                                  24 * self.n_panels**2 <= VELOCITY_MATRIX_BYTES)
+                                  prepare_reuse=prepare)
         self.solves_on_factorization = self.solves_on_factorization + 1 if reuse else 1
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):

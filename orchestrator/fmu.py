@@ -64,8 +64,8 @@ class LoadedFMU:
         self.fmu = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
                              modelIdentifier=self.description.coSimulation.modelIdentifier,
                              instanceName=name)
+        _LIBRARIES.append(self.fmu.dll)   # before instantiate: that makes pythonfmu's guard
         self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
-        _LIBRARIES.append(self.fmu.dll)
 
     def _log(self, status, text):
         self.messages.append((int(status), text))

@@ -232,7 +232,11 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
         # Iteration 0: the explicit phase leaves the shape lagging behind its pressures.
         # Bring it into equilibrium with them first, so that the accelerator's first residual,
         # and every secant pair after it, belongs to the map dp -> dp_aero it solves.
-        residual, counts, steps = equilibrium(state["dp"])
+        try:
+            residual, counts, steps = equilibrium(state["dp"])
+        except CouplingError as exc:
+            raise CouplingError(f"implicit iteration 0 (the structure brought into equilibrium "
+                                f"with the last explicit pressures): {exc}") from exc
         record("implicit", settings.n_steps, 0, V_final, residual, None, coefficients, counts, None, steps)
     converged, best = False, math.inf
     for it in range(1, settings.max_iterations + 1):

@@ -162,6 +162,30 @@ def test_vortex_lattice_on_flat_sail_matches_library(built, instances):
     assert ref.CL > 0.1
 
 
+def test_lattice_reuses_only_a_prepared_factorization(built, instances):
+    """An LU factorized while refactor_interval was 1 has no force-velocity matrix: after the
+    interval is raised the next solve factorizes afresh (exact), the one after it reuses."""
+    nc, ns = MESHES["sail"]
+    case = cases.get("sail", nc=nc, ns=ns)
+    lattice = library_lattice(case)
+    A = instances(built["sail"]["VortexLattice"]).initialize()
+    shapes = [case.mesh.nodes + np.outer(case.mesh.nodes[:, 0] * (1 - case.mesh.nodes[:, 0]), [0, 0, a])
+              for a in (0.0, 0.05, 0.1)]
+    dps = []
+    for k, x in enumerate(shapes):
+        if k == 1:
+            A.set_integer("refactor_interval", 5)
+        for c, axis in enumerate("xyz"):
+            A.set(axis, x[:, c])
+        A.step(float(k), 1.0)
+        dps.append(A.get("dp"))
+    exact = [lattice.solve(x, case.V_final, alpha=case.alpha, rho=case.rho).dp for x in shapes]
+    scale = np.abs(exact[1]).max()
+    np.testing.assert_allclose(dps[1], exact[1], rtol=0, atol=1e-10 * scale)   # factorized
+    assert np.abs(dps[2] - exact[2]).max() > 1e-6 * scale                      # reused
+    assert not errors(A)
+
+
 # ------------------------------------------------------------------ FMU state
 def couple_jacobi(S, A, t0, n, h=1.0):
     for i in range(n):
@@ -331,8 +355,8 @@ def test_master_programming_error_is_explained(built, instances):
 def test_pythonfmu_guard_is_released_before_exit_and_instances_keep_working(built, instances):
     """pythonfmu 0.7 double-releases a static shared_ptr at exit (heap corruption, see
     orchestrator.fmu.release_pythonfmu_state); the driver releases it first at exit. The
-    hook must exist in our binaries and be harmless to call, even twice and while an
-    instance is alive."""
+    hook must exist in our binaries and, in a Python host, be harmless to call, even twice
+    and while an instance is alive."""
     S = instances(built["square"]["MembraneStructure"]).initialize()
     assert S.fmu.dll in driver._LIBRARIES
     assert driver.release_pythonfmu_state([S.fmu.dll, S.fmu.dll]) == 2

@@ -92,6 +92,7 @@ def test_sail_schemes_agree_10x10(fmu_root):
     assert zero["iteration"] == 0 and zero["interface_residual"] is None
     assert 1 < zero["structure_steps"] < case.structure_iterations
     assert default.n_implicit_iterations <= 30
+    assert all(row["iteration"] > 0 for row in plain.history)   # one Newton step per solve: none
     for key in ("CL", "CDi", "CM_le"):
         assert default.coefficients[key] == pytest.approx(plain.coefficients[key], abs=1e-6)
 

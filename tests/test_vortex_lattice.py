@@ -280,31 +280,55 @@ def test_factorization_reuse():
 
 
 @pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
-def test_prepared_reuse_takes_the_force_velocity_from_the_stored_matrix(velocity_at):
+def test_prepared_reuse_takes_the_force_velocity_from_the_stored_matrix(velocity_at, monkeypatch):
     flat = mesh.rectangle(1.0, 5.0, 6, 16)
     lattice = VortexLattice(6, 16, velocity_at=velocity_at)
     exact = lattice.solve(flat.nodes, 10.0, ALPHA, prepare_reuse=True)
+    assert lattice.prepared and lattice.get_state()["velocity"].shape == (3 * 96, 96)
+    state = lattice.get_state()
+
+    def no_biot_savart(*args, **kwargs):
+        raise AssertionError("a prepared reuse solve evaluated Biot-Savart")
+
+    monkeypatch.setattr(Filaments, "velocity", no_biot_savart)
     same = lattice.solve(flat.nodes, 10.0, ALPHA, reuse_factorization=True)
     scale = np.abs(exact.velocity).max()
     np.testing.assert_allclose(same.velocity, exact.velocity, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(same.dp, exact.dp, rtol=0, atol=1e-12 * np.abs(exact.dp).max())
     assert same.CM_le == pytest.approx(exact.CM_le, rel=1e-12)
-    state = lattice.get_state()
     # on a bent geometry the reuse error vanishes (at least) linearly with the change of shape
     errors = []
     for amplitude in (0.01, 0.005):
         bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: amplitude * np.sin(np.pi * t))
         lattice.set_state(state)
         reused = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+        monkeypatch.undo()
         fresh = VortexLattice(6, 16, velocity_at=velocity_at).solve(bent.nodes, 10.0, ALPHA)
+        monkeypatch.setattr(Filaments, "velocity", no_biot_savart)
         errors.append(np.abs(reused.dp - fresh.dp).max() / np.abs(fresh.dp).max())
     assert errors[0] / errors[1] > 1.8
-    assert errors[0] < 0.1
+    assert errors[0] < 2e-3       # 6e-4 (midpoint) and 7e-4 (control point) measured
     # the matrix is part of the state: a restored lattice reuses it again
     lattice.set_state(state)
     again = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
     np.testing.assert_array_equal(again.dp, reused.dp)
-    assert VortexLattice(6, 16).get_state()["velocity"] is None
+    # a new factorization without preparing drops the matrix
+    monkeypatch.undo()
+    lattice.solve(flat.nodes, 10.0, ALPHA)
+    assert not lattice.prepared and lattice.get_state()["velocity"] is None
+
+
+@pytest.mark.parametrize("nc, ns", [(1, 5), (5, 1), (3, 4)])
+@pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
+def test_velocity_matrix_matches_biot_savart_in_row_blocks(nc, ns, velocity_at):
+    """Single-strip and single-row lattices, several row blocks on two worker threads."""
+    x = mesh.rectangle(1.0, 2.0, nc, ns).nodes
+    x = x + 0.02 * np.random.default_rng(nc * 10 + ns).normal(size=x.shape)
+    lattice = VortexLattice(nc, ns, velocity_at=velocity_at, chunk_bytes=512, workers=2)
+    exact = lattice.solve(x, 10.0, ALPHA, prepare_reuse=True)
+    same = lattice.solve(x, 10.0, ALPHA, reuse_factorization=True)
+    scale = np.abs(exact.velocity).max()
+    np.testing.assert_allclose(same.velocity, exact.velocity, rtol=0, atol=1e-12 * scale)
 
 
 def test_spanwise_and_chordwise_loading():

@@ -358,10 +358,11 @@ class Membrane:
                    else "all the material around it is slack; take more load or velocity steps, "
                    "or relax the Newton increments more")
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} ({why})")
-        # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K and a
-        # weak diagonal-pivot threshold keep the fill low. In-plane and transverse
-        # stiffnesses differ by orders of magnitude, so strict partial pivoting would wreck
-        # the ordering; if the weak pivots lose accuracy, factorize again with full pivoting.
+        # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
+        # mode and a weak diagonal-pivot threshold keep the fill low. In-plane and transverse
+        # stiffnesses differ by orders of magnitude, so strict partial pivoting would wreck the
+        # ordering; if the weak pivots lose accuracy, factorize again with threshold 1 (partial
+        # pivoting).
         Kc = K.tocsc()
         try:
             for threshold in (1e-3, 1.0):

@@ -247,7 +247,13 @@ class VortexLattice:
         v = state.get("velocity")
         self._velocity = None if no_lu or v is None else np.array(v)
 
+    @property
+    def prepared(self) -> bool:
+        """Whether the stored factorization has its force-velocity matrix (``prepare_reuse``)."""
+        return self._velocity is not None
+
     def _factorize(self, geo: _Geometry, prepare_reuse: bool):
+        self._lu = self._velocity = None   # never a matrix of another geometry; free them first
         # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
         self._lu = scipy.linalg.lu_factor(self._ring_influence(geo).T, overwrite_a=True, check_finite=False)
         self._velocity = self._velocity_matrix(geo) if prepare_reuse else None
@@ -285,9 +291,10 @@ class VortexLattice:
         with this geometry's normals in the right-hand side and this geometry's bound
         segments for the forces, an approximation of first order in the change of geometry
         since the factorization. ``prepare_reuse=True`` also stores, with a new LU, the
-        induced velocity at the force points per unit circulation (3 Np^2 numbers, about three
-        times the cost of the system matrix); reuse solves then take the velocity of Eq. 10b
-        from it (the same first-order approximation) instead of evaluating Biot–Savart again.
+        induced velocity at the force points per unit circulation (3 Np^2 numbers, about twice
+        the cost of the system matrix); reuse solves then take the velocity of Eq. 10b from
+        it instead of evaluating Biot–Savart again: an error of the same (first) order in the
+        change of geometry, a few times larger than Biot–Savart's at the new geometry.
         """
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         _check_angle(alpha)
@@ -304,10 +311,10 @@ class VortexLattice:
 
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
-        points, own = self._force_points(geo)
-        if reuse and self._velocity is not None:
+        if reuse and self.prepared:
             v = v_inf + (self._velocity @ rings).reshape(3, -1).T
         else:
+            points, own = self._force_points(geo)
             on_across = None if own is None else own[:, 0] * self.ns + own[:, 1]
             v = v_inf + geo.filaments.velocity(points, *self._segment_strengths(gamma), on_across=on_across)
         forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
