@@ -239,7 +239,6 @@ class Membrane:
         if not self.span > 0:
             raise ValueError(f"span b must be positive, got {self.span!r}")
         self._number_equations(quads)
-        self._build_pattern()
         self.u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
         self.residual = np.inf
@@ -268,17 +267,22 @@ class Membrane:
         eq_rep = -np.ones((self.mesh.n_nodes, 3), dtype=np.int64)
         free_rep = ~fixed & (rep == np.arange(self.mesh.n_nodes))[:, None]
         eq_rep[free_rep] = np.arange(free_rep.sum())
-        self.dof_eq = eq_rep[rep]                     # (n_nodes, 3) equation or -1
         self.n_eq = int(free_rep.sum())
-        self.free_dofs = np.flatnonzero(free_rep.ravel())   # independent unconstrained DOFs
-        self.edof = self.dof_eq[quads].reshape(-1, 12)
+        self._build_pattern(eq_rep[rep], quads)
+        # Renumber the equations once in a fill-reducing order, so that every factorization
+        # can skip the ordering (a quarter of its time at 24 x 24).
+        self._build_pattern(np.where(self.dof_eq >= 0, self._fill_reducing_order()[self.dof_eq], -1), quads)
 
-    def _build_pattern(self):
+    def _build_pattern(self, dof_eq, quads):
+        """Equation numbers (n_nodes, 3; -1 if fixed) and the fixed sparse pattern of K,
+        compressed by columns, that assembly scatters into."""
+        self.dof_eq = dof_eq
+        self.edof = dof_eq[quads].reshape(-1, 12)
         rows = np.broadcast_to(self.edof[:, :, None], (len(self.edof), 12, 12)).ravel()
         cols = np.broadcast_to(self.edof[:, None, :], (len(self.edof), 12, 12)).ravel()
         keep = (rows >= 0) & (cols >= 0)
         self._k_keep = np.flatnonzero(keep)
-        key = rows[keep] * self.n_eq + cols[keep]
+        key = cols[keep] * self.n_eq + rows[keep]
         unique, self._k_slot = np.unique(key, return_inverse=True)
         self._k_indices = (unique % self.n_eq).astype(np.int32)
         self._k_indptr = np.concatenate(
@@ -286,11 +290,22 @@ class Membrane:
         self._f_keep = np.flatnonzero(self.edof.ravel() >= 0)
         self._f_slot = self.edof.ravel()[self._f_keep]
 
-    def assemble_matrix(self, Ke: np.ndarray) -> sp.csr_matrix:
+    def _fill_reducing_order(self) -> np.ndarray:
+        """New number of each equation: SuperLU's minimum degree on K^T + K, with its
+        elimination-tree postorder. It depends on the pattern only, so it is taken from a
+        diagonally dominant matrix of that pattern."""
+        if self.n_eq == 0:
+            return np.zeros(0, dtype=np.int64)
+        col = np.repeat(np.arange(self.n_eq), np.diff(self._k_indptr))
+        data = np.where(self._k_indices == col, float(self.n_eq), 1.0)
+        A = sp.csc_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
+        return spla.splu(A, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).perm_c
+
+    def assemble_matrix(self, Ke: np.ndarray) -> sp.csc_matrix:
         """Direct-stiffness assembly of element matrices (ne, 12, 12) on the free DOFs."""
         data = np.bincount(self._k_slot, weights=Ke.reshape(-1)[self._k_keep],
                            minlength=len(self._k_indices))
-        return sp.csr_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
+        return sp.csc_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
 
     def assemble_vector(self, Fe: np.ndarray) -> np.ndarray:
         """Direct-stiffness assembly of element vectors (ne, 12) on the free DOFs."""
@@ -358,15 +373,14 @@ class Membrane:
                    else "all the material around it is slack; take more load or velocity steps, "
                    "or relax the Newton increments more")
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} ({why})")
-        # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
-        # mode and a weak diagonal-pivot threshold keep the fill low. In-plane and transverse
-        # stiffnesses differ by orders of magnitude, so strict partial pivoting would wreck the
-        # ordering; if the weak pivots lose accuracy, factorize again with threshold 1 (partial
-        # pivoting).
-        Kc = K.tocsc()
+        # The pattern is symmetric and the matrix nearly so: the equations are numbered in a
+        # fill-reducing order (_fill_reducing_order), and symmetric mode with a weak
+        # diagonal-pivot threshold keeps it. In-plane and transverse stiffnesses differ by
+        # orders of magnitude, so strict partial pivoting would wreck the ordering; if the weak
+        # pivots lose accuracy, factorize again with threshold 1 (partial pivoting).
         try:
             for threshold in (1e-3, 1.0):
-                U = spla.splu(Kc, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=threshold,
+                U = spla.splu(K, permc_spec="NATURAL", diag_pivot_thresh=threshold,
                               options={"SymmetricMode": True}).solve(rhs)
                 if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
                     break
