@@ -186,6 +186,24 @@ def pressure_stiffness(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
 _COMPONENTS = {"x": 0, "y": 1, "z": 2, "1": 0, "2": 1, "3": 2}
 
 
+class _SymmetricOrder:
+    """A symmetric permutation of a fixed CSC pattern, K[p][:, p] with p = new_to_old,
+    applied to any matrix of that pattern by one gather of its values."""
+
+    def __init__(self, K: sp.csc_matrix, perm_c: np.ndarray):
+        self.old_to_new = np.asarray(perm_c, dtype=np.int64)       # SuperLU's column order
+        self.new_to_old = np.argsort(self.old_to_new)
+        p = self.new_to_old
+        positions = sp.csc_matrix((np.arange(1.0, K.nnz + 1), K.indices, K.indptr), shape=K.shape)
+        permuted = positions[p][:, p].tocsc()
+        permuted.sort_indices()
+        self.gather = permuted.data.astype(np.int64) - 1
+        self.indices, self.indptr, self.shape = permuted.indices, permuted.indptr, K.shape
+
+    def matrix(self, K: sp.csc_matrix) -> sp.csc_matrix:
+        return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
+
+
 @dataclass
 class GaussState:
     """Per-Gauss-point results, arrays shaped (elements, 9, ...)."""
@@ -242,6 +260,7 @@ class Membrane:
         self.u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
         self.residual = np.inf
+        self._order = None     # the fill-reducing order of the first factorization
 
     # -- DOF numbering and sparse pattern ---------------------------------------------
     def _number_equations(self, quads):
@@ -269,9 +288,6 @@ class Membrane:
         eq_rep[free_rep] = np.arange(free_rep.sum())
         self.n_eq = int(free_rep.sum())
         self._build_pattern(eq_rep[rep], quads)
-        # Renumber the equations once in a fill-reducing order, so that every factorization
-        # can skip the ordering (a quarter of its time at 24 x 24).
-        self._build_pattern(np.where(self.dof_eq >= 0, self._fill_reducing_order()[self.dof_eq], -1), quads)
 
     def _build_pattern(self, dof_eq, quads):
         """Equation numbers (n_nodes, 3; -1 if fixed) and the fixed sparse pattern of K,
@@ -289,17 +305,6 @@ class Membrane:
             [[0], np.cumsum(np.bincount(unique // self.n_eq, minlength=self.n_eq))]).astype(np.int32)
         self._f_keep = np.flatnonzero(self.edof.ravel() >= 0)
         self._f_slot = self.edof.ravel()[self._f_keep]
-
-    def _fill_reducing_order(self) -> np.ndarray:
-        """New number of each equation: SuperLU's minimum degree on K^T + K, with its
-        elimination-tree postorder. It depends on the pattern only, so it is taken from a
-        diagonally dominant matrix of that pattern."""
-        if self.n_eq == 0:
-            return np.zeros(0, dtype=np.int64)
-        col = np.repeat(np.arange(self.n_eq), np.diff(self._k_indptr))
-        data = np.where(self._k_indices == col, float(self.n_eq), 1.0)
-        A = sp.csc_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
-        return spla.splu(A, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).perm_c
 
     def assemble_matrix(self, Ke: np.ndarray) -> sp.csc_matrix:
         """Direct-stiffness assembly of element matrices (ne, 12, 12) on the free DOFs."""
@@ -373,19 +378,26 @@ class Membrane:
                    else "all the material around it is slack; take more load or velocity steps, "
                    "or relax the Newton increments more")
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} ({why})")
-        # The pattern is symmetric and the matrix nearly so: the equations are numbered in a
-        # fill-reducing order (_fill_reducing_order), and symmetric mode with a weak
-        # diagonal-pivot threshold keeps it. In-plane and transverse stiffnesses differ by
-        # orders of magnitude, so strict partial pivoting would wreck the ordering; if the weak
-        # pivots lose accuracy, factorize again with threshold 1 (partial pivoting).
+        # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
+        # mode and a weak diagonal-pivot threshold keep the fill low. The pattern never
+        # changes, so the order SuperLU finds the first time is kept and later matrices are
+        # factorized in it (the ordering was a quarter of a factorization at 24 x 24). In-plane
+        # and transverse stiffnesses differ by orders of magnitude, so strict partial pivoting
+        # would wreck the ordering; if the weak pivots lose accuracy, factorize again with
+        # threshold 1 (partial pivoting).
+        order = self._order
+        A, b = (K, rhs) if order is None else (order.matrix(K), rhs[order.new_to_old])
         try:
             for threshold in (1e-3, 1.0):
-                U = spla.splu(K, permc_spec="NATURAL", diag_pivot_thresh=threshold,
-                              options={"SymmetricMode": True}).solve(rhs)
+                lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A" if order is None else "NATURAL",
+                               diag_pivot_thresh=threshold, options={"SymmetricMode": True})
+                U = lu.solve(b) if order is None else lu.solve(b)[order.old_to_new]
                 if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
                     break
         except RuntimeError as exc:
             raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
+        if order is None:
+            self._order = _SymmetricOrder(K, lu.perm_c)
         return U
 
     def _describe(self, eqs: np.ndarray) -> str:
