@@ -370,7 +370,7 @@ class Membrane:
         rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
         return self.assemble_matrix(Ke), rhs
 
-    def _solve(self, K: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
+    def _solve(self, K: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
         diag = np.abs(K.diagonal())
         dead = np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
         if dead.size:
