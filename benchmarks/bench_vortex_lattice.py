@@ -19,7 +19,7 @@ import numpy as np
 import scipy.linalg
 
 from memwing import mesh
-from memwing.vortex_lattice import VortexLattice
+from memwing.vortex_lattice import VortexLattice, helmbold_lift_slope
 
 
 def timed(fn):
@@ -66,7 +66,7 @@ def performance(sizes):
 
 def convergence(ns_list, nc=8):
     alpha = np.radians(1.0)
-    helmbold = {A: 2 * np.pi * A / (2 + np.sqrt(A**2 + 4)) for A in (4, 6, 8)}
+    helmbold = {A: float(helmbold_lift_slope(A)) for A in (4, 6, 8)}
     print(f"\nElliptic flat plate, nc = {nc}, cosine spanwise: CL_alpha (1/rad) and % from Helmbold")
     print("   ns  " + "".join(f"        A = {A} ({helmbold[A]:.3f})" for A in helmbold))
     for ns in ns_list:

@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -83,6 +82,13 @@ def coupled(case, args, label, structure_parameters=None, aero_parameters=None):
         aero.close()
 
 
+def gauss_state(case, positions):
+    """Stresses and wrinkle states of the case's membrane at the structure FMU's positions."""
+    membrane = case.membrane()
+    membrane.u = positions - case.mesh.nodes
+    return membrane.gauss_state()
+
+
 def lattice_result(case, positions):
     """The library's lattice solve at the final shape, for the loading profiles."""
     return vortex_lattice.VortexLattice(case.mesh.nc, case.mesh.ns).solve(
@@ -117,9 +123,7 @@ def run_wing(case, args, out: Path) -> dict:
     data = summary(case, result, wall)
     data["relaxation"] = {"method": args.relaxation or case.relaxation, "omega": args.omega,
                           "newton_relaxation": args.newton_relaxation or case.newton_relaxation}
-    membrane = case.membrane()
-    membrane.u = result.positions - case.mesh.nodes
-    gauss = membrane.gauss_state()
+    gauss = gauss_state(case, result.positions)
     z = result.positions[:, 2] / case.c_ref
     data["max_camber_z_over_c"] = float(np.abs(z).max())
     aero = lattice_result(case, result.positions)
@@ -155,9 +159,7 @@ def run_square(case, args, out: Path) -> dict:
         if first is None:
             first = (c, result)
     c, result = first
-    membrane = c.membrane()
-    membrane.u = result.positions - c.mesh.nodes
-    report.write_vtu(out / "shape.vtu", c, result.positions, membrane.gauss_state(),
+    report.write_vtu(out / "shape.vtu", c, result.positions, gauss_state(c, result.positions),
                      np.full(c.mesh.n_panels, c.q))
     report.write_history(out / "history.csv", result.history)
     report.figure_shape(out / "shape.png", c, result.positions, f"clamped square, Pi1 = {c.Pi1:g}")
@@ -191,14 +193,15 @@ def run_elliptic(case, args, out: Path) -> dict:
             CL, CDi, CM = aero.get("CL"), aero.get("CDi"), aero.get("CM_le")
         finally:
             aero.close()
-        helmbold = 2 * math.pi * A / (2 + math.sqrt(A * A + 4))
+        helmbold = float(vortex_lattice.helmbold_lift_slope(A))
         sweep.append({"aspect_ratio": A, "CL": CL, "CDi": CDi, "CM_le": CM, "CL_alpha": CL / c.alpha,
-                      "CL_alpha_helmbold": helmbold, "CL_alpha_lifting_line": 2 * math.pi * A / (A + 2),
+                      "CL_alpha_helmbold": helmbold,
+                      "CL_alpha_lifting_line": float(vortex_lattice.lifting_line_lift_slope(A)),
                       "relative_to_helmbold": CL / c.alpha / helmbold - 1, "wall_time_s": time.perf_counter() - t0})
     report.write_csv(out / "lift_slope.csv", list(sweep[0]), [list(d.values()) for d in sweep])
     A = np.linspace(3, 9, 100)
-    curves = [(A, 2 * np.pi * A / (2 + np.sqrt(A * A + 4)), "k-", "Helmbold"),
-              (A, 2 * np.pi * A / (A + 2), "k--", "lifting line")]
+    curves = [(A, vortex_lattice.helmbold_lift_slope(A), "k-", "Helmbold"),
+              (A, vortex_lattice.lifting_line_lift_slope(A), "k--", "lifting line")]
     report.figure_sweep(out / "lift_slope.png", [d["aspect_ratio"] for d in sweep], [d["CL_alpha"] for d in sweep],
                         "memwing (FMU)", curves, "aspect ratio A", "CL_alpha [1/rad]",
                         f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")

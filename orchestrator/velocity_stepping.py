@@ -91,7 +91,6 @@ class Timings:
     aerodynamics: float = 0.0
     structure: float = 0.0
     exchange: float = 0.0
-    total: float = 0.0
 
 
 @dataclass
@@ -147,7 +146,6 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     timings = Timings()
     history: list[dict] = []
     outputs = [name for name in ("CL", "CDi", "CM_le") if name in aero.variables]
-    t_start = time.perf_counter()
     state = {"t": 0.0, "x": structure.positions(), "dp": np.zeros(aero.refs("dp").size)}
 
     def aero_solve(V):
@@ -205,7 +203,6 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         last = history[-1] if history else {"phase": "explicit", "step": 0, "iteration": 0}
         raise CouplingError(f"{exc} (after {last['phase']} step {last['step']}, iteration "
                             f"{last['iteration']}); {advice}", history) from exc
-    timings.total = time.perf_counter() - t_start
     return CouplingResult(converged, state["x"], candidate, coefficients, history,
                           settings.n_steps, it, timings)
 

@@ -45,6 +45,18 @@ def freestream_direction(alpha: float) -> np.ndarray:
     return np.array([np.cos(alpha), 0.0, np.sin(alpha)])
 
 
+def helmbold_lift_slope(aspect_ratio):
+    """Helmbold's lift slope of an elliptic wing, 2 pi A / (2 + sqrt(A^2 + 4)), per radian."""
+    A = np.asarray(aspect_ratio, dtype=float)
+    return 2.0 * np.pi * A / (2.0 + np.sqrt(A * A + 4.0))
+
+
+def lifting_line_lift_slope(aspect_ratio):
+    """Prandtl's lifting-line lift slope of an elliptic wing, 2 pi A / (A + 2), per radian."""
+    A = np.asarray(aspect_ratio, dtype=float)
+    return 2.0 * np.pi * A / (A + 2.0)
+
+
 def lift_direction(alpha: float) -> np.ndarray:
     """Unit lift direction (-sin alpha, 0, cos alpha): normal to the free stream in x-z."""
     return np.array([-np.sin(alpha), 0.0, np.cos(alpha)])
