@@ -28,6 +28,8 @@ import zipfile
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+from fmus.memwing_fmi import CASE_FILE, LIB_DIR   # where the slaves look for them
+
 ROOT = Path(__file__).resolve().parent
 FMU_SOURCES = ROOT / "fmus"
 SLAVES = {
@@ -37,8 +39,6 @@ SLAVES = {
 }
 AERO_MODELS = ("VortexLattice", "UniformPressure")
 SUPPORT_MODULE = "memwing_fmi.py"
-CASE_FILE = "memwing_case.json"
-LIB_DIR = "memwing_lib"
 DEFAULT_OUT = ROOT / "fmu-build"   # ignored by git
 
 
