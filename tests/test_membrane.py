@@ -121,7 +121,7 @@ def test_pressure_stiffness_matches_finite_difference_of_load():
     M = state_with("taut", 3)
     dp = np.linspace(0.5, 2.0, M.mesh.n_panels)
     x = M._element_positions()
-    Kp = mb.pressure_stiffness(x, dp)
+    Kp = mb.pressure_stiffness(x, dp).transpose(0, 1, 3, 2, 4).reshape(-1, 12, 12)  # rows (k, i)
     h = 1e-6
     for e in (0, 4):
         fd = np.zeros((12, 12))

@@ -59,6 +59,7 @@ class Geometry:
 
     dN: np.ndarray     # (ne, 9, 4, 2) dh_k / dX_a in the initial local frame
     dN_rows: np.ndarray  # (ne, 4, 18) the same, one row per node, for batched products
+    dNdN: np.ndarray   # (ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b)
     dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
     C0: np.ndarray     # (ne, 9, 2, 2) initial metric F0^T F0 (identity for flat elements)
     frame: np.ndarray  # (ne, 3, 3) rows e1, e2, n of each element's local frame
@@ -87,7 +88,9 @@ def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
     dN = np.einsum("gkb,egba->egka", DH_GAUSS, np.linalg.inv(J))
     dN_rows = np.ascontiguousarray(dN.transpose(0, 2, 1, 3)).reshape(len(X), 4, 18)
     F0 = np.einsum("eki,egka->egia", X, dN)
-    return Geometry(dN, dN_rows, GAUSS_W * detJ * thickness, np.einsum("egia,egib->egab", F0, F0), frame)
+    dV = GAUSS_W * detJ * thickness
+    dNdN = np.einsum("eg,egka,eglb->eklgab", dV, dN, dN).reshape(len(X), 16, 36)
+    return Geometry(dN, dN_rows, dNdN, dV, np.einsum("egia,egib->egab", F0, F0), frame)
 
 
 def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:
@@ -103,13 +106,6 @@ def green_strain(F: np.ndarray, geo: Geometry) -> np.ndarray:
                      (F1 * F2).sum(-1) - geo.C0[..., 0, 1]], axis=-1)
 
 
-def strain_matrix(F: np.ndarray, geo: Geometry) -> np.ndarray:
-    """B_L = B_L0 + B_L1 (Eq. A4a-d): d(Voigt strain)/d(nodal displacement), (ne, 9, 3, 12)."""
-    d1, d2 = geo.dN[..., 0, None], geo.dN[..., 1, None]      # (ne, 9, 4, 1)
-    F1, F2 = F[..., None, :, 0], F[..., None, :, 1]          # (ne, 9, 1, 3)
-    return np.stack([d1 * F1, d2 * F2, d1 * F2 + d2 * F1], axis=2).reshape(F.shape[:2] + (3, 12))
-
-
 def stress_matrix(S: np.ndarray) -> np.ndarray:
     """The 2 x 2 tensor of Voigt stresses S (..., 3): shape (..., 2, 2)."""
     return np.stack([S[..., 0], S[..., 2], S[..., 2], S[..., 1]], axis=-1).reshape(S.shape[:-1] + (2, 2))
@@ -122,20 +118,25 @@ def internal_force(F: np.ndarray, S: np.ndarray, geo: Geometry) -> np.ndarray:
     return (geo.dN_rows @ P.swapaxes(-1, -2).reshape(len(P), 18, 3)).reshape(-1, 12)
 
 
-def material_stiffness(B: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarray:
-    """K_L = int B_L^T C B_L dV (Eq. A2a), (ne, 12, 12)."""
-    ne = B.shape[0]
-    DB = (D @ B) * geo.dV[..., None, None]
-    return np.swapaxes(B.reshape(ne, -1, 12), 1, 2) @ DB.reshape(ne, -1, 12)
+def tangent_stiffness(F: np.ndarray, S: np.ndarray, D: np.ndarray, geo: Geometry) -> np.ndarray:
+    """K_L + K_NL (Eq. A2a-b, A3-A4) in node blocks, (ne, 4, 4, 3, 3) for (k, l, i, j).
 
-
-def geometric_stiffness(S: np.ndarray, geo: Geometry) -> np.ndarray:
-    """K_NL = int B_NL^T S B_NL dV (Eq. A2b, A3a, A4e), (ne, 12, 12)."""
-    ne = S.shape[0]
-    dNS = (geo.dN @ stress_matrix(S)) * geo.dV[..., None, None]        # (ne, 9, 4, 2)
-    G = dNS.swapaxes(1, 2).reshape(ne, 4, 18) @ geo.dN_rows.swapaxes(1, 2)
-    # B_NL^T S B_NL repeats G on each displacement component
-    return (G[:, :, None, :, None] * np.eye(3)[:, None, :]).reshape(ne, 12, 12)
+    int B_L^T C B_L + B_NL^T S B_NL dV, written as int dN_ka A_iajb dN_lb dV with
+    A_iajb = F_ic C_acbd F_jd + S_ab delta_ij: with dE = M dF (M: 3 x 6, the rows of
+    B_L before the shape functions), the material part is M^T C M at each Gauss point.
+    """
+    ne, ng = F.shape[:2]
+    F1, F2 = F[..., 0], F[..., 1]
+    M = np.zeros((ne, ng, 3, 2, 3))        # dE_v / dF_ia, Voigt v, columns (a, i)
+    M[..., 0, 0, :] = F1
+    M[..., 1, 1, :] = F2
+    M[..., 2, 0, :] = F2
+    M[..., 2, 1, :] = F1
+    M = M.reshape(ne, ng, 3, 6)
+    A = (M.swapaxes(-1, -2) @ (D @ M)).reshape(ne, ng, 2, 3, 2, 3)
+    A = A.transpose(0, 1, 2, 4, 3, 5).reshape(ne, 4 * ng, 9)    # rows (gauss, a, b), columns (i, j)
+    A[:, :, ::4] += stress_matrix(S).reshape(ne, 4 * ng, 1)       # S_ab delta_ij
+    return (geo.dNdN @ A).reshape(ne, 4, 4, 3, 3)
 
 
 _DH_ROWS = DH_GAUSS.transpose(0, 2, 1).reshape(18, 4)
@@ -172,15 +173,15 @@ _WH_DR, _WH_DS = ((GAUSS_W[:, None, None] * H_GAUSS[:, :, None] * DH_GAUSS[:, No
 
 
 def pressure_stiffness(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
-    """Load stiffness dR/dx of the follower pressure (non-symmetric), (ne, 12, 12).
+    """Load stiffness dR/dx of the follower pressure (non-symmetric), in node blocks
+    (ne, 4, 4, 3, 3) for (k, l, i, j) like :func:`tangent_stiffness`.
 
     d(n da) = (dx_r x x_s + x_r x dx_s) dr ds, so block (k, l) is
     dp int h_k (dh_l/ds [x_r]x - dh_l/dr [x_s]x) dr ds.
     """
     xr, xs = _surface_tangents(x)
     v = _WH_DS.T @ xr - _WH_DR.T @ xs                       # (ne, 16, 3)
-    Kp = _skew(dp[:, None, None] * v).reshape(-1, 4, 4, 3, 3)
-    return Kp.transpose(0, 1, 3, 2, 4).reshape(-1, 12, 12)
+    return _skew(dp[:, None, None] * v).reshape(-1, 4, 4, 3, 3)
 
 
 _COMPONENTS = {"x": 0, "y": 1, "z": 2, "1": 0, "2": 1, "3": 2}
@@ -293,9 +294,10 @@ class Membrane:
         """Equation numbers (n_nodes, 3; -1 if fixed) and the fixed sparse pattern of K,
         compressed by columns, that assembly scatters into."""
         self.dof_eq = dof_eq
-        self.edof = dof_eq[quads].reshape(-1, 12)
-        rows = np.broadcast_to(self.edof[:, :, None], (len(self.edof), 12, 12)).ravel()
-        cols = np.broadcast_to(self.edof[:, None, :], (len(self.edof), 12, 12)).ravel()
+        nodal = dof_eq[quads]                               # (ne, 4, 3): entries (k, l, i, j)
+        shape = (len(quads), 4, 4, 3, 3)
+        rows = np.broadcast_to(nodal[:, :, None, :, None], shape).ravel()
+        cols = np.broadcast_to(nodal[:, None, :, None, :], shape).ravel()
         keep = (rows >= 0) & (cols >= 0)
         self._k_keep = np.flatnonzero(keep)
         key = cols[keep] * self.n_eq + rows[keep]
@@ -303,11 +305,12 @@ class Membrane:
         self._k_indices = (unique % self.n_eq).astype(np.int32)
         self._k_indptr = np.concatenate(
             [[0], np.cumsum(np.bincount(unique // self.n_eq, minlength=self.n_eq))]).astype(np.int32)
-        self._f_keep = np.flatnonzero(self.edof.ravel() >= 0)
-        self._f_slot = self.edof.ravel()[self._f_keep]
+        self._f_keep = np.flatnonzero(nodal.ravel() >= 0)
+        self._f_slot = nodal.ravel()[self._f_keep]
 
     def assemble_matrix(self, Ke: np.ndarray) -> sp.csc_matrix:
-        """Direct-stiffness assembly of element matrices (ne, 12, 12) on the free DOFs."""
+        """Direct-stiffness assembly of element matrices in node blocks (ne, 4, 4, 3, 3)
+        on the free DOFs."""
         data = np.bincount(self._k_slot, weights=Ke.reshape(-1)[self._k_keep],
                            minlength=len(self._k_indices))
         return sp.csc_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
@@ -357,14 +360,13 @@ class Membrane:
         x = self._element_positions(u)
         F = deformation_gradient(x, self.geometry)
         e = green_strain(F, self.geometry)
-        B = strain_matrix(F, self.geometry)
         resp = wrinkle.respond(e, self.E, self.nu, self.consistent, self.slack_tangent)
         if prestrain:
             resp_k = wrinkle.respond(e + prestrain * np.array([1.0, 1.0, 0.0]), self.E, self.nu,
                                      self.consistent, self.slack_tangent)
         else:
             resp_k = resp
-        Ke = material_stiffness(B, resp_k.tangent, self.geometry) + geometric_stiffness(resp_k.stress, self.geometry)
+        Ke = tangent_stiffness(F, resp_k.stress, resp_k.tangent, self.geometry)
         if self.load_stiffness:
             Ke -= pressure_stiffness(x, dp)
         rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
