@@ -8,7 +8,9 @@ The loop follows the shape of a preCICE coupling loop, with the FMUs as particip
   relaxed by an accelerator (constant, Aitken, IQN-ILS), until R_U (Eq. 8) < ``tol`` and
   the interface residual |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``.
   With ``structure_iterations`` > 1 the structure takes up to that many Newton iterations
-  (do_steps) per lattice solve, until its R_U < ``structure_tol``: the structure is then in
+  (do_steps) per lattice solve, until the error of its state is estimated below
+  ``structure_tol`` (the last R_U, or R_U theta / (1 - theta) once Newton contracts by
+  theta = R_U / R_U_previous < 1/2, Deuflhard's estimate): the structure is then in
   equilibrium with the pressures it was sent, so the exchange is a function dp -> dp_aero
   that a quasi-Newton accelerator (IQN-ILS) can solve. The R_U of the first of those
   iterations, taken from the equilibrium with the previous pressures, is the one recorded
@@ -53,7 +55,7 @@ class Settings:
     omega: float | None = None         # constant factor / first Aitken factor
     divergence_factor: float = 1e4     # R_U growth over its implicit minimum that is divergence
     structure_iterations: int = 1      # structure do_steps per lattice solve, implicit phase
-    structure_tol: float | None = None  # stop them at R_U below this (default tol / 10)
+    structure_tol: float | None = None  # stop them at an estimated error below this (default tol / 10)
     implicit_newton_relaxation: float | None = None  # set the structure's relaxation for the implicit phase
     explicit_refactor_interval: int = 20  # aero FMU's refactor_interval in the explicit phase, if it has one
 
@@ -216,13 +218,17 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
     structure_tol = settings.tol / 10 if settings.structure_tol is None else settings.structure_tol
 
     def equilibrium(dp):
-        """Structure iterations with dp until R_U < structure_tol (at most structure_iterations);
-        the R_U of the first, the wrinkle counts of the last and the number taken."""
+        """Structure iterations with dp until the estimated error < structure_tol (at most
+        structure_iterations); the R_U of the first, the wrinkle counts of the last and the
+        number taken. With R_U quadratically convergent the estimate saves the iteration
+        that would only confirm it (1e-9 -> 1e-13)."""
         residual, counts = structure_iteration(dp)
-        steps, last = 1, residual
-        while steps < settings.structure_iterations and last >= structure_tol:
+        steps, last, error = 1, residual, residual
+        while steps < settings.structure_iterations and error >= structure_tol:
+            previous = last
             last, counts = structure_iteration(dp)
             steps += 1
+            error = newton_error(last, previous)
         return residual, counts, steps
 
     if settings.structure_iterations > 1:
@@ -251,6 +257,15 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
             raise CouplingError(f"coupled iteration diverged: R_U = {residual:.3g}, "
                                 f"{residual / best:.3g} times its minimum {best:.3g}")
     return converged, it, candidate, coefficients
+
+
+def newton_error(last: float, previous: float) -> float:
+    """Estimated distance to the solution after a Newton increment of norm ``last`` that
+    followed one of norm ``previous``: last theta / (1 - theta), theta = last / previous,
+    when the iteration contracts (theta < 1/2, Deuflhard's a-posteriori estimate); else
+    ``last`` itself."""
+    theta = last / previous if previous > 0 else 1.0
+    return last * theta / (1.0 - theta) if theta < 0.5 else last
 
 
 def _step(fmu, t):

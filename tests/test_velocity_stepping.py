@@ -9,7 +9,7 @@ import pytest
 from memwing import cases, membrane, vortex_lattice
 from orchestrator import cli
 from orchestrator.fmu import build_or_reuse, load
-from orchestrator.velocity_stepping import CouplingError, Settings, check_grids, run
+from orchestrator.velocity_stepping import CouplingError, Settings, check_grids, newton_error, run
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +113,20 @@ def test_divergence_is_reported_with_step_history_and_advice(fmu_root):
     message = str(err.value)
     assert "velocity steps" in message and err.value.history
     assert all(np.isfinite(row["R_U"]) for row in err.value.history)
+
+
+def test_newton_error_estimate():
+    """On x_{k+1} = x_k^2 (quadratic convergence to 0) the estimate bounds the true
+    distance to the solution after the increment, and is well below the increment."""
+    x = [0.3]
+    for _ in range(3):
+        x.append(x[-1] ** 2)
+    increments = -np.diff(x)
+    for k in range(1, len(increments)):
+        estimate = newton_error(increments[k], increments[k - 1])
+        assert x[k + 1] <= estimate < 0.7 * increments[k]
+    # slow contraction: no estimate beyond the increment itself (it underestimates 9x)
+    assert newton_error(0.9, 1.0) == 0.9 and newton_error(1.0, 0.0) == 1.0
 
 
 @pytest.mark.parametrize("bad", [dict(n_steps=0), dict(tol=0.0), dict(relaxation="nope"),
