@@ -46,6 +46,7 @@ def main():
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):
             result = run(structure, aero, case.V_final, settings)
         wall = time.perf_counter() - t0
+        factorized = structure.get_integer("factorizations")
     finally:
         structure.close()
         aero.close()
@@ -64,7 +65,8 @@ def main():
     newton = sum(row["structure_steps"] for row in result.history)
     reuse = (f" (one in {settings.explicit_refactor_interval} factorized)"
              if "refactor_interval" in aero.variables else "")
-    print(f"  structure: {newton} Newton iterations ({1e3 * t.structure / newton:.1f} ms each); "
+    print(f"  structure: {newton} Newton iterations ({1e3 * t.structure / newton:.1f} ms each, "
+          f"{factorized} with a new tangent); "
           f"aero: {settings.n_steps} explicit solves{reuse}, {result.n_implicit_iterations} at V_final")
 
 

@@ -7,6 +7,7 @@ residual R_U of that iteration and the Gauss-point counts of the wrinkle states.
 """
 
 from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
+from memwing.membrane import check_tangent_reuse
 
 
 class MembraneStructure(BufferedSlave):
@@ -15,7 +16,7 @@ class MembraneStructure(BufferedSlave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         case = self.case()
-        self.iteration = 0
+        self.iteration = self.factorizations = 0
         self.n_taut = self.n_wrinkled = self.n_slack = 0
         par = dict(causality=Fmi2Causality.parameter)
         self.add_real("E", None, case.E, "Pa", "Young's modulus of the membrane", **par)
@@ -26,6 +27,11 @@ class MembraneStructure(BufferedSlave):
                       "(Sec. III.A); 0 = sized to that iteration's pressures", **par)
         self.add_real("relaxation", None, case.newton_relaxation, "1",
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
+                      causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        self.add_real("tangent_reuse", None, case.tangent_reuse, "1",
+                      "solve with an earlier factorized tangent while the displacements moved "
+                      "less than this since (sum |du| / b, Eq. 8) and the pressures less than "
+                      "this relative; 0 = a new tangent every iteration",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_real("dp", self.n_panels, 0.0, "Pa",
                       "pressure jump p_lower - p_upper on panel p = j*nc + i + 1",
@@ -38,6 +44,7 @@ class MembraneStructure(BufferedSlave):
                       "R_U of the last Newton iteration (Eq. 8); 1 before the first",
                       causality=Fmi2Causality.output)
         self.add_integer("iteration", "Newton iterations done")
+        self.add_integer("factorizations", "tangents factorized (fewer than iterations under tangent_reuse)")
         self.add_integer("n_taut", "Gauss points in the taut state")
         self.add_integer("n_wrinkled", "Gauss points in the wrinkled state")
         self.add_integer("n_slack", "Gauss points in the slack state")
@@ -57,9 +64,11 @@ class MembraneStructure(BufferedSlave):
         prestrain = 0.0
         if self.model.iteration == 0:
             prestrain = self.value("prestrain") or self.model.scaled_prestrain(dp)
+        self.model.tangent_reuse = check_tangent_reuse(self.value("tangent_reuse"))
         residual = self.model.newton_iteration(dp, prestrain=prestrain,
                                                relaxation=self.value("relaxation"))
         self.iteration = int(self.model.iteration)
+        self.factorizations = int(self.model.factorizations)
         positions = self.model.positions
         for c, axis in enumerate("xyz"):
             self.put(axis, positions[:, c])

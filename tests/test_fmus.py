@@ -81,6 +81,7 @@ def test_model_description_follows_the_contract(built):
     assert float(s["thickness"].start) == case.thickness
     assert float(s["prestrain"].start) == case.prestrain
     assert float(s["relaxation"].start) == case.newton_relaxation
+    assert float(s["tangent_reuse"].start) == case.tangent_reuse and s["factorizations"].type == "Integer"
     assert float(a["alpha"].start) == pytest.approx(case.alpha, rel=1e-15)
     assert a["alpha"].unit == "rad" and a["alpha"].displayUnit == "deg"
     assert float(a["V_inf"].start) == pytest.approx(case.V_final, rel=1e-15)
@@ -228,6 +229,11 @@ def test_bad_parameter_is_logged_and_discarded(built, instances):
     assert any("relaxation must lie in (0, 1]" in text for text in errors(S))
     S.set("relaxation", 1.0)           # tunable: the master can fix it and go on
     S.step(0.0, 1.0)
+    assert S.get_integer("iteration") == 1
+    S.set("tangent_reuse", -1.0)
+    with pytest.raises(FMUStepError, match="discard"):
+        S.step(1.0, 1.0)
+    assert any("tangent_reuse must be finite and >= 0" in text for text in errors(S))
     assert S.get_integer("iteration") == 1
 
 

@@ -303,3 +303,48 @@ def test_scaled_prestrain_gives_the_same_equilibrium():
     assert M.scaled_prestrain(1.0) == pytest.approx(mb.PRESTRAIN_SCALE * (1.0 / (E * D)) ** (2 / 3))
     with pytest.raises(ValueError, match="zero"):
         M.scaled_prestrain(0.0)
+
+
+# -- modified Newton: tangent reuse near a factorization -------------------------------
+
+def converged_square(n=12, **options):
+    M = clamped_square(n, **options)
+    p = nondim.dynamic_pressure(10.0, E, D, 1.0)
+    history = mb.load_stepping(M, p, n_steps=10, prestrain=1e-3, converge_every_step=True, tol=1e-12)
+    return M, p, history
+
+
+def test_tangent_reuse_reaches_the_same_equilibrium_with_fewer_factorizations():
+    full, p, h_full = converged_square()
+    assert full.factorizations == len(h_full.residual)
+    for reuse in (1e-6, 1e-3):
+        M, _, h = converged_square(tangent_reuse=reuse)
+        np.testing.assert_allclose(M.u, full.u, rtol=0, atol=1e-10 * np.abs(full.u).max())
+        # measured: 47 and 37 factorizations for 58 and 62 iterations (58 in full Newton)
+        assert M.factorizations < 0.85 * len(h.residual)
+        assert len(h.residual) <= len(h_full.residual) + 6
+
+
+def test_tangent_reuse_refactorizes_when_the_pressure_or_shape_moves():
+    M, p, _ = converged_square(tangent_reuse=1e-6)
+    n = M.factorizations
+    M.newton_iteration(p)                       # at equilibrium: the stored tangent serves
+    assert M.factorizations == n
+    M.newton_iteration(1.01 * p)                # 1 % more pressure: beyond 1e-6
+    assert M.factorizations == n + 1
+    with pytest.raises(ValueError, match="tangent_reuse"):
+        clamped_square(4, tangent_reuse=-1.0)
+
+
+def test_state_round_trip_with_a_stored_tangent_is_bit_identical():
+    M, p, _ = converged_square(tangent_reuse=1e-3)
+    M.newton_iteration(1.0001 * p)              # a new tangent, then reuse it
+    state = M.get_state()
+    assert state["tangent"] is not None
+    first = [M.newton_iteration(1.0001 * p) for _ in range(3)], M.u.copy(), M.factorizations
+    fresh = clamped_square(12, tangent_reuse=1e-3)
+    for target in (M, fresh):                   # the same instance and a new one
+        target.set_state(state)
+        again = [target.newton_iteration(1.0001 * p) for _ in range(3)], target.u.copy()
+        assert again[0] == first[0]
+        np.testing.assert_array_equal(again[1], first[1])

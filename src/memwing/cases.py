@@ -46,6 +46,7 @@ class Case:
     relaxation: str = "aitken"   # the master's accelerator of the implicit phase
     structure_iterations: int = 1  # structure Newton iterations per lattice solve (implicit phase)
     implicit_newton_relaxation: float | None = None  # Newton relaxation of the implicit phase
+    tangent_reuse: float = 0.0   # Membrane.tangent_reuse: modified Newton this close to a factorization
     notes: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -80,6 +81,7 @@ class Case:
 
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""
+        options.setdefault("tangent_reuse", self.tangent_reuse)
         return Membrane(self.mesh, self.E, self.nu, self.thickness, self.constraints,
                         span=self.span, **options)
 
@@ -125,6 +127,7 @@ def sail(nc=24, ns=24, Pi1=17.0, alpha_deg=20.0, nu=0.5, chordwise="uniform") ->
                 {"luff": "xz", "head": "xyz", "clew": "xyz"}, span=2.0, S_ref=1.0, c_ref=1.0,
                 Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, newton_relaxation=0.3,
                 relaxation="iqn-ils", structure_iterations=50, implicit_newton_relaxation=1.0,
+                tangent_reuse=1e-5,
                 notes="luff pinned, sliding along the mast (u2 free); head held by the halyard "
                       "(u2 = 0); clew pinned; foot and leech free; no image sail; implicit phase: "
                       "structure converged per lattice solve (full Newton steps), IQN-ILS on dp")

@@ -205,6 +205,13 @@ class _SymmetricOrder:
         return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
 
 
+def check_tangent_reuse(value: float) -> float:
+    """``value`` if it is a valid Membrane.tangent_reuse (finite, >= 0), else ValueError."""
+    if not np.isfinite(value) or value < 0:
+        raise ValueError(f"tangent_reuse must be finite and >= 0, got {value!r}")
+    return value
+
+
 @dataclass
 class GaussState:
     """Per-Gauss-point results, arrays shaped (elements, 9, ...)."""
@@ -234,6 +241,12 @@ class Membrane:
     ``consistent`` selects the exact wrinkled tangent (default) or the paper's C_W;
     ``slack_tangent`` is the fraction of C_T slack points lend the tangent (default 0);
     ``load_stiffness`` adds the follower-pressure stiffness (non-symmetric) to the tangent.
+    ``tangent_reuse`` > 0 lets :meth:`newton_iteration` solve with the tangent factorized at an
+    earlier iteration (the modified Newton–Raphson of Eq. 6) while the state is that close to
+    it: the displacements have moved by less than ``tangent_reuse`` (in the measure of Eq. 8,
+    sum |du| / b) since, the pressures by less than ``tangent_reuse`` relative to theirs, and
+    the last reused solve with unchanged pressures contracted the increment by at least 4.
+    0 (default) factorizes a new tangent every iteration.
     """
 
     mesh: Mesh
@@ -246,9 +259,11 @@ class Membrane:
     consistent: bool = True
     slack_tangent: float = 0.0
     load_stiffness: bool = True
+    tangent_reuse: float = 0.0
 
     def __post_init__(self):
         wrinkle.check_material(self.E, self.nu)
+        check_tangent_reuse(self.tangent_reuse)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
             raise ValueError(f"thickness must be positive and finite, got {self.thickness!r}")
         quads = self.mesh.quads
@@ -260,8 +275,10 @@ class Membrane:
         self._number_equations(quads)
         self.u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
+        self.factorizations = 0   # tangents factorized (fewer than iterations under tangent_reuse)
         self.residual = np.inf
         self._order = None     # the fill-reducing order of the first factorization
+        self._tangent = None   # the last factorized tangent, for tangent_reuse
 
     # -- DOF numbering and sparse pattern ---------------------------------------------
     def _number_equations(self, quads):
@@ -372,7 +389,8 @@ class Membrane:
         rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
         return self.assemble_matrix(Ke), rhs
 
-    def _solve(self, K: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+    def _solve(self, K: sp.csc_matrix, rhs: np.ndarray):
+        """U with K U = rhs, and a function that solves with the same factorization."""
         diag = np.abs(K.diagonal())
         dead = np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
         if dead.size:
@@ -382,25 +400,40 @@ class Membrane:
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} ({why})")
         # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
         # mode and a weak diagonal-pivot threshold keep the fill low. The pattern never
-        # changes, so the order SuperLU finds the first time is kept and later matrices are
-        # factorized in it (the ordering was a quarter of a factorization at 24 x 24). In-plane
+        # changes, so the order SuperLU finds for the first matrix is kept and every matrix is
+        # factorized in it (the ordering was a quarter of a factorization at 24 x 24; one
+        # path for all also makes a restored state repeat its run bit for bit). In-plane
         # and transverse stiffnesses differ by orders of magnitude, so strict partial pivoting
         # would wreck the ordering; if the weak pivots lose accuracy, factorize again with
         # threshold 1 (partial pivoting).
-        order = self._order
-        A, b = (K, rhs) if order is None else (order.matrix(K), rhs[order.new_to_old])
+        options = {"SymmetricMode": True}
         try:
+            if self._order is None:
+                first = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options=options)
+                self._order = _SymmetricOrder(K, first.perm_c)
+            order = self._order
+            A, b = order.matrix(K), rhs[order.new_to_old]
             for threshold in (1e-3, 1.0):
-                lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A" if order is None else "NATURAL",
-                               diag_pivot_thresh=threshold, options={"SymmetricMode": True})
-                U = lu.solve(b) if order is None else lu.solve(b)[order.old_to_new]
+                lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=threshold, options=options)
+                U = lu.solve(b)[order.old_to_new]
                 if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
                     break
         except RuntimeError as exc:
             raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
-        if order is None:
-            self._order = _SymmetricOrder(K, lu.perm_c)
-        return U
+        return U, lambda b: lu.solve(b[order.new_to_old])[order.old_to_new]
+
+    def _reusable_tangent(self, dp):
+        """The solve function of the stored tangent if ``tangent_reuse`` allows it here
+        (refactorized from its state after :meth:`set_state`), else None."""
+        t = self._tangent
+        if t is None or not t["moved"] < self.tangent_reuse:
+            return None
+        if np.linalg.norm(dp - t["dp"]) > self.tangent_reuse * np.linalg.norm(t["dp"]):
+            return None
+        if t["solve"] is None:
+            _, t["solve"] = self._solve(*self.system(t["dp"], u=t["u"]))
+            self.factorizations += 1
+        return t["solve"]
 
     def _describe(self, eqs: np.ndarray) -> str:
         node, comp = np.nonzero(np.isin(self.dof_eq, eqs))
@@ -427,18 +460,34 @@ class Membrane:
 
         Solves K U = R - F, sets ^{t+dt}u = ^t u + relaxation * U and returns
         R_U = sum |U / b| over the unconstrained DOFs (Eq. 8) of the unrelaxed increment.
+        K is the tangent at ^t u, or an earlier one under ``tangent_reuse``.
         The displacement is left unchanged if the increment is not finite.
         """
         if not 0.0 < relaxation <= 1.0 or not np.isfinite(relaxation):
             raise ValueError(f"relaxation must lie in (0, 1], got {relaxation!r}")
         if prestrain < 0 or not np.isfinite(prestrain):
             raise ValueError(f"prestrain must be finite and >= 0, got {prestrain!r}")
-        K, rhs = self.system(dp, prestrain=prestrain)
-        U = self._solve(K, rhs)
+        dp = self._check_pressure(dp)
+        solve = None if prestrain or not self.tangent_reuse else self._reusable_tangent(dp)
+        reused = solve is not None
+        if reused:
+            U = solve(self.load(dp) - self.internal_force())
+        else:
+            K, rhs = self.system(dp, prestrain=prestrain)
+            U, solve = self._solve(K, rhs)
+            self.factorizations += 1
         residual = float(np.abs(U).sum() / self.span)
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
+        if not reused:    # a prestrained tangent belongs to a fictitious state: never reused
+            self._tangent = None if prestrain else {"solve": solve, "u": self.u.copy(), "dp": dp.copy(),
+                                                    "moved": 0.0, "last_dp": None}
+        elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
+            self._tangent = None   # it no longer contracts the increment well: a new one next
+        if self._tangent is not None:
+            self._tangent["moved"] += relaxation * residual
+            self._tangent["last_dp"] = dp
         self.u = self.u + relaxation * self.expand(U)
         self.iteration += 1
         self.residual = residual
@@ -466,8 +515,13 @@ class Membrane:
         return int(c[0]), int(c[1]), int(c[2])
 
     def get_state(self) -> dict:
-        """Everything the membrane's future depends on (stresses follow from u)."""
-        return {"u": self.u.copy(), "iteration": self.iteration, "residual": self.residual}
+        """Everything the membrane's future depends on (stresses follow from u; a stored
+        tangent from the state it was factorized at)."""
+        t = self._tangent
+        tangent = None if t is None else {k: (v.copy() if isinstance(v, np.ndarray) else v)
+                                          for k, v in t.items() if k != "solve"}
+        return {"u": self.u.copy(), "iteration": self.iteration, "residual": self.residual,
+                "factorizations": self.factorizations, "tangent": tangent}
 
     def set_state(self, state: dict) -> None:
         u = np.asarray(state["u"], dtype=float)
@@ -476,6 +530,9 @@ class Membrane:
         self.u = u.copy()
         self.iteration = int(state["iteration"])
         self.residual = float(state["residual"])
+        self.factorizations = int(state.get("factorizations", 0))
+        t = state.get("tangent")
+        self._tangent = None if t is None else {**t, "solve": None}
 
 
 @dataclass
