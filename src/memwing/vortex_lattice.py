@@ -30,6 +30,7 @@ in the paper; CL_near, CD_near, lift and drag from the summed panel forces.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, partial
 
 import numpy as np
 import scipy.linalg
@@ -101,7 +102,12 @@ class _Geometry:
     control_points: np.ndarray  # (Np, 3)
     normals: np.ndarray         # (Np, 3)
     areas: np.ndarray           # (Np,)
-    filaments: Filaments        # side-line pieces, bound segments, legs
+    build_filaments: object     # () -> Filaments: built on first use (a reuse solve needs none)
+
+    @cached_property
+    def filaments(self) -> Filaments:
+        """Side-line pieces, bound segments and legs of this geometry."""
+        return self.build_filaments()
 
 
 class VortexLattice:
@@ -163,9 +169,9 @@ class VortexLattice:
         # points), stored (2 nc, ns+1): its segments are the trailing pieces, and the bound
         # segments join Q_i across neighbouring lines.
         line = np.stack([quarter, trail], axis=2).reshape(self.ns + 1, 2 * self.nc, 3)
-        filaments = Filaments(line.transpose(1, 0, 2), self._wake_direction(alpha),
-                              self.core * extent, step=2, chunk_bytes=self.chunk_bytes,
-                              workers=self.workers)
+        filaments = partial(Filaments, line.transpose(1, 0, 2), self._wake_direction(alpha),
+                            self.core * extent, step=2, chunk_bytes=self.chunk_bytes,
+                            workers=self.workers)
         return _Geometry(g, quarter[:-1], quarter[1:], (le_mid + 0.75 * (te_mid - le_mid)).reshape(-1, 3),
                          n.reshape(-1, 3), area.ravel(), filaments)
 
