@@ -4,8 +4,10 @@ structure and exchange (issue goal: the 24 x 24 sail under 5 s on 2 cores).
     python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 200]
         [--max-iterations 300] [--explicit-refactor-interval 20] [--blas-threads 1]
 
-Besides the split it counts the structure's Newton iterations and the lattice solves.
-The machine's speed drifts (a shared VM): compare configurations in interleaved runs.
+Besides the split it counts the structure's Newton iterations and the lattice solves, and
+times one library Newton iteration (full tangent) at the converged shape, outside the FMUs:
+a yardstick of the machine's speed, which drifts on a shared VM (compare configurations
+in interleaved runs, or by the ratio of the total to that yardstick).
 """
 
 import argparse
@@ -18,6 +20,20 @@ from memwing import cases
 from orchestrator.cli import parse_mesh
 from orchestrator.fmu import build_or_reuse, load
 from orchestrator.velocity_stepping import Settings, run
+
+
+def newton_yardstick(case, positions, dp, repeat=5, number=10):
+    """Best time of one Membrane.newton_iteration (new tangent) at this state, seconds."""
+    membrane = case.membrane(tangent_reuse=0.0)
+    state = {"u": positions - case.mesh.nodes, "iteration": 1, "residual": 1.0}
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            membrane.set_state(state)
+            membrane.newton_iteration(dp)
+        best = min(best, (time.perf_counter() - t0) / number)
+    return best
 
 
 def main():
@@ -52,6 +68,8 @@ def main():
         aero.close()
     n = len(result.history)
     t = result.timings
+    with threadpool_limits(limits=args.blas_threads, user_api="blas"):
+        yardstick = newton_yardstick(case, result.positions, result.dp)
     print(f"{case.name} {nc}x{ns}: {settings.n_steps} explicit steps + {result.n_implicit_iterations} "
           f"implicit iterations ({settings.relaxation}, Newton relaxation {case.newton_relaxation}), "
           f"converged: {result.converged}, last R_U {result.history[-1]['R_U']:.2e}")
@@ -65,6 +83,8 @@ def main():
     newton = sum(row["structure_steps"] for row in result.history)
     reuse = (f" (one in {settings.explicit_refactor_interval} factorized)"
              if "refactor_interval" in aero.variables else "")
+    print(f"  yardstick: one library Newton iteration at the converged shape {1e3 * yardstick:.2f} ms; "
+          f"total / yardstick = {wall / yardstick:.0f}")
     print(f"  structure: {newton} Newton iterations ({1e3 * t.structure / newton:.1f} ms each, "
           f"{factorized} with a new tangent); "
           f"aero: {settings.n_steps} explicit solves{reuse}, {result.n_implicit_iterations} at V_final")
