@@ -71,7 +71,8 @@ def coupled(case, args, label, structure_parameters=None, aero_parameters=None):
     paths = build_or_reuse(case.name, case.mesh.nc, case.mesh.ns, args.fmu_dir, extra=case.extra)
     structure = load(paths["MembraneStructure"], {
         "E": case.E, "nu": case.nu, "thickness": case.thickness, "prestrain": case.prestrain,
-        "relaxation": args.newton_relaxation or case.newton_relaxation, **(structure_parameters or {})})
+        "relaxation": args.newton_relaxation or case.newton_relaxation,
+        "tangent_reuse": case.tangent_reuse, **(structure_parameters or {})})
     aero = load(paths[case.aero], aero_parameters or {})
     progress = Progress(label, args.steps or case.n_steps)
     try:
@@ -122,7 +123,8 @@ def run_wing(case, args, out: Path) -> dict:
     wall = time.perf_counter() - t0
     data = summary(case, result, wall)
     data["relaxation"] = {"method": args.relaxation or case.relaxation, "omega": args.omega,
-                          "newton_relaxation": args.newton_relaxation or case.newton_relaxation}
+                          "newton_relaxation": args.newton_relaxation or case.newton_relaxation,
+                          "tangent_reuse": case.tangent_reuse}
     gauss = gauss_state(case, result.positions)
     z = result.positions[:, 2] / case.c_ref
     data["max_camber_z_over_c"] = float(np.abs(z).max())
@@ -252,9 +254,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--newton-relaxation", type=float,
                    help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
                         "(default: the case's, 0.3 for the sail, else 1)")
+    r.add_argument("--tangent-reuse", type=float,
+                   help="structure: solve with the last factorized tangent (modified Newton) while the "
+                        "shape moved less than this since, as sum |du| / b (Eq. 8, dimensionless), and the "
+                        "pressures less than this relative; 0 = a new tangent every iteration "
+                        "(default: the case's, 1e-5 for the sail, else 0)")
     r.add_argument("--structure-iterations", type=int,
                    help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
-                        "R_U < tol/10 (default: the case's, 50 for the sail, else 1)")
+                        "estimated error < tol/10 (default: the case's, 50 for the sail, else 1)")
     r.add_argument("--tol", type=float, default=1e-10, help="tolerance on R_U (Eq. 8), dimensionless")
     r.add_argument("--interface-tol", type=float, default=1e-8,
                    help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless")
@@ -276,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     nc, ns = args.mesh or (None, None)
-    overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu)
+    overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu,
+                     tangent_reuse=args.tangent_reuse)
     if args.case == "elliptic":
         overrides["aspect_ratio"] = args.aspect_ratio
     try:

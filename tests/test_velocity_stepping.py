@@ -190,3 +190,5 @@ def test_memwing_rejects_bad_arguments(capsys):
         cli.main(["run", "sail", "--mesh", "ten"])
     assert cli.main(["run", "sail", "--nu", "0.7", "--mesh", "4x4", "--fmu-dir", "/nonexistent"]) == 2
     assert "Poisson" in capsys.readouterr().err
+    assert cli.main(["run", "sail", "--tangent-reuse", "-1", "--mesh", "4x4", "--fmu-dir", "/nonexistent"]) == 2
+    assert "tangent_reuse must be finite and >= 0" in capsys.readouterr().err

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from . import mesh as meshes
-from .membrane import Membrane
+from .membrane import Membrane, check_tangent_reuse
 from .nondim import dynamic_pressure
 from .wrinkle import check_material
 
@@ -62,6 +62,7 @@ class Case:
             raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
         if not 0.0 < self.newton_relaxation <= 1.0:
             raise ValueError(f"newton_relaxation must lie in (0, 1], got {self.newton_relaxation!r}")
+        check_tangent_reuse(self.tangent_reuse)
         if self.prestrain < 0 or not math.isfinite(self.prestrain):
             raise ValueError(f"prestrain must be finite and >= 0, got {self.prestrain!r}")
 
