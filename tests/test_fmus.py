@@ -370,3 +370,27 @@ def test_pythonfmu_guard_is_released_before_exit_and_instances_keep_working(buil
     S.step(0.0, 1.0)
     assert S.get_integer("iteration") == 1 and not errors(S)
     assert driver.release_pythonfmu_state([object()]) == 0   # not a pythonfmu binary
+
+
+def test_rollback_with_a_reused_tangent_repeats_the_run(built, instances):
+    """A structure that reuses its tangent (modified Newton) is rolled back to a state with
+    a stored tangent and repeats its iterations bit for bit, factorization count included."""
+    S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"tangent_reuse": 1e-3})
+    S.set("dp", 50.0)
+    t = 0.0
+    for _ in range(8):                  # from flat to near equilibrium: the last ones reuse
+        S.step(t, 1.0)
+        t += 1.0
+    state = S.fmu.getFMUstate()
+    n = S.get_integer("factorizations")
+    first = []
+    for _ in range(3):
+        S.step(t, 1.0)
+        first.append((S.get("residual"), S.positions(), S.get_integer("factorizations")))
+    assert first[-1][2] < n + 3        # some of them reused the tangent
+    S.fmu.setFMUstate(state)
+    for k in range(3):
+        S.step(t, 1.0)
+        np.testing.assert_array_equal(S.positions(), first[k][1])
+        assert (S.get("residual"), S.get_integer("factorizations")) == (first[k][0], first[k][2])
+    assert not errors(S)

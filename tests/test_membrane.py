@@ -332,6 +332,21 @@ def test_tangent_reuse_refactorizes_when_the_pressure_or_shape_moves():
     assert M.factorizations == n
     M.newton_iteration(1.01 * p)                # 1 % more pressure: beyond 1e-6
     assert M.factorizations == n + 1
+    while M.newton_iteration(1.01 * p) > 1e-13:
+        pass
+    n = M.factorizations
+    M.u = 0.999 * M.u                           # a shape set from outside, far from the tangent's
+    M.newton_iteration(1.01 * p)
+    assert M.factorizations == n + 1
+    while M.newton_iteration(1.01 * p) > 1e-13:
+        pass
+    n = M.factorizations
+    buffer = np.full(M.mesh.n_panels, 1.01 * p)  # one pressure buffer, refilled in place
+    M.newton_iteration(buffer)
+    assert M.factorizations == n
+    buffer *= 1.02
+    M.newton_iteration(buffer)
+    assert M.factorizations == n + 1
     with pytest.raises(ValueError, match="tangent_reuse"):
         clamped_square(4, tangent_reuse=-1.0)
 

@@ -57,9 +57,8 @@ class ConvergenceError(RuntimeError):
 class Geometry:
     """Initial (t = 0) element geometry at the Gauss points."""
 
-    dN: np.ndarray     # (ne, 9, 4, 2) dh_k / dX_a in the initial local frame
-    dN_rows: np.ndarray  # (ne, 4, 18) the same, one row per node, for batched products
-    dNdN: np.ndarray   # (ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b)
+    dN_rows: np.ndarray  # (ne, 4, 18) dh_k / dX_a in the initial local frame, rows k, columns (gauss, a)
+    dNdN: np.ndarray   # (ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b): 4.6 kB an element
     dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
     C0: np.ndarray     # (ne, 9, 2, 2) initial metric F0^T F0 (identity for flat elements)
     frame: np.ndarray  # (ne, 3, 3) rows e1, e2, n of each element's local frame
@@ -90,7 +89,7 @@ def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
     F0 = np.einsum("eki,egka->egia", X, dN)
     dV = GAUSS_W * detJ * thickness
     dNdN = np.einsum("eg,egka,eglb->eklgab", dV, dN, dN).reshape(len(X), 16, 36)
-    return Geometry(dN, dN_rows, dNdN, dV, np.einsum("egia,egib->egab", F0, F0), frame)
+    return Geometry(dN_rows, dNdN, dV, np.einsum("egia,egib->egab", F0, F0), frame)
 
 
 def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:
@@ -243,9 +242,9 @@ class Membrane:
     ``load_stiffness`` adds the follower-pressure stiffness (non-symmetric) to the tangent.
     ``tangent_reuse`` > 0 lets :meth:`newton_iteration` solve with the tangent factorized at an
     earlier iteration (the modified Newton–Raphson of Eq. 6) while the state is that close to
-    it: the displacements have moved by less than ``tangent_reuse`` (in the measure of Eq. 8,
-    sum |du| / b) since, the pressures by less than ``tangent_reuse`` relative to theirs, and
-    the last reused solve with unchanged pressures contracted the increment by at least 4.
+    it: the displacements lie within ``tangent_reuse`` of those it was factorized at (in the
+    measure of Eq. 8, sum |u - u_f| / b), the pressures within ``tangent_reuse`` relative of
+    its, and the last reused solve with unchanged pressures contracted the increment by 4.
     0 (default) factorizes a new tangent every iteration.
     """
 
@@ -275,7 +274,7 @@ class Membrane:
         self._number_equations(quads)
         self.u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
-        self.factorizations = 0   # tangents factorized (fewer than iterations under tangent_reuse)
+        self.factorizations = 0   # iterations with a new tangent (fewer under tangent_reuse)
         self.residual = np.inf
         self._order = None     # the fill-reducing order of the first factorization
         self._tangent = None   # the last factorized tangent, for tangent_reuse
@@ -408,7 +407,7 @@ class Membrane:
         # threshold 1 (partial pivoting).
         options = {"SymmetricMode": True}
         try:
-            if self._order is None:
+            if self._order is None:   # costs one more factorization, once per membrane
                 first = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options=options)
                 self._order = _SymmetricOrder(K, first.perm_c)
             order = self._order
@@ -426,13 +425,12 @@ class Membrane:
         """The solve function of the stored tangent if ``tangent_reuse`` allows it here
         (refactorized from its state after :meth:`set_state`), else None."""
         t = self._tangent
-        if t is None or not t["moved"] < self.tangent_reuse:
+        if t is None or not np.abs(self.u - t["u"]).sum() / self.span < self.tangent_reuse:
             return None
         if np.linalg.norm(dp - t["dp"]) > self.tangent_reuse * np.linalg.norm(t["dp"]):
             return None
-        if t["solve"] is None:
+        if t["solve"] is None:   # the same factorization again: not counted a second time
             _, t["solve"] = self._solve(*self.system(t["dp"], u=t["u"]))
-            self.factorizations += 1
         return t["solve"]
 
     def _describe(self, eqs: np.ndarray) -> str:
@@ -481,13 +479,12 @@ class Membrane:
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
         if not reused:    # a prestrained tangent belongs to a fictitious state: never reused
-            self._tangent = None if prestrain else {"solve": solve, "u": self.u.copy(), "dp": dp.copy(),
-                                                    "moved": 0.0, "last_dp": None}
+            keep = self.tangent_reuse and not prestrain
+            self._tangent = {"solve": solve, "u": self.u.copy(), "dp": dp.copy(), "last_dp": None} if keep else None
         elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
             self._tangent = None   # it no longer contracts the increment well: a new one next
         if self._tangent is not None:
-            self._tangent["moved"] += relaxation * residual
-            self._tangent["last_dp"] = dp
+            self._tangent["last_dp"] = dp.copy()
         self.u = self.u + relaxation * self.expand(U)
         self.iteration += 1
         self.residual = residual
@@ -532,7 +529,14 @@ class Membrane:
         self.residual = float(state["residual"])
         self.factorizations = int(state.get("factorizations", 0))
         t = state.get("tangent")
-        self._tangent = None if t is None else {**t, "solve": None}
+        if t is not None:
+            t = {"u": np.array(t["u"], dtype=float), "dp": np.array(t["dp"], dtype=float),
+                 "last_dp": None if t["last_dp"] is None else np.array(t["last_dp"], dtype=float)}
+            if t["u"].shape != self.u.shape or any(
+                    a is not None and a.shape != (self.mesh.n_panels,) for a in (t["dp"], t["last_dp"])):
+                raise ValueError("state has a stored tangent of the wrong shape for this membrane")
+            t["solve"] = None
+        self._tangent = t
 
 
 @dataclass
