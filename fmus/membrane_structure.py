@@ -29,8 +29,8 @@ class MembraneStructure(BufferedSlave):
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_real("tangent_reuse", None, case.tangent_reuse, "1",
-                      "solve with an earlier factorized tangent while the displacements moved "
-                      "less than this since (sum |du| / b, Eq. 8) and the pressures less than "
+                      "solve with an earlier factorized tangent while the displacements lie "
+                      "within this of its (sum |u - u_f| / b, Eq. 8) and the pressures within "
                       "this relative; 0 = a new tangent every iteration",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_real("dp", self.n_panels, 0.0, "Pa",
@@ -44,7 +44,7 @@ class MembraneStructure(BufferedSlave):
                       "R_U of the last Newton iteration (Eq. 8); 1 before the first",
                       causality=Fmi2Causality.output)
         self.add_integer("iteration", "Newton iterations done")
-        self.add_integer("factorizations", "tangents factorized (fewer than iterations under tangent_reuse)")
+        self.add_integer("factorizations", "iterations that factorized a new tangent (fewer under tangent_reuse)")
         self.add_integer("n_taut", "Gauss points in the taut state")
         self.add_integer("n_wrinkled", "Gauss points in the wrinkled state")
         self.add_integer("n_slack", "Gauss points in the slack state")

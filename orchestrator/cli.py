@@ -256,8 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: the case's, 0.3 for the sail, else 1)")
     r.add_argument("--tangent-reuse", type=float,
                    help="structure: solve with the last factorized tangent (modified Newton) while the "
-                        "shape moved less than this since, as sum |du| / b (Eq. 8, dimensionless), and the "
-                        "pressures less than this relative; 0 = a new tangent every iteration "
+                        "shape lies within this of its, as sum |u - u_f| / b (Eq. 8, dimensionless), and the "
+                        "pressures within this relative; 0 = a new tangent every iteration "
                         "(default: the case's, 1e-5 for the sail, else 0)")
     r.add_argument("--structure-iterations", type=int,
                    help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
