@@ -16,7 +16,7 @@ class MembraneStructure(BufferedSlave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         case = self.case()
-        self.iteration = self.factorizations = 0
+        self.iteration = self.factorizations = self.n_held = 0
         self.n_taut = self.n_wrinkled = self.n_slack = 0
         par = dict(causality=Fmi2Causality.parameter)
         self.add_real("E", None, case.E, "Pa", "Young's modulus of the membrane", **par)
@@ -48,6 +48,8 @@ class MembraneStructure(BufferedSlave):
         self.add_integer("n_taut", "Gauss points in the taut state")
         self.add_integer("n_wrinkled", "Gauss points in the wrinkled state")
         self.add_integer("n_slack", "Gauss points in the slack state")
+        self.add_integer("n_held", "equations the last iteration held at a zero increment "
+                                   "(nodes surrounded by slack material); R_U does not cover them")
 
     def initialize_model(self):
         self.model = self.case(E=self.value("E"), nu=self.value("nu"),
@@ -69,6 +71,7 @@ class MembraneStructure(BufferedSlave):
                                                relaxation=self.value("relaxation"))
         self.iteration = int(self.model.iteration)
         self.factorizations = int(self.model.factorizations)
+        self.n_held = int(self.model.held)
         positions = self.model.positions
         for c, axis in enumerate("xyz"):
             self.put(axis, positions[:, c])

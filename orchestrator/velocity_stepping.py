@@ -6,7 +6,9 @@ The loop follows the shape of a preCICE coupling loop, with the FMUs as particip
   current shape, the structure takes one Newton iteration with those pressures;
 * implicit phase at V_final: the same exchange, with the pressures sent to the structure
   relaxed by an accelerator (constant, Aitken, IQN-ILS), until R_U (Eq. 8) < ``tol`` and
-  the interface residual |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``.
+  the interface residual |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``, from a
+  structure iteration that held no equation (``n_held``: nodes surrounded by slack
+  material get a zero increment, which R_U does not cover).
   With ``structure_iterations`` > 1 the structure takes up to that many Newton iterations
   (do_steps) per lattice solve, until the error of its state is estimated below
   ``structure_tol`` (the last R_U, or R_U theta / (1 - theta) once Newton contracts by
@@ -169,6 +171,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             state["x"] = structure.positions()
             residual = structure.get("residual")
             counts = [structure.get_integer(n) for n in ("n_taut", "n_wrinkled", "n_slack")]
+            counts.append(structure.get_integer("n_held") if holds else 0)
         state["dp"] = dp
         state["t"] += 1.0
         return residual, counts
@@ -177,8 +180,8 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
                structure_steps=1):
         row = dict(phase=phase, step=step, iteration=iteration, V_inf=V, R_U=residual,
                    interface_residual=interface, omega=omega, structure_steps=structure_steps,
-                   n_taut=counts[0],
-                   n_wrinkled=counts[1], n_slack=counts[2], **coefficients)
+                   n_taut=counts[0], n_wrinkled=counts[1], n_slack=counts[2], n_held=counts[3],
+                   **coefficients)
         if not all(np.isfinite(v) for v in row.values() if isinstance(v, float)):
             raise CouplingError(f"non-finite values at {phase} step {step} iteration {iteration}: {row}")
         history.append(row)
@@ -188,6 +191,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     advice = (f"take more velocity steps (now {settings.n_steps}) or relax more strongly "
               "(a smaller --newton-relaxation or --omega, or --relaxation aitken)")
     reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
+    holds = "n_held" in structure.variables          # our MembraneStructure; optional too
     try:
         if reuses:
             aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
@@ -218,18 +222,25 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
     structure_tol = settings.tol / 10 if settings.structure_tol is None else settings.structure_tol
 
     def equilibrium(dp):
-        """Structure iterations with dp until the estimated error < structure_tol (at most
-        structure_iterations); the R_U of the first, the wrinkle counts of the last and the
-        number taken. With R_U quadratically convergent the estimate saves the iteration
-        that would only confirm it (1e-9 -> 1e-13)."""
+        """Structure iterations with dp until the estimated error < structure_tol and no
+        equation is held (at most structure_iterations); the R_U of the first, the wrinkle
+        counts of the last, the most equations any of them held, and the number taken.
+        With R_U quadratically convergent the estimate saves the iteration that would only
+        confirm it (1e-9 -> 1e-13)."""
         residual, counts = structure_iteration(dp)
+        held = counts[3]
         steps, last, error = 1, residual, residual
-        while steps < settings.structure_iterations and error >= structure_tol:
+        while steps < settings.structure_iterations and (error >= structure_tol or counts[3]):
             previous = last
             last, counts = structure_iteration(dp)
             steps += 1
+            held = max(held, counts[3])
             error = newton_error(last, previous)
-        return residual, counts, steps
+            if error < structure_tol and counts[3]:
+                raise CouplingError(f"the structure has no equilibrium with these pressures: "
+                                    f"{counts[3]} equations are held (nodes surrounded by slack "
+                                    "material carry pressure but have no stiffness)")
+        return residual, counts[:3] + [held], steps
 
     if settings.structure_iterations > 1:
         # Iteration 0: the explicit phase leaves the shape lagging behind its pressures.
@@ -250,7 +261,7 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
         record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
                getattr(accelerate, "last_omega", accelerate.omega), steps)
         best = min(best, residual)
-        if residual < settings.tol and interface < settings.interface_tol:
+        if residual < settings.tol and interface < settings.interface_tol and not counts[3]:
             converged = True
             break
         if residual > settings.divergence_factor * best:

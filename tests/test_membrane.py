@@ -272,7 +272,7 @@ def test_unconstrained_and_singular_systems_are_named():
     M.iteration = 1                # later on: shrunk in its plane, every point is slack
     M.u = -0.1 * (m.nodes - m.nodes.mean(axis=0)) * np.array([1.0, 1.0, 0.0])
     assert M.counts()[2] == 81
-    with pytest.raises(ValueError, match=r"no stiffness at node \d+ [xyz].*slack.*steps"):
+    with pytest.raises(ValueError, match=r"no stiffness anywhere.*slack.*steps"):
         M.newton_iteration(1.0)
 
 
@@ -363,3 +363,38 @@ def test_state_round_trip_with_a_stored_tangent_is_bit_identical():
         again = [target.newton_iteration(1.0001 * p) for _ in range(3)], target.u.copy()
         assert again[0] == first[0]
         np.testing.assert_array_equal(again[1], first[1])
+
+
+# -- nodes surrounded by slack material ------------------------------------------------
+
+def test_node_surrounded_by_slack_material_is_held_and_newton_recovers():
+    """A converged clamped square with the patch around its centre node shrunk in its
+    plane: every Gauss point around that node is slack, so it has no stiffness. The
+    iteration holds it (U = 0) instead of failing, and Newton returns to the equilibrium."""
+    M = clamped_square(8)
+    p = nondim.dynamic_pressure(10.0, E, D, 1.0)
+    mb.load_stepping(M, p, n_steps=10, prestrain=1e-3, tol=1e-12)
+    u_eq = M.u.copy()
+    X, c = M.mesh.nodes, M.mesh.node(4, 4)
+    near = np.flatnonzero(np.max(np.abs(X[:, :2] - X[c, :2]), axis=1) < 0.13)   # 3 x 3 nodes
+    M.u[near, :2] -= 0.08 * (X[near, :2] - X[c, :2])
+    g = M.gauss_state()
+    around = np.any(M.mesh.quads == c, axis=1)
+    assert np.all(g.state[around] == wrinkle.SLACK)
+    residuals = [M.newton_iteration(p)]
+    assert M.held == 3                     # the centre node's x, y, z
+    while residuals[-1] > 1e-13 and len(residuals) < 20:
+        residuals.append(M.newton_iteration(p))
+    assert M.held == 0 and len(residuals) < 12
+    np.testing.assert_allclose(M.u, u_eq, rtol=0, atol=1e-12 * np.abs(u_eq).max())
+
+
+def test_load_stepping_does_not_accept_an_iteration_that_held_equations():
+    class Stuck(mb.Membrane):           # converges, but only by holding three equations
+        def newton_iteration(self, dp, prestrain=0.0, relaxation=1.0):
+            self.iteration, self.held = self.iteration + 1, 3
+            return 0.0
+
+    with pytest.raises(mb.ConvergenceError, match="no equilibrium, 3 equations are held"):
+        mb.load_stepping(Stuck(mesh.rectangle(1.0, 1.0, 2, 2, y0=0.0), E, 0.3, D, {"perimeter": "xyz"}),
+                         1.0, n_steps=1)

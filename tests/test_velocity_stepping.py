@@ -97,6 +97,17 @@ def test_sail_schemes_agree_10x10(fmu_root):
         assert default.coefficients[key] == pytest.approx(plain.coefficients[key], abs=1e-6)
 
 
+def test_sail_survives_a_node_surrounded_by_slack_material(fmu_root):
+    """16 x 16 sail after 150 velocity steps: an implicit iteration's full Newton steps reach
+    a node whose material is all slack. The structure holds it for that iteration (once a
+    singular-tangent failure); the run converges to the 200-step answer."""
+    case = cases.get("sail", nc=16, ns=16)
+    result = coupled_run(fmu_root, "sail", 16, Settings.for_case(case, n_steps=150))[1]
+    assert result.converged and any(row["n_held"] > 0 for row in result.history)
+    assert result.history[-1]["n_held"] == 0
+    assert result.coefficients["CL"] == pytest.approx(1.034006, abs=1e-6)   # 200 steps: 1.0340058
+
+
 @pytest.mark.slow
 def test_sail_24x24_converges(fmu_root):
     case = cases.get("sail")

@@ -275,6 +275,7 @@ class Membrane:
         self.u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
         self.factorizations = 0   # iterations with a new tangent (fewer under tangent_reuse)
+        self.held = 0             # equations the last iteration held at a zero increment
         self.residual = np.inf
         self._order = None     # the fill-reducing order of the first factorization
         self._tangent = None   # the last factorized tangent, for tangent_reuse
@@ -388,15 +389,32 @@ class Membrane:
         rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
         return self.assemble_matrix(Ke), rhs
 
-    def _solve(self, K: sp.csc_matrix, rhs: np.ndarray):
-        """U with K U = rhs, and a function that solves with the same factorization."""
+    @staticmethod
+    def _dead_equations(K: sp.csc_matrix) -> np.ndarray:
+        """Equations without stiffness (a zero diagonal)."""
         diag = np.abs(K.diagonal())
-        dead = np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
+        return np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
+
+    @staticmethod
+    def _hold(K: sp.csc_matrix, rhs: np.ndarray, eqs: np.ndarray):
+        """K and rhs with the equations ``eqs`` replaced by U_eqs = 0."""
+        K = K.copy()
+        rows = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))    # column of each entry
+        hold = np.zeros(K.shape[0], dtype=bool)
+        hold[eqs] = True
+        K.data[hold[K.indices] | hold[rows]] = 0.0
+        K.data[(K.indices == rows) & hold[rows]] = 1.0
+        rhs = rhs.copy()
+        rhs[eqs] = 0.0
+        return K, rhs
+
+    def _solve(self, K: sp.csc_matrix, rhs: np.ndarray):
+        """U with K U = rhs, and a function that solves with the same factorization.
+        (Later iterations hold equations without stiffness; only the first can meet them.)"""
+        dead = self._dead_equations(K)
         if dead.size:
-            why = ("a flat, unstressed membrane needs the artificial prestrain" if self.iteration == 0
-                   else "all the material around it is slack; take more load or velocity steps, "
-                   "or relax the Newton increments more")
-            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} ({why})")
+            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} (a flat, "
+                             "unstressed membrane needs the artificial prestrain)")
         # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
         # mode and a weak diagonal-pivot threshold keep the fill low. The pattern never
         # changes, so the order SuperLU finds for the first matrix is kept and every matrix is
@@ -458,8 +476,11 @@ class Membrane:
 
         Solves K U = R - F, sets ^{t+dt}u = ^t u + relaxation * U and returns
         R_U = sum |U / b| over the unconstrained DOFs (Eq. 8) of the unrelaxed increment.
-        K is the tangent at ^t u, or an earlier one under ``tangent_reuse``.
-        The displacement is left unchanged if the increment is not finite.
+        K is the tangent at ^t u, or an earlier one under ``tangent_reuse``. Equations
+        without stiffness (a node surrounded by slack material) get U = 0 for this iteration
+        and are counted in ``held``: R_U says nothing of them, so an iteration that held
+        some is no proof of equilibrium. The displacement is left unchanged if the
+        increment is not finite.
         """
         if not 0.0 < relaxation <= 1.0 or not np.isfinite(relaxation):
             raise ValueError(f"relaxation must lie in (0, 1], got {relaxation!r}")
@@ -472,14 +493,24 @@ class Membrane:
             U = solve(self.load(dp) - self.internal_force())
         else:
             K, rhs = self.system(dp, prestrain=prestrain)
+            dead = self._dead_equations(K) if self.iteration else ()
+            if len(dead) == self.n_eq:
+                raise ValueError("singular system: no stiffness anywhere (all the material is "
+                                 "slack); take more load or velocity steps, or relax the Newton "
+                                 "increments more")
+            if len(dead):
+                # nodes surrounded by slack material have no stiffness: they stay where they
+                # are for this iteration while the rest moves (the equilibrium is unchanged)
+                K, rhs = self._hold(K, rhs, dead)
             U, solve = self._solve(K, rhs)
             self.factorizations += 1
+        self.held = 0 if reused else len(dead)
         residual = float(np.abs(U).sum() / self.span)
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
-        if not reused:    # a prestrained tangent belongs to a fictitious state: never reused
-            keep = self.tangent_reuse and not prestrain
+        if not reused:    # a prestrained or held tangent is not the state's own: never reused
+            keep = self.tangent_reuse and not prestrain and not len(dead)
             self._tangent = {"solve": solve, "u": self.u.copy(), "dp": dp.copy(), "last_dp": None} if keep else None
         elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
             self._tangent = None   # it no longer contracts the increment well: a new one next
@@ -518,7 +549,7 @@ class Membrane:
         tangent = None if t is None else {k: (v.copy() if isinstance(v, np.ndarray) else v)
                                           for k, v in t.items() if k != "solve"}
         return {"u": self.u.copy(), "iteration": self.iteration, "residual": self.residual,
-                "factorizations": self.factorizations, "tangent": tangent}
+                "factorizations": self.factorizations, "held": self.held, "tangent": tangent}
 
     def set_state(self, state: dict) -> None:
         u = np.asarray(state["u"], dtype=float)
@@ -528,6 +559,7 @@ class Membrane:
         self.iteration = int(state["iteration"])
         self.residual = float(state["residual"])
         self.factorizations = int(state.get("factorizations", 0))
+        self.held = int(state.get("held", 0))
         t = state.get("tangent")
         if t is not None:
             t = {"u": np.array(t["u"], dtype=float), "dp": np.array(t["dp"], dtype=float),
@@ -585,6 +617,11 @@ def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 
                                        f"(R_U = {r:.3g}); take more load steps or under-relax",
                                        history.residual)
             if iterate and r < tol:
+                if membrane.held:
+                    raise ConvergenceError(
+                        f"load step {step}: no equilibrium, {membrane.held} equations are held "
+                        "(nodes surrounded by slack material carry load but have no stiffness)",
+                        history.residual)
                 break
         else:
             if iterate:
