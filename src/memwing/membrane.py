@@ -399,11 +399,11 @@ class Membrane:
     def _hold(K: sp.csc_matrix, rhs: np.ndarray, eqs: np.ndarray):
         """K and rhs with the equations ``eqs`` replaced by U_eqs = 0."""
         K = K.copy()
-        rows = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))    # column of each entry
+        cols = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))    # column of each entry
         hold = np.zeros(K.shape[0], dtype=bool)
         hold[eqs] = True
-        K.data[hold[K.indices] | hold[rows]] = 0.0
-        K.data[(K.indices == rows) & hold[rows]] = 1.0
+        K.data[hold[K.indices] | hold[cols]] = 0.0
+        K.data[(K.indices == cols) & hold[cols]] = 1.0
         rhs = rhs.copy()
         rhs[eqs] = 0.0
         return K, rhs
@@ -438,6 +438,22 @@ class Membrane:
         except RuntimeError as exc:
             raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
         return U, lambda b: lu.solve(b[order.new_to_old])[order.old_to_new]
+
+    def _new_tangent_step(self, dp, prestrain):
+        """Increment from a newly assembled and factorized tangent: U, its solve function
+        and the number of equations held (those without stiffness, after the first iteration)."""
+        K, rhs = self.system(dp, prestrain=prestrain)
+        dead = self._dead_equations(K) if self.iteration else ()
+        if len(dead) == self.n_eq:
+            raise ValueError("singular system: no stiffness anywhere (all the material is slack); "
+                             "take more load or velocity steps, or relax the Newton increments more")
+        if len(dead):
+            # nodes surrounded by slack material have no stiffness: they stay where they are
+            # for this iteration while the rest moves (the equilibrium is unchanged)
+            K, rhs = self._hold(K, rhs, dead)
+        U, solve = self._solve(K, rhs)
+        self.factorizations += 1
+        return U, solve, len(dead)
 
     def _reusable_tangent(self, dp):
         """The solve function of the stored tangent if ``tangent_reuse`` allows it here
@@ -490,27 +506,15 @@ class Membrane:
         solve = None if prestrain or not self.tangent_reuse else self._reusable_tangent(dp)
         reused = solve is not None
         if reused:
-            U = solve(self.load(dp) - self.internal_force())
+            U, self.held = solve(self.load(dp) - self.internal_force()), 0
         else:
-            K, rhs = self.system(dp, prestrain=prestrain)
-            dead = self._dead_equations(K) if self.iteration else ()
-            if len(dead) == self.n_eq:
-                raise ValueError("singular system: no stiffness anywhere (all the material is "
-                                 "slack); take more load or velocity steps, or relax the Newton "
-                                 "increments more")
-            if len(dead):
-                # nodes surrounded by slack material have no stiffness: they stay where they
-                # are for this iteration while the rest moves (the equilibrium is unchanged)
-                K, rhs = self._hold(K, rhs, dead)
-            U, solve = self._solve(K, rhs)
-            self.factorizations += 1
-        self.held = 0 if reused else len(dead)
+            U, solve, self.held = self._new_tangent_step(dp, prestrain)
         residual = float(np.abs(U).sum() / self.span)
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
         if not reused:    # a prestrained or held tangent is not the state's own: never reused
-            keep = self.tangent_reuse and not prestrain and not len(dead)
+            keep = self.tangent_reuse and not prestrain and not self.held
             self._tangent = {"solve": solve, "u": self.u.copy(), "dp": dp.copy(), "last_dp": None} if keep else None
         elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
             self._tangent = None   # it no longer contracts the increment well: a new one next
