@@ -244,7 +244,8 @@ class BufferedSlave(Fmi2Slave):
         idx = self._real_index(vrs)
         values = np.fromiter(values, dtype=float, count=len(values))
         keep = idx >= 0
-        vrs, idx, values = [vr for vr, k in zip(vrs, keep) if k], idx[keep], values[keep]
+        if not keep.all():
+            vrs, idx, values = [vr for vr, k in zip(vrs, keep) if k], idx[keep], values[keep]
         if self._frozen is not None:
             frozen = self._frozen[idx]
             if frozen.any():

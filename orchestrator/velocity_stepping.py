@@ -162,13 +162,21 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         with _Clock(timings, "exchange"):
             return aero.get("dp"), {name: aero.get(name) for name in outputs}
 
-    def structure_iteration(dp):
-        with _Clock(timings, "exchange"):
-            structure.set("dp", dp)
-        with _Clock(timings, "structure"):
-            _step(structure, state["t"])
+    def fetch_positions():
         with _Clock(timings, "exchange"):
             state["x"] = structure.positions()
+
+    def structure_iteration(dp, send=True, read=True):
+        """One structure step with dp (``send``: set it first) and its outputs (``read``: the
+        positions too, which only the next lattice solve needs)."""
+        with _Clock(timings, "exchange"):
+            if send:
+                structure.set("dp", dp)
+        with _Clock(timings, "structure"):
+            _step(structure, state["t"])
+        if read:
+            fetch_positions()
+        with _Clock(timings, "exchange"):
             residual = structure.get("residual")
             counts = [structure.get_integer(n) for n in ("n_taut", "n_wrinkled", "n_slack")]
             counts.append(structure.get_integer("n_held") if holds else 0)
@@ -203,8 +211,8 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         if reuses:
             aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
         converged, it, candidate, coefficients = _implicit(settings, accelerate, aero_solve,
-                                                          structure_iteration, record, state, V_final,
-                                                          structure, coefficients)
+                                                          structure_iteration, fetch_positions, record,
+                                                          state, V_final, structure, coefficients)
     except CouplingError as exc:
         last = history[-1] if history else {"phase": "explicit", "step": 0, "iteration": 0}
         raise CouplingError(f"{exc} (after {last['phase']} step {last['step']}, iteration "
@@ -213,8 +221,8 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
                           settings.n_steps, it, timings)
 
 
-def _implicit(settings, accelerate, aero_solve, structure_iteration, record, state, V_final,
-              structure, coefficients):
+def _implicit(settings, accelerate, aero_solve, structure_iteration, fetch_positions, record, state,
+              V_final, structure, coefficients):
     """Iterations at V_final with the accelerator until R_U and the interface converge."""
     accelerate.reset()
     if settings.implicit_newton_relaxation is not None:
@@ -227,12 +235,12 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
         counts of the last, the most equations any of them held, and the number taken.
         With R_U quadratically convergent the estimate saves the iteration that would only
         confirm it (1e-9 -> 1e-13)."""
-        residual, counts = structure_iteration(dp)
+        residual, counts = structure_iteration(dp, read=False)
         held = counts[3]
         steps, last, error = 1, residual, residual
         while steps < settings.structure_iterations and (error >= structure_tol or counts[3]):
             previous = last
-            last, counts = structure_iteration(dp)
+            last, counts = structure_iteration(dp, send=False, read=False)
             steps += 1
             held = max(held, counts[3])
             error = newton_error(last, previous)
@@ -240,6 +248,7 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, record, sta
                 raise CouplingError(f"the structure has no equilibrium with these pressures: "
                                     f"{counts[3]} equations are held (nodes surrounded by slack "
                                     "material carry pressure but have no stiffness)")
+        fetch_positions()
         return residual, counts[:3] + [held], steps
 
     if settings.structure_iterations > 1:
