@@ -48,7 +48,7 @@ class MembraneStructure(BufferedSlave):
         self.add_integer("n_taut", "Gauss points in the taut state")
         self.add_integer("n_wrinkled", "Gauss points in the wrinkled state")
         self.add_integer("n_slack", "Gauss points in the slack state")
-        self.add_integer("n_held", "equations the last iteration held at a zero increment "
+        self.add_integer("n_held", "loaded equations the last iteration held at a zero increment "
                                    "(nodes surrounded by slack material); R_U does not cover them")
 
     def initialize_model(self):

@@ -232,7 +232,8 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, fetch_posit
     def equilibrium(dp):
         """Structure iterations with dp until the estimated error < structure_tol and no
         equation is held (at most structure_iterations); the R_U of the first, the wrinkle
-        counts of the last, the most equations any of them held, and the number taken.
+        counts of the last with the most equations any of them held, the number taken, and
+        whether the structure converged while still holding some (no equilibrium).
         With R_U quadratically convergent the estimate saves the iteration that would only
         confirm it (1e-9 -> 1e-13)."""
         residual, counts = structure_iteration(dp, read=False)
@@ -245,30 +246,37 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, fetch_posit
             held = max(held, counts[3])
             error = newton_error(last, previous)
             if error < structure_tol and counts[3]:
-                raise CouplingError(f"the structure has no equilibrium with these pressures: "
-                                    f"{counts[3]} equations are held (nodes surrounded by slack "
-                                    "material carry pressure but have no stiffness)")
+                break
         fetch_positions()
-        return residual, counts[:3] + [held], steps
+        return residual, counts[:3] + [held], steps, bool(error < structure_tol and counts[3])
+
+    def no_equilibrium(counts):
+        return CouplingError(f"the structure has no equilibrium with these pressures: its Newton "
+                             f"iteration converged while holding {counts[3]} loaded equations "
+                             "(nodes surrounded by slack material carry pressure but have no stiffness)")
 
     if settings.structure_iterations > 1:
         # Iteration 0: the explicit phase leaves the shape lagging behind its pressures.
         # Bring it into equilibrium with them first, so that the accelerator's first residual,
         # and every secant pair after it, belongs to the map dp -> dp_aero it solves.
+        what = "implicit iteration 0 (the structure brought into equilibrium with the last explicit pressures)"
         try:
-            residual, counts, steps = equilibrium(state["dp"])
+            residual, counts, steps, stuck = equilibrium(state["dp"])
         except CouplingError as exc:
-            raise CouplingError(f"implicit iteration 0 (the structure brought into equilibrium "
-                                f"with the last explicit pressures): {exc}") from exc
+            raise CouplingError(f"{what}: {exc}") from exc
         record("implicit", settings.n_steps, 0, V_final, residual, None, coefficients, counts, None, steps)
+        if stuck:
+            raise CouplingError(f"{what}: {no_equilibrium(counts)}")
     converged, best = False, math.inf
     for it in range(1, settings.max_iterations + 1):
         candidate, coefficients = aero_solve(V_final)
         r = candidate - state["dp"]
         interface = float(np.linalg.norm(r) / max(np.linalg.norm(candidate), 1e-300))
-        residual, counts, steps = equilibrium(accelerate(state["dp"], candidate))
+        residual, counts, steps, stuck = equilibrium(accelerate(state["dp"], candidate))
         record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
                getattr(accelerate, "last_omega", accelerate.omega), steps)
+        if stuck:
+            raise no_equilibrium(counts)
         best = min(best, residual)
         if residual < settings.tol and interface < settings.interface_tol and not counts[3]:
             converged = True

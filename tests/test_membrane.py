@@ -382,7 +382,7 @@ def test_node_surrounded_by_slack_material_is_held_and_newton_recovers():
     around = np.any(M.mesh.quads == c, axis=1)
     assert np.all(g.state[around] == wrinkle.SLACK)
     residuals = [M.newton_iteration(p)]
-    assert M.held == 3                     # the centre node's x, y, z
+    assert M.held == 1      # the centre node's z; its x and y carry no load (the slope is 0 there)
     while residuals[-1] > 1e-13 and len(residuals) < 20:
         residuals.append(M.newton_iteration(p))
     assert M.held == 0 and len(residuals) < 12

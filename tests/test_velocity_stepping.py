@@ -108,6 +108,64 @@ def test_sail_survives_a_node_surrounded_by_slack_material(fmu_root):
     assert result.coefficients["CL"] == pytest.approx(1.034006, abs=1e-6)   # 200 steps: 1.0340058
 
 
+class ScriptedStructure:
+    """A 1 x 1 structure 'FMU' whose steps report scripted (R_U, n_held) pairs."""
+
+    model_name, messages = "ScriptedStructure", []
+
+    def __init__(self, script):
+        self.script, self.steps, self.now = list(script), 0, (1.0, 0)
+        self.variables = dict.fromkeys(["nc", "ns", "x", "dp", "residual", "relaxation", "n_taut",
+                                        "n_wrinkled", "n_slack", "n_held"])
+
+    def refs(self, name):
+        return np.zeros(4 if name == "x" else 1)
+
+    def get_integer(self, name):
+        return {"nc": 1, "ns": 1, "n_held": self.now[1]}.get(name, 0)
+
+    def get(self, name):
+        return self.now[0]
+
+    def set(self, name, value):
+        pass
+
+    def step(self, t, dt):
+        self.steps += 1
+        self.now = self.script.pop(0) if self.script else (1e-14, 0)
+
+    def positions(self):
+        return np.zeros((4, 3))
+
+
+class ConstantAero(ScriptedStructure):
+    model_name = "ConstantAero"
+
+    def __init__(self):
+        super().__init__([])
+        self.variables = dict.fromkeys(["nc", "ns", "x", "dp", "CL"])
+
+    def get(self, name):
+        return np.ones(1) if name == "dp" else 0.5
+
+
+@pytest.mark.parametrize("structure_iterations", [1, 5])
+def test_an_iteration_that_held_equations_is_never_taken_for_converged(structure_iterations):
+    """R_U does not cover held equations: a structure that converges only by holding loaded
+    equations has no equilibrium, and the master says so instead of converging."""
+    settings = Settings(n_steps=2, relaxation="constant", omega=1.0, max_iterations=5,
+                        structure_iterations=structure_iterations)
+    stuck = ScriptedStructure([(0.1, 0), (0.1, 0)] + [(1e-14, 3)] * 20)
+    with pytest.raises(CouplingError, match="no equilibrium.*holding 3 loaded equations") as err:
+        run(stuck, ConstantAero(), 1.0, settings)
+    assert err.value.history[-1]["n_held"] == 3
+    # held once, then free again: converges, and not on the held row
+    once = ScriptedStructure([(0.1, 0), (0.1, 0)] + [(1e-3, 3)] + [(1e-14, 0)] * 20)
+    result = run(once, ConstantAero(), 1.0, settings)
+    assert result.converged and result.history[-1]["n_held"] == 0
+    assert any(row["n_held"] == 3 for row in result.history)
+
+
 @pytest.mark.slow
 def test_sail_24x24_converges(fmu_root):
     case = cases.get("sail")

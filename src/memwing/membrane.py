@@ -275,7 +275,7 @@ class Membrane:
         self.u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
         self.factorizations = 0   # iterations with a new tangent (fewer under tangent_reuse)
-        self.held = 0             # equations the last iteration held at a zero increment
+        self.held = 0             # loaded equations the last iteration held at a zero increment
         self.residual = np.inf
         self._order = None     # the fill-reducing order of the first factorization
         self._tangent = None   # the last factorized tangent, for tangent_reuse
@@ -440,20 +440,23 @@ class Membrane:
         return U, lambda b: lu.solve(b[order.new_to_old])[order.old_to_new]
 
     def _new_tangent_step(self, dp, prestrain):
-        """Increment from a newly assembled and factorized tangent: U, its solve function
-        and the number of equations held (those without stiffness, after the first iteration)."""
+        """Increment from a newly assembled and factorized tangent: U, its solve function,
+        the number of equations without stiffness (after the first iteration), held at
+        U = 0, and how many of those carry an out-of-balance force (so are not in equilibrium)."""
         K, rhs = self.system(dp, prestrain=prestrain)
-        dead = self._dead_equations(K) if self.iteration else ()
+        dead = self._dead_equations(K) if self.iteration else np.zeros(0, dtype=int)
         if len(dead) == self.n_eq:
             raise ValueError("singular system: no stiffness anywhere (all the material is slack); "
                              "take more load or velocity steps, or relax the Newton increments more")
+        loaded = 0
         if len(dead):
             # nodes surrounded by slack material have no stiffness: they stay where they are
             # for this iteration while the rest moves (the equilibrium is unchanged)
+            scale = np.abs(self.load(dp)).max()
+            loaded = int(np.count_nonzero(np.abs(rhs[dead]) > 1e-12 * scale))
             K, rhs = self._hold(K, rhs, dead)
         U, solve = self._solve(K, rhs)
-        self.factorizations += 1
-        return U, solve, len(dead)
+        return U, solve, len(dead), loaded
 
     def _reusable_tangent(self, dp):
         """The solve function of the stored tangent if ``tangent_reuse`` allows it here
@@ -493,10 +496,10 @@ class Membrane:
         Solves K U = R - F, sets ^{t+dt}u = ^t u + relaxation * U and returns
         R_U = sum |U / b| over the unconstrained DOFs (Eq. 8) of the unrelaxed increment.
         K is the tangent at ^t u, or an earlier one under ``tangent_reuse``. Equations
-        without stiffness (a node surrounded by slack material) get U = 0 for this iteration
-        and are counted in ``held``: R_U says nothing of them, so an iteration that held
-        some is no proof of equilibrium. The displacement is left unchanged if the
-        increment is not finite.
+        without stiffness (a node surrounded by slack material) get U = 0 for this iteration;
+        ``held`` counts those that carry an out-of-balance force: R_U says nothing of them, so
+        an iteration that held some is no proof of equilibrium. The state is left unchanged
+        if the increment is not finite.
         """
         if not 0.0 < relaxation <= 1.0 or not np.isfinite(relaxation):
             raise ValueError(f"relaxation must lie in (0, 1], got {relaxation!r}")
@@ -506,15 +509,17 @@ class Membrane:
         solve = None if prestrain or not self.tangent_reuse else self._reusable_tangent(dp)
         reused = solve is not None
         if reused:
-            U, self.held = solve(self.load(dp) - self.internal_force()), 0
+            U, n_dead, held = solve(self.load(dp) - self.internal_force()), 0, 0
         else:
-            U, solve, self.held = self._new_tangent_step(dp, prestrain)
+            U, solve, n_dead, held = self._new_tangent_step(dp, prestrain)
         residual = float(np.abs(U).sum() / self.span)
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
+        self.factorizations += not reused
+        self.held = held
         if not reused:    # a prestrained or held tangent is not the state's own: never reused
-            keep = self.tangent_reuse and not prestrain and not self.held
+            keep = self.tangent_reuse and not prestrain and not n_dead
             self._tangent = {"solve": solve, "u": self.u.copy(), "dp": dp.copy(), "last_dp": None} if keep else None
         elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
             self._tangent = None   # it no longer contracts the increment well: a new one next
