@@ -155,15 +155,28 @@ def pressure_load(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
     bilinear surface under 3 x 3 quadrature. dp > 0 pushes along the normal.
     """
     xr, xs = _surface_tangents(x)
-    nda = np.cross(xr, xs) * GAUSS_W[:, None]
-    return (dp[:, None, None] * np.einsum("gk,egi->eki", H_GAUSS, nda)).reshape(-1, 12)
+    return ((_WH_ROWS @ _cross(xr, xs)) * dp[:, None, None]).reshape(-1, 12)
+
+
+_WH_ROWS = (GAUSS_W[:, None] * H_GAUSS).T.copy()      # (4, 9): w_g h_k(g)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs twice as much on these small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        np.multiply(a[..., j], b[..., k], out=out[..., i])
+        out[..., i] -= a[..., k] * b[..., j]
+    return out
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
     """[a]x with [a]x b = a x b, shape a.shape + (3,)."""
-    z = np.zeros(a.shape[:-1])
-    return np.stack([z, -a[..., 2], a[..., 1], a[..., 2], z, -a[..., 0], -a[..., 1], a[..., 0], z],
-                    axis=-1).reshape(a.shape + (3,))
+    out = np.zeros(a.shape + (3,))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        out[..., i, j] = -a[..., k]
+        out[..., j, i] = a[..., k]
+    return out
 
 
 # w_g h_k(g) dh_l/dr(g) and w_g h_k(g) dh_l/ds(g), shaped (9, 16) for (k, l)
