@@ -398,3 +398,14 @@ def test_load_stepping_does_not_accept_an_iteration_that_held_equations():
     with pytest.raises(mb.ConvergenceError, match="no equilibrium, 3 equations are held"):
         mb.load_stepping(Stuck(mesh.rectangle(1.0, 1.0, 2, 2, y0=0.0), E, 0.3, D, {"perimeter": "xyz"}),
                          1.0, n_steps=1)
+
+
+def test_cached_material_state_follows_in_place_changes_of_u():
+    M, p, _ = converged_square(6)
+    before = M.counts(), M.internal_force().copy()
+    g = M.gauss_state()
+    g.stress[:] = 0.0                      # the caller's copy, not the cache
+    np.testing.assert_array_equal(M.internal_force(), before[1])
+    M.u[:, :2] *= -1.0                     # in place: compressed in its plane, all slack
+    assert M.counts() != before[0] and M.counts()[2] > 0
+    assert not np.array_equal(M.internal_force(), before[1])

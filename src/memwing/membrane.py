@@ -292,6 +292,7 @@ class Membrane:
         self.residual = np.inf
         self._order = None     # the fill-reducing order of the first factorization
         self._tangent = None   # the last factorized tangent, for tangent_reuse
+        self._cached_state = None  # (material, u, _material_state(u)) of the last state asked for
 
     # -- DOF numbering and sparse pattern ---------------------------------------------
     def _number_equations(self, quads):
@@ -369,15 +370,31 @@ class Membrane:
             raise ValueError("pressures dp must be finite (got NaN or infinity)")
         return dp
 
+    def _material_state(self, u=None):
+        """Element nodes x, F, Green strain and wrinkle response at displacement u (default
+        the current one). The last is kept: the FMU asks for the counts after an iteration
+        and the next iteration starts from the same state. The cache is checked against a
+        copy of u (and the material), so changing u in place is safe."""
+        u = self.u if u is None else u
+        key = (self.E, self.nu, self.consistent, self.slack_tangent)
+        cached = self._cached_state
+        if cached is not None and cached[0] == key and np.array_equal(cached[1], u):
+            return cached[2]
+        x = self._element_positions(u)
+        F = deformation_gradient(x, self.geometry)
+        e = green_strain(F, self.geometry)
+        state = x, F, e, wrinkle.respond(e, self.E, self.nu, self.consistent, self.slack_tangent)
+        self._cached_state = (key, np.array(u, dtype=float), state)
+        return state
+
     def internal_force(self, u=None) -> np.ndarray:
         """Assembled internal force F on the free DOFs at displacement u (Eq. A2c)."""
-        F = deformation_gradient(self._element_positions(u), self.geometry)
-        S = wrinkle.respond(green_strain(F, self.geometry), self.E, self.nu, self.consistent).stress
-        return self.assemble_vector(internal_force(F, S, self.geometry))
+        _, F, _, resp = self._material_state(u)
+        return self.assemble_vector(internal_force(F, resp.stress, self.geometry))
 
     def load(self, dp, u=None) -> np.ndarray:
         """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
-        return self.assemble_vector(pressure_load(self._element_positions(u), self._check_pressure(dp)))
+        return self.assemble_vector(pressure_load(self._material_state(u)[0], self._check_pressure(dp)))
 
     def system(self, dp, u=None, prestrain: float = 0.0):
         """Tangent K = K_L + K_NL (- dR/du) and out-of-balance force R - F at u (Eq. 6).
@@ -387,10 +404,7 @@ class Membrane:
         membrane take its first step (Sec. III.A).
         """
         dp = self._check_pressure(dp)
-        x = self._element_positions(u)
-        F = deformation_gradient(x, self.geometry)
-        e = green_strain(F, self.geometry)
-        resp = wrinkle.respond(e, self.E, self.nu, self.consistent, self.slack_tangent)
+        x, F, e, resp = self._material_state(u)
         if prestrain:
             resp_k = wrinkle.respond(e + prestrain * np.array([1.0, 1.0, 0.0]), self.E, self.nu,
                                      self.consistent, self.slack_tangent)
@@ -546,22 +560,18 @@ class Membrane:
     # -- results and state ------------------------------------------------------------
     def gauss_state(self) -> GaussState:
         """Wrinkle state, stresses and principal directions at every Gauss point."""
-        x = self._element_positions()
-        F = deformation_gradient(x, self.geometry)
-        e = green_strain(F, self.geometry)
-        resp = wrinkle.respond(e, self.E, self.nu, self.consistent)
+        x, F, e, resp = self._material_state()
         s1, s2, theta = wrinkle.principal(resp.stress, shear_factor=1.0)
         local = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
         d = np.einsum("egia,ega->egi", F, local)
         d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
         pos = np.einsum("gk,eki->egi", H_GAUSS, x)
-        return GaussState(resp.state, e, resp.stress, np.stack([s1, s2], axis=-1), d, pos)
+        return GaussState(resp.state.copy(), e.copy(), resp.stress.copy(),    # not the cache's
+                          np.stack([s1, s2], axis=-1), d, pos)
 
     def counts(self) -> tuple[int, int, int]:
         """Numbers of taut, wrinkled and slack Gauss points at the current state."""
-        F = deformation_gradient(self._element_positions(), self.geometry)
-        e1, e2, _ = wrinkle.principal(green_strain(F, self.geometry))
-        c = np.bincount(wrinkle.classify(e1, e2, self.nu).ravel(), minlength=3)
+        c = np.bincount(self._material_state()[3].state.ravel(), minlength=3)
         return int(c[0]), int(c[1]), int(c[2])
 
     def get_state(self) -> dict:
