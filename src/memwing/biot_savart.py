@@ -85,9 +85,15 @@ class Filaments:
                                    else os.cpu_count())
 
     def _blocks(self, n_points: int, fn):
-        """Call fn(rows, work) over row blocks, each thread with its own work arrays."""
-        blocks = [slice(k, min(k + self.rows, n_points)) for k in range(0, n_points, self.rows)]
-        m = min(self.rows, n_points)
+        """Call fn(rows, work) over row blocks, each thread with its own work arrays. The
+        blocks are of equal size, as many as the workers (or a multiple), so that no worker
+        waits for another's extra block (576 points: 4 x 144 rows instead of 218, 218, 140)."""
+        n_blocks = -(-n_points // self.rows)
+        if n_blocks > 1:
+            n_blocks = -(-n_blocks // self.workers) * self.workers
+        rows = -(-n_points // n_blocks)
+        blocks = [slice(k, min(k + rows, n_points)) for k in range(0, n_points, rows)]
+        m = min(rows, n_points)
         sizes = [self._x5.shape[1]] + 3 * [self._along.size] + 3 * [self._across.size]
 
         def run(part):
