@@ -416,14 +416,13 @@ def _check_panels(g, n, area, extent):
     if bad.size:
         j, i = bad[0]
         raise ValueError(f"{len(bad)} panel(s) with zero area, first (i, j) = ({i}, {j})")
-    corners = [g[:-1, :-1], g[:-1, 1:], g[1:, 1:], g[1:, :-1]]      # element order h1..h4
-    for k in range(4):
-        here, nxt, prev = corners[k], corners[(k + 1) % 4], corners[k - 1]
-        signed = 0.5 * np.einsum("...k,...k->...", np.cross(nxt - here, prev - here), n) / (2 * area)
-        bad = np.argwhere(signed < -tol)
-        if bad.size:
-            j, i = bad[0]
-            raise ValueError(f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})")
+    here = np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, 1:], g[1:, :-1]])    # element order h1..h4
+    nxt, prev = np.roll(here, -1, axis=0), np.roll(here, 1, axis=0)
+    signed = 0.5 * np.einsum("c...k,...k->c...", np.cross(nxt - here, prev - here), n) / (2 * area)
+    bad = np.argwhere((signed < -tol).any(axis=0))
+    if bad.size:
+        j, i = bad[0]
+        raise ValueError(f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})")
     flipped = [np.argwhere(np.einsum("...k,...k->...", n[1:], n[:-1]) < 0),
                np.argwhere(np.einsum("...k,...k->...", n[:, 1:], n[:, :-1]) < 0)]
     for bad in flipped:
