@@ -317,7 +317,7 @@ class VortexLattice:
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         _check_angle(alpha)
         geo = self._geometry(positions, alpha)
-        ref = self.reference(geo.grid)
+        ref = self.reference(geo.grid) if any(v is None for v in (S_ref, c_ref, moment_point)) else {}
         S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
         c_ref = ref["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
         moment_point = ref["moment_point"] if moment_point is None else np.asarray(moment_point, float)
