@@ -543,9 +543,9 @@ class Membrane:
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
-        self.factorizations += not reused
         self.held = held
         if not reused:    # a prestrained or held tangent is not the state's own: never reused
+            self.factorizations += 1
             keep = self.tangent_reuse and not prestrain and not n_dead
             self._tangent = {"solve": solve, "u": self.u.copy(), "dp": dp.copy(), "last_dp": None} if keep else None
         elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
