@@ -251,7 +251,6 @@ class Membrane:
     Constrained DOFs are eliminated; coincident nodes share their DOFs.
     ``span`` is the length b of Eq. (8) (default: the mesh's extent along y).
     ``consistent`` selects the exact wrinkled tangent (default) or the paper's C_W;
-    ``slack_tangent`` is the fraction of C_T slack points lend the tangent (default 0);
     ``load_stiffness`` adds the follower-pressure stiffness (non-symmetric) to the tangent.
     ``tangent_reuse`` > 0 lets :meth:`newton_iteration` solve with the tangent factorized at an
     earlier iteration (the modified Newton–Raphson of Eq. 6) while the state is that close to
@@ -269,7 +268,6 @@ class Membrane:
     extra_constraints: tuple = ()
     span: float | None = None
     consistent: bool = True
-    slack_tangent: float = 0.0
     load_stiffness: bool = True
     tangent_reuse: float = 0.0
 
@@ -376,14 +374,14 @@ class Membrane:
         and the next iteration starts from the same state. The cache is checked against a
         copy of u (and the material), so changing u in place is safe."""
         u = self.u if u is None else u
-        key = (self.E, self.nu, self.consistent, self.slack_tangent)
+        key = (self.E, self.nu, self.consistent)
         cached = self._cached_state
         if cached is not None and cached[0] == key and np.array_equal(cached[1], u):
             return cached[2]
         x = self._element_positions(u)
         F = deformation_gradient(x, self.geometry)
         e = green_strain(F, self.geometry)
-        state = x, F, e, wrinkle.respond(e, self.E, self.nu, self.consistent, self.slack_tangent)
+        state = x, F, e, wrinkle.respond(e, self.E, self.nu, self.consistent)
         self._cached_state = (key, np.array(u, dtype=float), state)
         return state
 
@@ -406,8 +404,8 @@ class Membrane:
         dp = self._check_pressure(dp)
         x, F, e, resp = self._material_state(u)
         if prestrain:
-            resp_k = wrinkle.respond(e + prestrain * np.array([1.0, 1.0, 0.0]), self.E, self.nu,
-                                     self.consistent, self.slack_tangent)
+            prestrained = e + prestrain * np.array([1.0, 1.0, 0.0])
+            resp_k = wrinkle.respond(prestrained, self.E, self.nu, self.consistent)
         else:
             resp_k = resp
         Ke = tangent_stiffness(F, resp_k.stress, resp_k.tangent, self.geometry)

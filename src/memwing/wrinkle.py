@@ -73,8 +73,7 @@ def classify(e1: np.ndarray, e2: np.ndarray, nu: float) -> np.ndarray:
     return state
 
 
-def respond(e: np.ndarray, E: float, nu: float, consistent: bool = True,
-            slack_tangent: float = 0.0) -> Response:
+def respond(e: np.ndarray, E: float, nu: float, consistent: bool = True) -> Response:
     """Stress and tangent of the Stein–Hedgepeth law for Voigt strains ``e``.
 
     Taut: S = C_T e, tangent C_T. Slack: S = 0, tangent C_S = 0. Wrinkled: S = C_W e,
@@ -83,9 +82,6 @@ def respond(e: np.ndarray, E: float, nu: float, consistent: bool = True,
     the exact derivative dS/de = E a a^T + 2 E e1/(e1 - e2) b b^T with
     a = (n1^2, n2^2, n1 n2) and b = (n1 m1, n2 m2, (n1 m2 + n2 m1)/2), m the direction
     across the wrinkles; the second term is the rotation of n with the strain.
-    ``slack_tangent`` > 0 gives slack points the tangent slack_tangent * C_T instead of 0
-    (the stress stays 0): it keeps Newton's matrix regular where a node is surrounded by
-    slack material, without changing the equilibrium it converges to.
     """
     e = np.asarray(e, dtype=float)
     e1, e2, theta = principal(e)
@@ -93,8 +89,6 @@ def respond(e: np.ndarray, E: float, nu: float, consistent: bool = True,
     CT = taut_matrix(E, nu)
     D = np.zeros(e.shape[:-1] + (3, 3))
     D[state == TAUT] = CT
-    if slack_tangent:
-        D[state == SLACK] = slack_tangent * CT
     S = np.zeros_like(e)
     S[state == TAUT] = e[state == TAUT] @ CT.T
     w = state == WRINKLED
