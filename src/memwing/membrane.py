@@ -390,6 +390,12 @@ class Membrane:
         _, F, _, resp = self._material_state(u)
         return self.assemble_vector(internal_force(F, resp.stress, self.geometry))
 
+    def out_of_balance(self, dp, u=None) -> np.ndarray:
+        """R - F on the free DOFs at displacement u, the right-hand side of Eq. (6)."""
+        x, F, _, resp = self._material_state(u)
+        dp = self._check_pressure(dp)
+        return self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
+
     def load(self, dp, u=None) -> np.ndarray:
         """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
         return self.assemble_vector(pressure_load(self._material_state(u)[0], self._check_pressure(dp)))
@@ -411,8 +417,7 @@ class Membrane:
         Ke = tangent_stiffness(F, resp_k.stress, resp_k.tangent, self.geometry)
         if self.load_stiffness:
             Ke -= pressure_stiffness(x, dp)
-        rhs = self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
-        return self.assemble_matrix(Ke), rhs
+        return self.assemble_matrix(Ke), self.out_of_balance(dp, u)
 
     @staticmethod
     def _dead_equations(K: sp.csc_matrix) -> np.ndarray:
@@ -434,12 +439,8 @@ class Membrane:
         return K, rhs
 
     def _solve(self, K: sp.csc_matrix, rhs: np.ndarray):
-        """U with K U = rhs, and a function that solves with the same factorization.
-        (Later iterations hold equations without stiffness; only the first can meet them.)"""
-        dead = self._dead_equations(K)
-        if dead.size:
-            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} (a flat, "
-                             "unstressed membrane needs the artificial prestrain)")
+        """U with K U = rhs (no zero diagonal: see :meth:`_new_tangent_step`), and a function
+        that solves with the same factorization."""
         # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
         # mode and a weak diagonal-pivot threshold keep the fill low. The pattern never
         # changes, so the order SuperLU finds for the first matrix is kept and every matrix is
@@ -469,7 +470,10 @@ class Membrane:
         the number of equations without stiffness (after the first iteration), held at
         U = 0, and how many of those carry an out-of-balance force (so are not in equilibrium)."""
         K, rhs = self.system(dp, prestrain=prestrain)
-        dead = self._dead_equations(K) if self.iteration else np.zeros(0, dtype=int)
+        dead = self._dead_equations(K)
+        if len(dead) and self.iteration == 0:
+            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} (a flat, "
+                             "unstressed membrane needs the artificial prestrain)")
         if len(dead) == self.n_eq:
             raise ValueError("singular system: no stiffness anywhere (all the material is slack); "
                              "take more load or velocity steps, or relax the Newton increments more")
@@ -534,7 +538,7 @@ class Membrane:
         solve = None if prestrain or not self.tangent_reuse else self._reusable_tangent(dp)
         reused = solve is not None
         if reused:
-            U, n_dead, held = solve(self.load(dp) - self.internal_force()), 0, 0
+            U, n_dead, held = solve(self.out_of_balance(dp)), 0, 0
         else:
             U, solve, n_dead, held = self._new_tangent_step(dp, prestrain)
         residual = float(np.abs(U).sum() / self.span)
