@@ -230,30 +230,28 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, fetch_posit
     structure_tol = settings.tol / 10 if settings.structure_tol is None else settings.structure_tol
 
     def equilibrium(dp):
-        """Structure iterations with dp until the estimated error < structure_tol and no
-        equation is held (at most structure_iterations); the R_U of the first, the wrinkle
-        counts of the last with the most equations any of them held, the number taken, and
-        whether the structure converged while still holding some (no equilibrium).
+        """Structure iterations with dp until the estimated error < structure_tol (at most
+        structure_iterations); the R_U of the first, the wrinkle counts of the last with the
+        most equations any of them held, the number taken, and whether the structure
+        converged while still holding some (no equilibrium).
         With R_U quadratically convergent the estimate saves the iteration that would only
         confirm it (1e-9 -> 1e-13)."""
         residual, counts = structure_iteration(dp, read=False)
         held = counts[3]
         steps, last, error = 1, residual, residual
-        while steps < settings.structure_iterations and (error >= structure_tol or counts[3]):
+        while steps < settings.structure_iterations and error >= structure_tol:
             previous = last
             last, counts = structure_iteration(dp, send=False, read=False)
             steps += 1
             held = max(held, counts[3])
             error = newton_error(last, previous)
-            if error < structure_tol and counts[3]:
-                break
         fetch_positions()
         return residual, counts[:3] + [held], steps, bool(error < structure_tol and counts[3])
 
     def no_equilibrium(counts):
-        return CouplingError(f"the structure has no equilibrium with these pressures: its Newton "
-                             f"iteration converged while holding {counts[3]} loaded equations "
-                             "(nodes surrounded by slack material carry pressure but have no stiffness)")
+        return (f"the structure has no equilibrium with these pressures: its Newton iteration "
+                f"converged while holding {counts[3]} loaded equations (nodes surrounded by slack "
+                "material carry pressure but have no stiffness)")
 
     if settings.structure_iterations > 1:
         # Iteration 0: the explicit phase leaves the shape lagging behind its pressures.
@@ -276,7 +274,7 @@ def _implicit(settings, accelerate, aero_solve, structure_iteration, fetch_posit
         record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
                getattr(accelerate, "last_omega", accelerate.omega), steps)
         if stuck:
-            raise no_equilibrium(counts)
+            raise CouplingError(no_equilibrium(counts))
         best = min(best, residual)
         if residual < settings.tol and interface < settings.interface_tol and not counts[3]:
             converged = True
