@@ -72,8 +72,7 @@ def library_iterations(case, n_iter):
         positions = m.positions
         r = lattice.solve(np.ascontiguousarray(positions), case.V_final, alpha=case.alpha, rho=case.rho,
                           S_ref=case.S_ref, c_ref=case.c_ref, moment_point=moment_point)
-        prestrain = (case.prestrain or m.scaled_prestrain(r.dp)) if m.iteration == 0 else 0.0
-        m.newton_iteration(r.dp, prestrain=prestrain, relaxation=1.0)
+        m.newton_iteration(r.dp, prestrain=m.first_prestrain(r.dp, case.prestrain), relaxation=1.0)
         m.counts()
     elapsed = time.perf_counter() - t0
     return elapsed / n_iter, m.positions

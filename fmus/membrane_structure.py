@@ -63,9 +63,7 @@ class MembraneStructure(BufferedSlave):
             # prestrain, leaving the next (loaded) tangent singular. Keep it for later.
             self.log("no load yet: iteration skipped, prestrain kept for the first loaded one")
             return
-        prestrain = 0.0
-        if self.model.iteration == 0:
-            prestrain = self.value("prestrain") or self.model.scaled_prestrain(dp)
+        prestrain = self.model.first_prestrain(dp, self.value("prestrain"))
         self.model.tangent_reuse = check_tangent_reuse(self.value("tangent_reuse"))
         residual = self.model.newton_iteration(dp, prestrain=prestrain,
                                                relaxation=self.value("relaxation"))

@@ -519,6 +519,11 @@ class Membrane:
             raise ValueError("cannot size the artificial prestrain: every pressure is zero")
         return scale * (mean * self.span / (self.E * self.thickness)) ** (2.0 / 3.0)
 
+    def first_prestrain(self, dp, prestrain: float = 0.0) -> float:
+        """The artificial prestrain for the next iteration with pressures dp: ``prestrain``,
+        or :meth:`scaled_prestrain` if it is 0, on the first iteration; 0 after it."""
+        return 0.0 if self.iteration else (prestrain or self.scaled_prestrain(dp))
+
     def newton_iteration(self, dp, prestrain: float = 0.0, relaxation: float = 1.0) -> float:
         """One modified Newton–Raphson iteration (Eq. 6) with under-relaxation (Eq. 2c).
 
@@ -626,8 +631,8 @@ def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 
 
     Each step takes one Newton iteration (explicit) unless ``converge_every_step``; the
     last step iterates until R_U < tol. The very first iteration uses the artificial
-    prestrain (0: :meth:`Membrane.scaled_prestrain` of the first load). Raises ConvergenceError (with the history) on divergence or when the last
-    step does not converge in ``max_iterations``.
+    prestrain (:meth:`Membrane.first_prestrain`). Raises ConvergenceError (with the
+    history) on divergence or when the last step does not converge in ``max_iterations``.
     """
     if int(n_steps) != n_steps or n_steps < 1:
         raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
@@ -637,12 +642,8 @@ def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 
         load = dp * (step / n_steps)
         iterate = step == n_steps or converge_every_step
         for it in range(1, (max_iterations if iterate else 1) + 1):
-            if membrane.iteration == 0:
-                e0 = prestrain or membrane.scaled_prestrain(load)
-            else:
-                e0 = 0.0
             try:
-                r = membrane.newton_iteration(load, e0, relaxation)
+                r = membrane.newton_iteration(load, membrane.first_prestrain(load, prestrain), relaxation)
             except ConvergenceError as exc:
                 raise ConvergenceError(f"load step {step}: {exc}", history.residual) from exc
             history.record(step, it, r)
