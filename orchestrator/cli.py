@@ -67,16 +67,17 @@ def settings_from(args, case) -> Settings:
 
 
 def coupled(case, args, label, structure_parameters=None, aero_parameters=None):
-    """Build (or reuse) the case's FMUs, run velocity stepping, return (result, fmus)."""
+    """Build (or reuse) the case's FMUs and run velocity stepping: the CouplingResult."""
     paths = build_or_reuse(case.name, case.mesh.nc, case.mesh.ns, args.fmu_dir, extra=case.extra)
     structure = load(paths["MembraneStructure"], {
         "E": case.E, "nu": case.nu, "thickness": case.thickness, "prestrain": case.prestrain,
         "relaxation": args.newton_relaxation or case.newton_relaxation,
         "tangent_reuse": case.tangent_reuse, **(structure_parameters or {})})
     aero = load(paths[case.aero], aero_parameters or {})
-    progress = Progress(label, args.steps or case.n_steps)
+    settings = settings_from(args, case)
+    progress = Progress(label, settings.n_steps)
     try:
-        return run(structure, aero, case.V_final, settings_from(args, case), progress)
+        return run(structure, aero, case.V_final, settings, progress)
     finally:
         progress.close()
         structure.close()
