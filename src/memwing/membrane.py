@@ -20,7 +20,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import wrinkle
-from .mesh import Mesh
+from .mesh import Mesh, fold_defect, panel_normals
 
 _G = np.sqrt(0.6)
 _GAUSS_1D = np.array([-_G, 0.0, _G]), np.array([5.0, 8.0, 5.0]) / 9.0
@@ -43,6 +43,8 @@ H_GAUSS, DH_GAUSS = shape_functions(GAUSS_RS)
 
 
 PRESTRAIN_SCALE = 0.05
+MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton step may make
+MIN_STEP_LENGTH = 2.0**-20
 
 
 class ConvergenceError(RuntimeError):
@@ -288,6 +290,7 @@ class Membrane:
         self.factorizations = 0   # iterations with a new tangent (fewer under tangent_reuse)
         self.held = 0             # loaded equations the last iteration held at a zero increment
         self.residual = np.inf
+        self.last_step_length = 1.0
         self._order = None     # the fill-reducing order of the first factorization
         self._tangent = None   # the last factorized tangent, for tangent_reuse
         self._cached_state = None  # (material, u, _material_state(u)) of the last state asked for
@@ -505,6 +508,29 @@ class Membrane:
         more = f" and {len(node) - 8} more" if len(node) > 8 else ""
         return ", ".join(items) + more
 
+    def step_length(self, dU: np.ndarray) -> float:
+        """The largest lambda in 1, 1/2, 1/4, ... with which u + lambda dU folds no element
+        (:func:`memwing.mesh.fold_defect`) and turns no element normal by more than
+        MAX_ROTATION: the globalization of the Newton step, a trust region on the rotations
+        that the linearization of Eq. (6) describes. ConvergenceError if there is none."""
+        grid = self.mesh.grid
+        n0 = panel_normals(grid(self.positions))
+        n0 /= np.linalg.norm(n0, axis=-1, keepdims=True)
+        cos_max = np.cos(MAX_ROTATION)
+        step = 1.0
+        while step >= MIN_STEP_LENGTH:
+            trial = grid(self.positions + step * dU)
+            if fold_defect(trial) is None:
+                n1 = panel_normals(trial)
+                turn = np.einsum("...k,...k->...", n0, n1) / np.linalg.norm(n1, axis=-1)
+                if turn.min() >= cos_max:
+                    return step
+            step *= 0.5
+        trial = grid(self.positions + step * dU)
+        why = fold_defect(trial) or f"element normals turn by more than {MAX_ROTATION:g} rad"
+        raise ConvergenceError(f"Newton iteration {self.iteration + 1}: no step along the increment, "
+                               f"down to {step:.2g} of it, keeps the membrane whole ({why})", [self.residual])
+
     def scaled_prestrain(self, dp, scale: float = PRESTRAIN_SCALE) -> float:
         """An artificial prestrain sized to the load: scale * (mean|dp| b / (E d))^(2/3).
 
@@ -550,6 +576,8 @@ class Membrane:
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
+        dU = relaxation * self.expand(U)
+        length = self.step_length(dU)
         self.held = held
         if not reused:    # a prestrained or held tangent is not the state's own: never reused
             self.factorizations += 1
@@ -559,7 +587,8 @@ class Membrane:
             self._tangent = None   # it no longer contracts the increment well: a new one next
         if self._tangent is not None:
             self._tangent["last_dp"] = dp.copy()
-        self.u = self.u + relaxation * self.expand(U)
+        self.last_step_length = length
+        self.u = self.u + length * dU
         self.iteration += 1
         self.residual = residual
         return residual
@@ -588,7 +617,8 @@ class Membrane:
         tangent = None if t is None else {k: (v.copy() if isinstance(v, np.ndarray) else v)
                                           for k, v in t.items() if k != "solve"}
         return {"u": self.u.copy(), "iteration": self.iteration, "residual": self.residual,
-                "factorizations": self.factorizations, "held": self.held, "tangent": tangent}
+                "factorizations": self.factorizations, "held": self.held,
+                "step_length": self.last_step_length, "tangent": tangent}
 
     def set_state(self, state: dict) -> None:
         u = np.asarray(state["u"], dtype=float)
@@ -599,6 +629,7 @@ class Membrane:
         self.residual = float(state["residual"])
         self.factorizations = int(state.get("factorizations", 0))
         self.held = int(state.get("held", 0))
+        self.last_step_length = float(state.get("step_length", 1.0))
         t = state.get("tangent")
         if t is not None:
             t = {"u": np.array(t["u"], dtype=float), "dp": np.array(t["dp"], dtype=float),

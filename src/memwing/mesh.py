@@ -105,6 +105,64 @@ class Mesh:
         return Mesh(np.asarray(nodes, dtype=float), self.nc, self.ns, dict(self.node_sets))
 
 
+def panel_normals(grid: np.ndarray) -> np.ndarray:
+    """Diagonal cross products (x(i+1,j+1) - x(i,j)) x (x(i,j+1) - x(i+1,j)) of a grid
+    (ns+1, nc+1, 3): (ns, nc, 3), twice the panel area times its unit normal."""
+    return np.cross(grid[1:, 1:] - grid[:-1, :-1], grid[1:, :-1] - grid[:-1, 1:])
+
+
+def fold_defect(grid: np.ndarray) -> str | None:
+    """What makes a deformed lattice (ns+1, nc+1, 3) unusable, naming the first panel
+    (i, j): a panel without area, one folded or self-intersecting (a corner turning against
+    its normal), or normals flipped between neighbours; None if there is nothing."""
+    n = panel_normals(grid)
+    area = 0.5 * np.linalg.norm(n, axis=-1)
+    extent = np.ptp(grid.reshape(-1, 3), axis=0).max()
+    tol = 1e-12 * extent**2
+    bad = np.argwhere(area <= tol)
+    if bad.size:
+        j, i = bad[0]
+        return f"{len(bad)} panel(s) with zero area, first (i, j) = ({i}, {j})"
+    here = np.stack([grid[:-1, :-1], grid[:-1, 1:], grid[1:, 1:], grid[1:, :-1]])   # h1..h4
+    nxt, prev = np.roll(here, -1, axis=0), np.roll(here, 1, axis=0)
+    signed = 0.5 * np.einsum("c...k,...k->c...", np.cross(nxt - here, prev - here), n) / (2 * area)
+    bad = np.argwhere((signed < -tol).any(axis=0))
+    if bad.size:
+        j, i = bad[0]
+        return f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})"
+    for bad in (np.argwhere(np.einsum("...k,...k->...", n[1:], n[:-1]) < 0),
+                np.argwhere(np.einsum("...k,...k->...", n[:, 1:], n[:, :-1]) < 0)):
+        if bad.size:
+            j, i = bad[0]
+            return f"panel normals flip between neighbours (folded lattice) at panel (i, j) = ({i}, {j})"
+    return None
+
+
+def physical_defect(initial: np.ndarray, current: np.ndarray, dp: np.ndarray) -> str | None:
+    """Why a converged shape (ns+1, nc+1, 3) under panel pressures dp (p = j*nc + i) is no
+    physical equilibrium of a membrane that started at ``initial``: a fold
+    (:func:`fold_defect`), panels turned inside out against their initial orientation, or
+    pressures doing negative work on the displacement (the membrane moved against its
+    load, measured along the initial normals); None if there is none of these."""
+    defect = fold_defect(current)
+    if defect:
+        return defect
+    n0, n = panel_normals(initial), panel_normals(current)
+    inverted = np.argwhere(np.einsum("...k,...k->...", n0, n) <= 0)
+    if inverted.size:
+        j, i = inverted[0]
+        return f"{len(inverted)} panel(s) turned inside out against their initial orientation, first (i, j) = ({i}, {j})"
+    u = current - initial
+    u_panel = 0.25 * (u[:-1, :-1] + u[:-1, 1:] + u[1:, 1:] + u[1:, :-1])
+    load = 0.5 * dp.reshape(n0.shape[:2])[..., None] * n0        # dp times area times unit initial normal
+    work = float(np.sum(load * u_panel))
+    scale = float(np.sum(np.abs(load * u_panel)))
+    if work < -1e-9 * scale:
+        return (f"the membrane moved against its load: the pressures do negative work "
+                f"({work:.3g} J) on its displacement")
+    return None
+
+
 def _edge_sets(nc: int, ns: int, aliases: dict) -> dict:
     k = lambda i, j: np.asarray(j) * (nc + 1) + np.asarray(i)  # noqa: E731
     i_all, j_all = np.arange(nc + 1), np.arange(ns + 1)

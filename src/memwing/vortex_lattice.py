@@ -36,6 +36,7 @@ import numpy as np
 import scipy.linalg
 
 from .biot_savart import Filaments
+from .mesh import fold_defect, panel_normals
 
 WAKES = ("freestream", "x")
 VELOCITY_POINTS = ("midpoint", "control_point")
@@ -161,9 +162,11 @@ class VortexLattice:
         lead, trail = g[:, :-1], g[:, 1:]                     # side edges on lines j = 0..ns
         quarter = lead + 0.25 * (trail - lead)
         le_mid, te_mid = 0.5 * (g[:-1, :-1] + g[1:, :-1]), 0.5 * (g[:-1, 1:] + g[1:, 1:])
-        n = np.cross(g[1:, 1:] - g[:-1, :-1], g[1:, :-1] - g[:-1, 1:])
+        defect = fold_defect(g)
+        if defect:
+            raise ValueError(defect)
+        n = panel_normals(g)
         area = 0.5 * np.linalg.norm(n, axis=-1)
-        _check_panels(g, n, area, extent)
         n = n / (2.0 * area[..., None])
         # Each side line j as a polyline Q_0, x_1, Q_1, x_2, ..., Q_{nc-1}, x_nc (Q: quarter
         # points), stored (2 nc, ns+1): its segments are the trailing pieces, and the bound
@@ -389,7 +392,7 @@ class VortexLattice:
         tack; the mid-span leading-edge point of a symmetric wing); among stations of equal
         longest chord (a rectangle) the one(s) nearest mid-span j = ns/2, averaged if two."""
         g = self.grid(positions)
-        n = np.cross(g[1:, 1:] - g[:-1, :-1], g[1:, :-1] - g[:-1, 1:])
+        n = panel_normals(g)
         chords = np.linalg.norm(g[:, -1] - g[:, 0], axis=-1)
         longest = np.flatnonzero(chords >= (1 - 1e-9) * chords.max())
         offset = np.abs(longest - 0.5 * self.ns)
@@ -407,28 +410,6 @@ def _positive(name, value):
 def _check_angle(alpha):
     if not np.isfinite(alpha):
         raise ValueError(f"alpha must be finite, got {alpha!r}")
-
-
-def _check_panels(g, n, area, extent):
-    """Zero-area panels, folded or self-intersecting panels, normals flipped against a neighbour."""
-    tol = 1e-12 * extent**2
-    bad = np.argwhere(area <= tol)
-    if bad.size:
-        j, i = bad[0]
-        raise ValueError(f"{len(bad)} panel(s) with zero area, first (i, j) = ({i}, {j})")
-    here = np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, 1:], g[1:, :-1]])    # element order h1..h4
-    nxt, prev = np.roll(here, -1, axis=0), np.roll(here, 1, axis=0)
-    signed = 0.5 * np.einsum("c...k,...k->c...", np.cross(nxt - here, prev - here), n) / (2 * area)
-    bad = np.argwhere((signed < -tol).any(axis=0))
-    if bad.size:
-        j, i = bad[0]
-        raise ValueError(f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})")
-    flipped = [np.argwhere(np.einsum("...k,...k->...", n[1:], n[:-1]) < 0),
-               np.argwhere(np.einsum("...k,...k->...", n[:, 1:], n[:, :-1]) < 0)]
-    for bad in flipped:
-        if bad.size:
-            j, i = bad[0]
-            raise ValueError(f"panel normals flip between neighbours (folded lattice) at panel (i, j) = ({i}, {j})")
 
 
 def spanwise_loading(result: VortexLatticeResult) -> dict:
