@@ -173,7 +173,9 @@ def main(argv=None) -> int:
     parser.add_argument("--ssp", action="store_true", help="also write VortexLattice.ssp and UniformPressure.ssp")
     parser.add_argument("--ramp-steps", type=float, default=20.0,
                         help="ramp_time of the aero FMU in the SSP files (steps of size 1; default 20)")
-    parser.add_argument("--relaxation", type=float, default=1.0, help="relaxation of the structure in the SSP files")
+    parser.add_argument("--newton-relaxation", "--relaxation", dest="newton_relaxation", type=float, default=1.0,
+                        help="factor on the structure's Newton increments in the SSP files "
+                             "(--relaxation is its deprecated name)")
     parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment")
     args = parser.parse_args(argv)
     nc, ns = args.mesh
@@ -191,7 +193,7 @@ def main(argv=None) -> int:
                 from memwing import cases
 
                 aero_parameters["V_ref"] = cases.get(args.case, nc=nc, ns=ns, **dict(args.overrides)).V_final
-            ssp = write_ssp(fmus, nc, ns, aero, structure_parameters={"relaxation": args.relaxation},
+            ssp = write_ssp(fmus, nc, ns, aero, structure_parameters={"relaxation": args.newton_relaxation},
                             aero_parameters=aero_parameters, stop_time=args.stop_time)
             print(f"SSP {aero}: {ssp}")
     return 0

@@ -9,6 +9,10 @@ residual R_U of that iteration and the Gauss-point counts of the wrinkle states.
 from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
 from memwing.membrane import check_tangent_reuse
 
+# Modified Newton near a factorization (Membrane.tangent_reuse): one value for every case;
+# it only changes how many tangents are factorized, not the equilibrium.
+TANGENT_REUSE = 1e-5
+
 
 class MembraneStructure(BufferedSlave):
     description = "memwing membrane structure: one modified Newton iteration per step"
@@ -25,10 +29,10 @@ class MembraneStructure(BufferedSlave):
         self.add_real("prestrain", None, case.prestrain, "1",
                       "artificial isotropic prestrain of the first loaded iteration only "
                       "(Sec. III.A); 0 = sized to that iteration's pressures", **par)
-        self.add_real("relaxation", None, case.newton_relaxation, "1",
+        self.add_real("relaxation", None, 1.0, "1",
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
-        self.add_real("tangent_reuse", None, case.tangent_reuse, "1",
+        self.add_real("tangent_reuse", None, TANGENT_REUSE, "1",
                       "solve with an earlier factorized tangent while the displacements lie "
                       "within this of its (sum |u - u_f| / b, Eq. 8) and the pressures within "
                       "this relative; 0 = a new tangent every iteration",
@@ -48,6 +52,10 @@ class MembraneStructure(BufferedSlave):
         self.add_integer("n_taut", "Gauss points in the taut state")
         self.add_integer("n_wrinkled", "Gauss points in the wrinkled state")
         self.add_integer("n_slack", "Gauss points in the slack state")
+        self.add_real("step_length", None, 1.0, "1",
+                      "fraction of the (relaxed) Newton increment the last iteration took: below 1 "
+                      "where a full step would fold an element or turn a normal too far",
+                      causality=Fmi2Causality.output)
         self.add_integer("n_held", "loaded equations the last iteration held at a zero increment "
                                    "(nodes surrounded by slack material); R_U does not cover them")
 
@@ -74,6 +82,7 @@ class MembraneStructure(BufferedSlave):
         for c, axis in enumerate("xyz"):
             self.put(axis, positions[:, c])
         self.put("residual", residual)
+        self.put("step_length", self.model.last_step_length)
         self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
 
     def model_state(self):

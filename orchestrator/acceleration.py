@@ -1,4 +1,5 @@
-"""Relaxation of the exchanged interface data: constant, Aitken, IQN-ILS.
+"""Acceleration of the fixed-point iteration on the exchanged interface data: constant
+relaxation, Aitken, IQN-ILS.
 
 Each accelerator turns the value the structure was last given (``current``, the panel
 pressures) and the value the aerodynamics now proposes (``candidate``) into the value
@@ -23,6 +24,11 @@ class Constant:
 
     def reset(self) -> None:
         pass
+
+    @property
+    def factor(self) -> float | None:
+        """The relaxation factor of the last step (None for a quasi-Newton step)."""
+        return self.omega
 
     def __call__(self, current: np.ndarray, candidate: np.ndarray) -> np.ndarray:
         return current + self.omega * (candidate - current)
@@ -53,7 +59,7 @@ class Aitken(Constant):
         return current + self._omega * r
 
     @property
-    def last_omega(self) -> float:
+    def factor(self) -> float:
         return self._omega
 
 
@@ -73,14 +79,21 @@ class IQNILS(Constant):
 
     def reset(self) -> None:
         self._r, self._xt, self._V, self._W = None, None, [], []
+        self._factor = self.omega
+
+    @property
+    def factor(self) -> float | None:
+        return self._factor
 
     def __call__(self, current, candidate):
         r = candidate - current
         if self._r is not None:
             self._V.insert(0, r - self._r)
             self._W.insert(0, candidate - self._xt)
-            del self._V[self.max_columns:], self._W[self.max_columns:]
+            keep = min(self.max_columns, r.size)   # no more columns than the residual has rows
+            del self._V[keep:], self._W[keep:]
         self._r, self._xt = r, candidate.copy()
+        self._factor = None if self._V else self.omega
         if not self._V:
             return current + self.omega * r
         V, W = np.array(self._V).T, np.array(self._W).T
@@ -100,5 +113,5 @@ def make(name: str, omega: float | None = None) -> Constant:
     try:
         cls = METHODS[name]
     except KeyError:
-        raise ValueError(f"unknown relaxation {name!r}; choose one of {sorted(METHODS)}") from None
+        raise ValueError(f"unknown acceleration {name!r}; choose one of {sorted(METHODS)}") from None
     return cls() if omega is None else cls(omega)

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -18,8 +19,9 @@ from threadpoolctl import threadpool_limits
 
 from build_fmus import parse_mesh
 from memwing import cases, vortex_lattice
+from memwing.membrane import check_tangent_reuse
 
-from . import report
+from . import acceleration, report
 from .fmu import build_or_reuse, load
 from .velocity_stepping import CouplingError, Settings, run
 
@@ -31,8 +33,8 @@ K_SQUARE = {0.3: 0.287}  # shared reference, nu = 0.3
 class Progress:
     """One status line on stderr, redrawn after every exchange."""
 
-    def __init__(self, label: str, n_steps: int, stream=sys.stderr):
-        self.label, self.n_steps, self.stream = label, n_steps, stream
+    def __init__(self, label: str, V_final: float, stream=sys.stderr):
+        self.label, self.V_final, self.stream = label, V_final, stream
         self.t0 = time.perf_counter()
         self.interactive = stream.isatty()
         self._last = 0.0
@@ -40,17 +42,18 @@ class Progress:
     def __call__(self, row):
         now = time.perf_counter()
         final = row["phase"] == "implicit" and row["R_U"] < 1e-9
-        if not self.interactive and now - self._last < 2.0 and not final:
+        if not self.interactive and now - self._last < 2.0 and not final and not row["event"]:
             return
         self._last = now
         if row["phase"] == "explicit":
-            k = row["step"]
-            bar = "#" * int(30 * k / self.n_steps)
-            where = f"explicit [{bar:<30}] {k}/{self.n_steps}"
+            done = row["V_inf"] / self.V_final
+            bar = "#" * int(30 * done)
+            where = f"explicit [{bar:<30}] step {row['step']}"
         else:
             where = f"implicit iteration {row['iteration']:>3}"
         cl = f" CL={row['CL']:.5f}" if "CL" in row else ""
-        line = (f"{self.label}: {where} V={row['V_inf']:.3g} m/s R_U={row['R_U']:.2e}{cl} "
+        rollbacks = f" rollbacks={row['rollbacks']}" if row["rollbacks"] else ""
+        line = (f"{self.label}: {where} V={row['V_inf']:.3g} m/s R_U={row['R_U']:.2e}{cl}{rollbacks} "
                 f"({now - self.t0:.1f} s)")
         self.stream.write(("\r" + line + "\x1b[K") if self.interactive else line + "\n")
         self.stream.flush()
@@ -60,22 +63,41 @@ class Progress:
             self.stream.write("\n")
 
 
-def settings_from(args, case) -> Settings:
-    return Settings.for_case(case, n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
-                             max_iterations=args.max_iterations, relaxation=args.relaxation,
-                             omega=args.omega, structure_iterations=args.structure_iterations)
+def settings_from(args) -> Settings:
+    """The master's settings: the defaults, changed by the options given."""
+    given = dict(n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
+                 max_iterations=args.max_iterations, acceleration=args.acceleration, omega=args.omega,
+                 structure_iterations=args.structure_iterations)
+    return Settings(**{k: v for k, v in given.items() if v is not None})
 
 
-def coupled(case, args, label, structure_parameters=None, aero_parameters=None):
+def structure_options(args) -> dict:
+    """MembraneStructure parameters set by options (the FMU's start values otherwise)."""
+    options = {"relaxation": args.newton_relaxation, "tangent_reuse": args.tangent_reuse}
+    return {k: v for k, v in options.items() if v is not None}
+
+
+def check_options(args) -> None:
+    """Every option checked before anything is built or run (ValueError naming it)."""
+    settings_from(args).check()
+    w = args.newton_relaxation
+    if w is not None and not (math.isfinite(w) and 0.0 < w <= 1.0):
+        raise ValueError(f"--newton-relaxation must lie in (0, 1], got {w!r}")
+    if args.tangent_reuse is not None:
+        check_tangent_reuse(args.tangent_reuse)
+    if args.blas_threads < 1:
+        raise ValueError(f"--blas-threads must be a positive integer, got {args.blas_threads!r}")
+
+
+def coupled(case, args, label, aero_parameters=None):
     """Build (or reuse) the case's FMUs and run velocity stepping: the CouplingResult."""
     paths = build_or_reuse(case.name, case.mesh.nc, case.mesh.ns, args.fmu_dir, extra=case.extra)
     structure = load(paths["MembraneStructure"], {
         "E": case.E, "nu": case.nu, "thickness": case.thickness, "prestrain": case.prestrain,
-        "relaxation": args.newton_relaxation or case.newton_relaxation,
-        "tangent_reuse": case.tangent_reuse, **(structure_parameters or {})})
+        **structure_options(args)})
     aero = load(paths[case.aero], aero_parameters or {})
-    settings = settings_from(args, case)
-    progress = Progress(label, settings.n_steps)
+    settings = settings_from(args)
+    progress = Progress(label, case.V_final)
     try:
         return run(structure, aero, case.V_final, settings, progress)
     finally:
@@ -112,7 +134,8 @@ def summary(case, result, wall):
         "time_split_s": {"aerodynamics": result.timings.aerodynamics,
                          "structure": result.timings.structure, "exchange": result.timings.exchange},
         "V_final": case.V_final, "q": case.q, "S_ref": case.S_ref, "c_ref": case.c_ref,
-        "span": case.span, "boundary_conditions": case.notes, "relaxation": None,
+        "span": case.span, "boundary_conditions": case.notes, "rollbacks": result.rollbacks,
+        "notes": result.notes,
     }
 
 
@@ -123,9 +146,8 @@ def run_wing(case, args, out: Path) -> dict:
         "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
     wall = time.perf_counter() - t0
     data = summary(case, result, wall)
-    data["relaxation"] = {"method": args.relaxation or case.relaxation, "omega": args.omega,
-                          "newton_relaxation": args.newton_relaxation or case.newton_relaxation,
-                          "tangent_reuse": case.tangent_reuse}
+    data["acceleration"] = {"method": settings_from(args).acceleration, "omega": args.omega}
+    data["structure_options"] = structure_options(args)
     gauss = gauss_state(case, result.positions)
     z = result.positions[:, 2] / case.c_ref
     data["max_camber_z_over_c"] = float(np.abs(z).max())
@@ -246,23 +268,25 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=_Help)
     r.add_argument("case", choices=sorted(cases.CASES), help="the configuration (paper Sec. III)")
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
-    r.add_argument("--steps", type=int, help="explicit velocity steps (default: the case's, 200 for the wings)")
-    r.add_argument("--relaxation", choices=["constant", "aitken", "iqn-ils"],
-                   help="acceleration of the implicit phase on the exchanged pressures (default: the "
-                        "case's: iqn-ils for rectangular and the sail, aitken for the square)")
+    r.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size: the step "
+                   "halves after a failed step and grows back after good ones (default: 200)")
+    r.add_argument("--acceleration", choices=sorted(acceleration.METHODS),
+                   help="accelerator of the implicit phase on the exchanged pressures (default: iqn-ils)")
+    r.add_argument("--relaxation", choices=sorted(acceleration.METHODS), dest="old_relaxation",
+                   help="deprecated name of --acceleration")
     r.add_argument("--omega", type=float, help="constant relaxation factor, or the first Aitken / IQN-ILS factor "
                    "(defaults: 1 for constant, 0.5 otherwise)")
     r.add_argument("--newton-relaxation", type=float,
                    help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
-                        "(default: the case's, 0.3 for the sail, else 1)")
+                        "(default: 1; the structure's step control keeps a full step from folding it)")
     r.add_argument("--tangent-reuse", type=float,
                    help="structure: solve with the last factorized tangent (modified Newton) while the "
                         "shape lies within this of its, as sum |u - u_f| / b (Eq. 8, dimensionless), and the "
                         "pressures within this relative; 0 = a new tangent every iteration "
-                        "(default: the case's, 1e-5 for the sail, else 0)")
+                        "(default: 1e-5)")
     r.add_argument("--structure-iterations", type=int,
                    help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
-                        "estimated error < tol/10 (default: the case's, 50 for the sail, else 1)")
+                        "estimated error < tol/10 (default: 50)")
     r.add_argument("--tol", type=float, default=1e-10, help="tolerance on R_U (Eq. 8), dimensionless")
     r.add_argument("--interface-tol", type=float, default=1e-8,
                    help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless")
@@ -284,11 +308,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     nc, ns = args.mesh or (None, None)
-    overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu,
-                     tangent_reuse=args.tangent_reuse)
+    overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu)
     if args.case == "elliptic":
         overrides["aspect_ratio"] = args.aspect_ratio
+    if args.old_relaxation is not None:
+        print("memwing: --relaxation is deprecated; it names the accelerator, now --acceleration "
+              "(--newton-relaxation is the factor on the Newton increments)", file=sys.stderr)
+        args.acceleration = args.acceleration or args.old_relaxation
     try:
+        check_options(args)
         case = cases.get(args.case, **overrides)
     except (ValueError, TypeError) as exc:
         print(f"memwing: {exc}", file=sys.stderr)
@@ -304,8 +332,8 @@ def main(argv=None) -> int:
     print(f"results in {out}/")
     if not data["converged"]:
         print(f"memwing: not converged to R_U < {args.tol:g} in {args.max_iterations} implicit "
-              "iterations (results.json says converged: false); try more --steps, a smaller "
-              "--newton-relaxation or more --max-iterations", file=sys.stderr)
+              "iterations (results.json says converged: false); try more --max-iterations",
+              file=sys.stderr)
         return 3
     return 0
 

@@ -66,6 +66,7 @@ class LoadedFMU:
                              instanceName=name)
         _LIBRARIES.append(self.fmu.dll)   # before instantiate: that makes pythonfmu's guard
         self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+        self.can_checkpoint = bool(self.description.coSimulation.canGetAndSetFMUstate)
 
     def _log(self, status, text):
         self.messages.append((int(status), text))
@@ -123,6 +124,22 @@ class LoadedFMU:
             reasons = [text for status, text in self.messages[seen:] if status >= 2]
             raise FMUStepError(f"{exc}: " + " | ".join(reasons or ["(no reason logged)"]),
                                exc.status) from exc
+
+    def get_state(self):
+        """fmi2GetFMUstate: a handle to a copy of the FMU's state (free it with :meth:`free_state`)."""
+        return self.fmu.getFMUState()
+
+    def set_state(self, state) -> None:
+        """fmi2SetFMUstate; FMUStepError if the FMU refuses it."""
+        from fmpy.fmi1 import FMICallException
+
+        try:
+            self.fmu.setFMUState(state)
+        except FMICallException as exc:
+            raise FMUStepError(f"{self.model_name} could not restore its state: {exc}", exc.status) from exc
+
+    def free_state(self, state) -> None:
+        self.fmu.freeFMUState(state)
 
     def close(self):
         """Terminate and free the instance. The FMU's shared library stays loaded: a

@@ -199,22 +199,32 @@ def figure_chordwise(path, result, stations, title):
 
 
 def figure_convergence(path, history, title):
-    """The convergence path of the velocity stepping (paper Fig. 6b)."""
+    """The convergence path of the velocity stepping (paper Fig. 6b), with the explicit
+    step sizes and the rollbacks (red lines)."""
     plt = pyplot()
     n = np.arange(1, len(history) + 1)
-    fig, (ax, ax3) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True, height_ratios=[2, 1])
-    ax.semilogy(n, [max(r["R_U"], 1e-17) for r in history], "k-", lw=1, label="R_U (Eq. 8)")
+    fig, (ax, ax_dv, ax3) = plt.subplots(3, 1, figsize=(7, 8), sharex=True, height_ratios=[2, 1, 1])
+    rolled = [k + 1 for k, r in enumerate(history) if r.get("event")]
+    done = [k for k, r in enumerate(history) if not r.get("event")]
+    ax.semilogy(n[done], [max(history[k]["R_U"], 1e-17) for k in done], "k-", lw=1, label="R_U (Eq. 8)")
     implicit = [k for k, r in enumerate(history) if r["phase"] == "implicit"]
     if implicit:
         ax.axvline(implicit[0] + 1, color="0.6", ls="--", lw=0.8)
         ax.text(implicit[0] + 1, ax.get_ylim()[1], " implicit", va="top", fontsize=8, color="0.4")
+    for a in (ax, ax_dv):
+        for k in rolled:
+            a.axvline(k, color="tab:red", lw=0.6, alpha=0.7)
     ax.set_ylabel("R_U")
     if "CL" in history[0]:
         ax2 = ax.twinx()
-        ax2.plot(n, [r["CL"] for r in history], "tab:orange", lw=1)
+        ax2.plot(n[done], [history[k]["CL"] for k in done], "tab:orange", lw=1)
         ax2.set_ylabel("C_L", color="tab:orange")
+    explicit = [k for k in done if history[k]["phase"] == "explicit"]
+    ax_dv.semilogy(n[explicit], [history[k]["dV"] for k in explicit], "k.", ms=2)
+    ax_dv.set_ylabel("velocity step [m/s]")
+    ax_dv.set_title(f"{len(rolled)} rollback(s)", fontsize=8, loc="right")
     for key, colour in (("n_taut", "k"), ("n_wrinkled", "tab:blue"), ("n_slack", "tab:red")):
-        ax3.plot(n, [r[key] for r in history], color=colour, label=key[2:])
+        ax3.plot(n[done], [history[k][key] for k in done], color=colour, label=key[2:])
     ax3.set_xlabel("exchange (velocity step, then implicit iteration)")
     ax3.set_ylabel("Gauss points")
     ax3.legend(fontsize=8)

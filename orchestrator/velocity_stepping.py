@@ -1,29 +1,33 @@
 """The fmpy master: staggered explicit/implicit velocity stepping (paper Sec. II.E, III.B).
 
-The loop follows the shape of a preCICE coupling loop, with the FMUs as participants:
+The coupling loop has the shape of a preCICE loop, with the two FMUs as participants
+behind an :class:`Exchange`: store a checkpoint, solve the aerodynamics on the current
+shape, send its pressures, solve the structure, advance; restore the checkpoint when
+the step failed.
 
-* explicit phase, steps k = 1..N at V_k = V_final k / N: the aerodynamics solves on the
-  current shape, the structure takes one Newton iteration with those pressures;
-* implicit phase at V_final: the same exchange, with the pressures sent to the structure
-  relaxed by an accelerator (constant, Aitken, IQN-ILS), until R_U (Eq. 8) < ``tol`` and
-  the interface residual |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``, from a
-  structure iteration that held no equation (``n_held``: nodes surrounded by slack
-  material get a zero increment, which R_U does not cover).
-  With ``structure_iterations`` > 1 the structure takes up to that many Newton iterations
-  (do_steps) per lattice solve, until the error of its state is estimated below
-  ``structure_tol`` (the last R_U, or R_U theta / (1 - theta) once Newton contracts by
-  theta = R_U / R_U_previous < 1/2, Deuflhard's estimate): the structure is then in
-  equilibrium with the pressures it was sent, so the exchange is a function dp -> dp_aero
-  that a quasi-Newton accelerator (IQN-ILS) can solve. The R_U of the first of those
-  iterations, taken from the equilibrium with the previous pressures, is the one recorded
-  and tested. Iteration 0 brings the shape the explicit phase leaves (which lags behind its
-  pressures) into that equilibrium first, so that every residual the accelerator sees is
-  one of that map. A constant (or Aitken's scalar) relaxation cannot converge when the
-  Jacobian of that map has an eigenvalue with real part > 1 (the 24x24 sail).
+* **Explicit phase**: velocity steps up to V_final, each one lattice solve and one Newton
+  iteration of the structure with its pressures. The step size is controlled like an
+  ODE integrator's: it starts at V_final / ``n_steps``, is halved after a failed step (an
+  FMU discarded it, or R_U grew more than ``growth_limit``-fold over the last step's), and
+  doubled again, up to its start value, after ``steps_to_grow`` good steps in a row.
+* **Implicit phase** at V_final: the structure is brought into equilibrium with each set of
+  pressures it is sent (up to ``structure_iterations`` Newton iterations, until the error
+  of its state is estimated below ``structure_tol``: the last R_U, or R_U theta/(1 - theta)
+  once Newton contracts by theta < 1/2, Deuflhard's estimate), so the exchange is a map
+  dp -> dp_aero whose fixed point the accelerator (constant, Aitken, IQN-ILS) finds.
+  Iteration 0 brings the shape the explicit phase leaves into equilibrium with its last
+  pressures. Converged: R_U (Eq. 8) < ``tol``, the interface residual
+  |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``, and no equation held (``n_held``:
+  nodes surrounded by slack material get a zero increment, which R_U does not cover).
+  A failed iteration (an FMU discarded it, the structure found no equilibrium, R_U grew
+  ``divergence_factor``-fold over its best, or, with the structure in equilibrium per
+  solve, the interface residual ``growth_limit``-fold over its best) restores the state
+  with the best interface residual and restarts the accelerator with half its first factor.
 
-Pseudo-time advances by 1 per exchange (FMI needs a positive step size). The master
-only talks to the FMUs through fmpy (:class:`orchestrator.fmu.LoadedFMU`), so any aero
-FMU that honours the interface of DESIGN.md sec. 2 can replace ours.
+Rollback needs fmi2GetFMUstate/fmi2SetFMUstate in both FMUs; with an FMU that lacks them
+the run keeps the fixed schedule and says so in ``CouplingResult.notes``. Every step,
+iteration and rollback is a row of the history. Pseudo-time advances by 1 per exchange
+(FMI needs a positive step size) and is restored with a checkpoint.
 """
 
 from __future__ import annotations
@@ -34,60 +38,66 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from memwing.mesh import physical_defect
+
 from . import acceleration
 
 
+MIN_STEP_FRACTION = 2.0**-10    # the smallest velocity step, as a fraction of V_final / n_steps
+
+
 class CouplingError(RuntimeError):
-    """The coupled iteration diverged or an FMU failed; ``history`` holds what was done."""
+    """The coupled iteration failed beyond recovery; ``history`` holds what was done."""
 
     def __init__(self, message: str, history=()):
         super().__init__(message)
         self.history = list(history)
 
 
+class StepFailed(CouplingError):
+    """One exchange failed (an FMU discarded its step, or a check failed): roll back."""
+
+
 @dataclass
 class Settings:
-    """Options of the master algorithm."""
+    """Options of the master algorithm: one set for every case and mesh."""
 
-    n_steps: int = 200                 # explicit velocity steps
+    n_steps: int = 200                 # explicit velocity steps at the largest step size
+    max_steps: int | None = None       # budget of explicit steps, rejected ones included (default 10 n_steps)
     tol: float = 1e-10                 # on R_U (Eq. 8)
     interface_tol: float = 1e-8        # on the relative interface residual of dp
-    max_iterations: int = 300          # implicit iterations
-    relaxation: str = "aitken"         # constant, aitken, iqn-ils
-    omega: float | None = None         # constant factor / first Aitken factor
-    divergence_factor: float = 1e4     # R_U growth over its implicit minimum that is divergence
-    structure_iterations: int = 1      # structure do_steps per lattice solve, implicit phase
-    structure_tol: float | None = None  # stop them at an estimated error below this (default tol / 10)
-    implicit_newton_relaxation: float | None = None  # set the structure's relaxation for the implicit phase
+    max_iterations: int = 300          # implicit iterations, restarts included
+    acceleration: str = "iqn-ils"      # constant, aitken, iqn-ils
+    omega: float | None = None         # constant factor / first Aitken or IQN-ILS factor
+    growth_limit: float = 10.0         # a step whose R_U (explicit) or interface residual (implicit) grows this much failed
+    divergence_factor: float = 1e4     # an implicit R_U this many times its best failed
+    steps_to_grow: int = 4             # good explicit steps in a row before the step size doubles
+    max_restarts: int = 10             # implicit rollbacks before giving up
+    structure_iterations: int = 50     # structure do_steps per lattice solve, implicit phase
+    structure_tol: float | None = None  # their estimated error bound (default tol / 10)
     explicit_refactor_interval: int = 20  # aero FMU's refactor_interval in the explicit phase, if it has one
 
-    @classmethod
-    def for_case(cls, case, **changes) -> "Settings":
-        """The case's own master settings (memwing.cases.Case), with ``changes`` (None keeps)."""
-        base = dict(n_steps=case.n_steps, relaxation=case.relaxation,
-                    structure_iterations=case.structure_iterations,
-                    implicit_newton_relaxation=case.implicit_newton_relaxation)
-        base.update({k: v for k, v in changes.items() if v is not None})
-        return cls(**base)
-
     def check(self):
-        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
-            raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
-        if not self.tol > 0 or not self.interface_tol > 0:
-            raise ValueError("tolerances must be positive")
-        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be a positive integer, got {self.max_iterations!r}")
-        if int(self.structure_iterations) != self.structure_iterations or self.structure_iterations < 1:
-            raise ValueError(f"structure_iterations must be a positive integer, got {self.structure_iterations!r}")
-        if self.structure_tol is not None and not self.structure_tol > 0:
-            raise ValueError("structure_tol must be positive")
-        w = self.implicit_newton_relaxation
-        if w is not None and not (math.isfinite(w) and 0.0 < w <= 1.0):
-            raise ValueError(f"implicit_newton_relaxation must lie in (0, 1], got {w!r}")
-        k = self.explicit_refactor_interval
-        if int(k) != k or k < 1:
-            raise ValueError(f"explicit_refactor_interval must be a positive integer, got {k!r}")
-        acceleration.make(self.relaxation, self.omega)
+        for name in ("n_steps", "max_iterations", "steps_to_grow", "structure_iterations",
+                     "explicit_refactor_interval"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < self.n_steps):
+            raise ValueError(f"max_steps must be an integer >= n_steps, got {self.max_steps!r}")
+        if int(self.max_restarts) != self.max_restarts or self.max_restarts < 0:
+            raise ValueError(f"max_restarts must be an integer >= 0, got {self.max_restarts!r}")
+        for name in ("tol", "interface_tol"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0 < value < 1):
+                raise ValueError(f"{name} must lie in (0, 1), got {value!r}")
+        if self.structure_tol is not None and not (math.isfinite(self.structure_tol) and self.structure_tol > 0):
+            raise ValueError(f"structure_tol must be positive and finite, got {self.structure_tol!r}")
+        for name in ("growth_limit", "divergence_factor"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 1):
+                raise ValueError(f"{name} must be finite and > 1, got {value!r}")
+        acceleration.make(self.acceleration, self.omega)
 
 
 @dataclass
@@ -108,181 +118,39 @@ class CouplingResult:
     history: list = field(default_factory=list)
     n_explicit_steps: int = 0
     n_implicit_iterations: int = 0
+    rollbacks: int = 0
     timings: Timings = field(default_factory=Timings)
+    notes: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class StructureStep:
+    """What the structure reports after one or more Newton iterations with one dp."""
+
+    residual: float        # R_U of the first iteration (Eq. 8)
+    n_taut: int
+    n_wrinkled: int
+    n_slack: int
+    n_held: int            # most loaded equations any of the iterations held
+    iterations: int = 1
+    stuck: bool = False    # converged while still holding loaded equations: no equilibrium
+
+    def counts(self) -> dict:
+        return dict(n_taut=self.n_taut, n_wrinkled=self.n_wrinkled, n_slack=self.n_slack,
+                    n_held=self.n_held)
 
 
 def check_grids(structure, aero) -> tuple[int, int]:
     """The FMUs' (nc, ns); ValueError naming both if they differ."""
-    grids = {f.model_name: (f.get_integer("nc"), f.get_integer("ns")) for f in (structure, aero)}
-    (g1, g2) = grids.values()
+    grids = [(f.model_name, (f.get_integer("nc"), f.get_integer("ns"))) for f in (structure, aero)]
+    (_, g1), (_, g2) = grids
     if g1 != g2:
         raise ValueError("mesh mismatch between FMUs: " + ", ".join(
-            f"{name} is {nc}x{ns}" for name, (nc, ns) in grids.items()))
+            f"{name} is {nc}x{ns}" for name, (nc, ns) in grids))
     nc, ns = g1
     if structure.refs("x").size != (nc + 1) * (ns + 1) or aero.refs("dp").size != nc * ns:
         raise ValueError(f"FMU variables do not match a {nc}x{ns} grid")
     return g1
-
-
-class _Clock:
-    def __init__(self, timings: Timings, name: str):
-        self.timings, self.name = timings, name
-
-    def __enter__(self):
-        self.t = time.perf_counter()
-
-    def __exit__(self, *exc):
-        setattr(self.timings, self.name, getattr(self.timings, self.name) + time.perf_counter() - self.t)
-
-
-def run(structure, aero, V_final: float, settings: Settings | None = None, progress=None) -> CouplingResult:
-    """Velocity stepping of an initialized structure FMU and aero FMU to V_final.
-
-    ``progress(row)`` is called after every exchange with the history row (a dict).
-    Raises CouplingError with the history on divergence or an FMU failure.
-    """
-    settings = settings or Settings()
-    settings.check()
-    if not math.isfinite(V_final) or V_final <= 0:
-        raise ValueError(f"V_final must be positive and finite, got {V_final!r}")
-    check_grids(structure, aero)
-    accelerate = acceleration.make(settings.relaxation, settings.omega)
-    timings = Timings()
-    history: list[dict] = []
-    outputs = [name for name in ("CL", "CDi", "CM_le") if name in aero.variables]
-    state = {"t": 0.0, "x": structure.positions(), "dp": np.zeros(aero.refs("dp").size)}
-
-    def aero_solve(V):
-        with _Clock(timings, "exchange"):
-            aero.set("V_inf", V)
-            for c, axis in enumerate("xyz"):
-                aero.set(axis, state["x"][:, c])
-        with _Clock(timings, "aerodynamics"):
-            _step(aero, state["t"])
-        with _Clock(timings, "exchange"):
-            return aero.get("dp"), {name: aero.get(name) for name in outputs}
-
-    def fetch_positions():
-        with _Clock(timings, "exchange"):
-            state["x"] = structure.positions()
-
-    def structure_iteration(dp, send=True, read=True):
-        """One structure step with dp (``send``: set it first) and its outputs (``read``: the
-        positions too, which only the next lattice solve needs)."""
-        with _Clock(timings, "exchange"):
-            if send:
-                structure.set("dp", dp)
-        with _Clock(timings, "structure"):
-            _step(structure, state["t"])
-        if read:
-            fetch_positions()
-        with _Clock(timings, "exchange"):
-            residual = structure.get("residual")
-            counts = [structure.get_integer(n) for n in ("n_taut", "n_wrinkled", "n_slack")]
-            counts.append(structure.get_integer("n_held") if holds else 0)
-        state["dp"] = dp
-        state["t"] += 1.0
-        return residual, counts
-
-    def record(phase, step, iteration, V, residual, interface, coefficients, counts, omega,
-               structure_steps=1):
-        row = dict(phase=phase, step=step, iteration=iteration, V_inf=V, R_U=residual,
-                   interface_residual=interface, omega=omega, structure_steps=structure_steps,
-                   n_taut=counts[0], n_wrinkled=counts[1], n_slack=counts[2], n_held=counts[3],
-                   **coefficients)
-        if not all(np.isfinite(v) for v in row.values() if isinstance(v, float)):
-            raise CouplingError(f"non-finite values at {phase} step {step} iteration {iteration}: {row}")
-        history.append(row)
-        if progress is not None:
-            progress(row)
-
-    advice = (f"take more velocity steps (now {settings.n_steps}) or relax more strongly "
-              "(a smaller --newton-relaxation or --omega, or --relaxation aitken)")
-    reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
-    holds = "n_held" in structure.variables          # our MembraneStructure; optional too
-    try:
-        if reuses:
-            aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
-        for k in range(1, settings.n_steps + 1):
-            V = V_final * k / settings.n_steps
-            candidate, coefficients = aero_solve(V)
-            residual, counts = structure_iteration(candidate)
-            record("explicit", k, 1, V, residual, None, coefficients, counts, None)
-        if reuses:
-            aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
-        converged, it, candidate, coefficients = _implicit(settings, accelerate, aero_solve,
-                                                          structure_iteration, fetch_positions, record,
-                                                          state, V_final, structure, coefficients)
-    except CouplingError as exc:
-        last = history[-1] if history else {"phase": "explicit", "step": 0, "iteration": 0}
-        raise CouplingError(f"{exc} (after {last['phase']} step {last['step']}, iteration "
-                            f"{last['iteration']}); {advice}", history) from exc
-    return CouplingResult(converged, state["x"], candidate, coefficients, history,
-                          settings.n_steps, it, timings)
-
-
-def _implicit(settings, accelerate, aero_solve, structure_iteration, fetch_positions, record, state,
-              V_final, structure, coefficients):
-    """Iterations at V_final with the accelerator until R_U and the interface converge."""
-    accelerate.reset()
-    if settings.implicit_newton_relaxation is not None:
-        structure.set("relaxation", settings.implicit_newton_relaxation)
-    structure_tol = settings.tol / 10 if settings.structure_tol is None else settings.structure_tol
-
-    def equilibrium(dp):
-        """Structure iterations with dp until the estimated error < structure_tol (at most
-        structure_iterations); the R_U of the first, the wrinkle counts of the last with the
-        most equations any of them held, the number taken, and whether the structure
-        converged while still holding some (no equilibrium).
-        With R_U quadratically convergent the estimate saves the iteration that would only
-        confirm it (1e-9 -> 1e-13)."""
-        residual, counts = structure_iteration(dp, read=False)
-        held = counts[3]
-        steps, last, error = 1, residual, residual
-        while steps < settings.structure_iterations and error >= structure_tol:
-            previous = last
-            last, counts = structure_iteration(dp, send=False, read=False)
-            steps += 1
-            held = max(held, counts[3])
-            error = newton_error(last, previous)
-        fetch_positions()
-        return residual, counts[:3] + [held], steps, bool(error < structure_tol and counts[3])
-
-    def no_equilibrium(counts):
-        return (f"the structure has no equilibrium with these pressures: its Newton iteration "
-                f"converged while holding {counts[3]} loaded equations (nodes surrounded by slack "
-                "material carry pressure but have no stiffness)")
-
-    if settings.structure_iterations > 1:
-        # Iteration 0: the explicit phase leaves the shape lagging behind its pressures.
-        # Bring it into equilibrium with them first, so that the accelerator's first residual,
-        # and every secant pair after it, belongs to the map dp -> dp_aero it solves.
-        what = "implicit iteration 0 (the structure brought into equilibrium with the last explicit pressures)"
-        try:
-            residual, counts, steps, stuck = equilibrium(state["dp"])
-        except CouplingError as exc:
-            raise CouplingError(f"{what}: {exc}") from exc
-        record("implicit", settings.n_steps, 0, V_final, residual, None, coefficients, counts, None, steps)
-        if stuck:
-            raise CouplingError(f"{what}: {no_equilibrium(counts)}")
-    converged, best = False, math.inf
-    for it in range(1, settings.max_iterations + 1):
-        candidate, coefficients = aero_solve(V_final)
-        r = candidate - state["dp"]
-        interface = float(np.linalg.norm(r) / max(np.linalg.norm(candidate), 1e-300))
-        residual, counts, steps, stuck = equilibrium(accelerate(state["dp"], candidate))
-        record("implicit", settings.n_steps, it, V_final, residual, interface, coefficients, counts,
-               getattr(accelerate, "last_omega", accelerate.omega), steps)
-        if stuck:
-            raise CouplingError(no_equilibrium(counts))
-        best = min(best, residual)
-        if residual < settings.tol and interface < settings.interface_tol and not counts[3]:
-            converged = True
-            break
-        if residual > settings.divergence_factor * best:
-            raise CouplingError(f"coupled iteration diverged: R_U = {residual:.3g}, "
-                                f"{residual / best:.3g} times its minimum {best:.3g}")
-    return converged, it, candidate, coefficients
 
 
 def newton_error(last: float, previous: float) -> float:
@@ -294,9 +162,277 @@ def newton_error(last: float, previous: float) -> float:
     return last * theta / (1.0 - theta) if theta < 0.5 else last
 
 
+class Exchange:
+    """The two participants and the data between them: node positions x (structure ->
+    aero), pressures dp (aero -> structure), pseudo-time t; keeps the timings and takes
+    and restores checkpoints of both FMUs with the master's own data."""
+
+    def __init__(self, structure, aero):
+        self.structure, self.aero = structure, aero
+        self.timings = Timings()
+        self.t = 0.0
+        self.x = structure.positions()
+        self.dp = np.zeros(aero.refs("dp").size)
+        self.outputs = [name for name in ("CL", "CDi", "CM_le") if name in aero.variables]
+        self.holds = "n_held" in structure.variables      # our MembraneStructure; optional
+        self.can_roll_back = all(getattr(f, "can_checkpoint", False) for f in (structure, aero))
+
+    def _clock(self, name, start):
+        setattr(self.timings, name, getattr(self.timings, name) + time.perf_counter() - start)
+
+    def solve_aero(self, V: float):
+        """One lattice solve at the current shape and speed V: dp_aero and coefficients."""
+        t0 = time.perf_counter()
+        self.aero.set("V_inf", V)
+        for c, axis in enumerate("xyz"):
+            self.aero.set(axis, self.x[:, c])
+        t1 = time.perf_counter()
+        self._clock("exchange", t0)
+        _step(self.aero, self.t)
+        self._clock("aerodynamics", t1)
+        t2 = time.perf_counter()
+        out = self.aero.get("dp"), {name: self.aero.get(name) for name in self.outputs}
+        self._clock("exchange", t2)
+        return out
+
+    def solve_structure(self, dp, iterations: int = 1, tol: float = 0.0) -> StructureStep:
+        """Newton iterations of the structure with dp, up to ``iterations``, until the
+        error estimate of :func:`newton_error` is below ``tol``; then reads the positions."""
+        t0 = time.perf_counter()
+        self.structure.set("dp", dp)
+        self.dp = np.array(dp, dtype=float)
+        self._clock("exchange", t0)
+        first, held, previous, error, done = None, 0, None, math.inf, 0
+        while done < iterations and error >= tol:
+            t1 = time.perf_counter()
+            _step(self.structure, self.t)
+            self.t += 1.0
+            self._clock("structure", t1)
+            t2 = time.perf_counter()
+            last = self.structure.get("residual")
+            n_held = self.structure.get_integer("n_held") if self.holds else 0
+            self._clock("exchange", t2)
+            if not math.isfinite(last):
+                raise StepFailed(f"{self.structure.model_name} reported R_U = {last}")
+            first = last if first is None else first
+            held = max(held, n_held)
+            error = last if previous is None else newton_error(last, previous)
+            previous, done = last, done + 1
+        t3 = time.perf_counter()
+        self.x = self.structure.positions()
+        counts = [self.structure.get_integer(n) for n in ("n_taut", "n_wrinkled", "n_slack")]
+        self._clock("exchange", t3)
+        return StructureStep(first, *counts, held, done, stuck=bool(error < tol and n_held))
+
+    def checkpoint(self):
+        """Both FMUs' states with x, dp and t; None where the FMUs cannot roll back."""
+        if not self.can_roll_back:
+            return None
+        return (self.structure.get_state(), self.aero.get_state(), self.x.copy(), self.dp.copy(), self.t)
+
+    def restore(self, checkpoint) -> None:
+        s, a, x, dp, t = checkpoint
+        self.structure.set_state(s)
+        self.aero.set_state(a)
+        self.x, self.dp, self.t = x.copy(), dp.copy(), t
+
+    def free(self, checkpoint) -> None:
+        if checkpoint is not None:
+            self.structure.free_state(checkpoint[0])
+            self.aero.free_state(checkpoint[1])
+
+
+class Recorder:
+    """The history rows, each passed on to ``progress`` (a callable) as it is made."""
+
+    def __init__(self, progress=None):
+        self.rows: list[dict] = []
+        self.progress = progress
+
+    def record(self, **row) -> dict:
+        bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+        if bad and row.get("event") is None:
+            raise StepFailed(f"non-finite {', '.join(bad)} at {row['phase']} step {row['step']} "
+                             f"iteration {row['iteration']}")
+        self.rows.append(row)
+        if self.progress is not None:
+            self.progress(row)
+        return row
+
+
+def _row(phase, step, iteration, V, dV, structure: StructureStep | None, interface, factor,
+         coefficients, event=None, rollbacks=0):
+    counts = structure.counts() if structure is not None else dict(n_taut=0, n_wrinkled=0, n_slack=0, n_held=0)
+    return dict(phase=phase, step=step, iteration=iteration, V_inf=V, dV=dV,
+                R_U=structure.residual if structure is not None else math.nan,
+                interface_residual=interface, factor=factor,
+                structure_steps=structure.iterations if structure is not None else 0,
+                **counts, rollbacks=rollbacks, event=event, **coefficients)
+
+
+class VelocityStepping:
+    """The coupling loop over an :class:`Exchange`, writing rows to a :class:`Recorder`."""
+
+    def __init__(self, exchange: Exchange, V_final: float, settings: Settings, recorder: Recorder):
+        self.ex, self.V_final, self.settings, self.recorder = exchange, V_final, settings, recorder
+        self.rollbacks = 0
+        self.coefficients: dict = {}
+        self.notes: list[str] = []
+        if not exchange.can_roll_back:
+            self.notes.append("an FMU cannot get and set its state: no rollback, the explicit phase "
+                              f"keeps the fixed schedule of {settings.n_steps} steps and the implicit "
+                              "phase its accelerator's first factor")
+
+    def _failed(self, reason: str, what: str):
+        """After a failed step: raise if there is no way back, else count the rollback."""
+        if not self.ex.can_roll_back:
+            raise CouplingError(f"{what}: {reason} (no rollback: an FMU cannot set its state)")
+        self.rollbacks += 1
+
+    def explicit(self) -> int:
+        """Velocity steps up to V_final; returns the number of accepted steps."""
+        s = self.settings
+        dV_max = self.V_final / s.n_steps
+        budget = s.max_steps or 10 * s.n_steps
+        ex, V, dV, step, good, tried, last_residual = self.ex, 0.0, dV_max, 0, 0, 0, math.inf
+        while V < self.V_final * (1 - 1e-12):
+            if tried >= budget:
+                raise CouplingError(f"explicit phase: {budget} velocity steps tried, V = {V:.4g} of "
+                                    f"{self.V_final:.4g} m/s reached")
+            tried += 1
+            V_next = min(V + dV, self.V_final)
+            checkpoint = ex.checkpoint()
+            try:
+                dp, coefficients = ex.solve_aero(V_next)
+                result = ex.solve_structure(dp)
+                if step > 1 and result.residual > s.growth_limit * last_residual:
+                    raise StepFailed(f"R_U grew from {last_residual:.3g} to {result.residual:.3g}")
+                self.coefficients = coefficients
+                self.recorder.record(**_row("explicit", step + 1, 1, V_next, V_next - V, result, None,
+                                            None, coefficients, rollbacks=self.rollbacks))
+            except StepFailed as exc:
+                self._failed(str(exc), f"explicit step to V = {V_next:.4g} m/s")
+                ex.restore(checkpoint)
+                self.recorder.record(**_row("explicit", step + 1, 1, V_next, V_next - V, None, None, None,
+                                            self.coefficients, event=f"rollback: {exc}",
+                                            rollbacks=self.rollbacks))
+                dV, good = 0.5 * dV, 0
+                if dV < MIN_STEP_FRACTION * dV_max:
+                    raise CouplingError(f"explicit phase: the step from V = {V:.4g} m/s fails even at "
+                                        f"{dV / dV_max:.2g} of the first step size: {exc}") from exc
+                continue
+            finally:
+                ex.free(checkpoint)
+            V, step, good, last_residual = V_next, step + 1, good + 1, result.residual
+            if good >= s.steps_to_grow and dV < dV_max:
+                dV, good = min(2.0 * dV, dV_max), 0
+        return step
+
+    def implicit(self, step: int):
+        """Iterations at V_final until converged: (converged, iterations, dp_aero)."""
+        s, ex = self.settings, self.ex
+        tol = s.tol / 10 if s.structure_tol is None else s.structure_tol
+        omega = s.omega
+        accelerate = acceleration.make(s.acceleration, omega)
+        equilibrated = s.structure_iterations > 1   # then dp -> dp_aero is a map: its residual must not grow
+        best_residual = math.inf
+        if equilibrated:
+            # Iteration 0: the explicit phase leaves the shape lagging behind its pressures;
+            # bring it into equilibrium with them first, so that every residual the
+            # accelerator sees belongs to the map dp -> dp_aero it solves.
+            try:
+                result = ex.solve_structure(ex.dp, s.structure_iterations, tol)
+                self.recorder.record(**_row("implicit", step, 0, self.V_final, 0.0, result, None, None,
+                                            self.coefficients, rollbacks=self.rollbacks))
+                if result.stuck:
+                    raise StepFailed(_no_equilibrium(result))
+            except StepFailed as exc:
+                raise CouplingError(f"implicit iteration 0 (the structure brought into equilibrium with "
+                                    f"the last explicit pressures): {exc}") from exc
+        best, best_interface, restarts, dp_aero = None, math.inf, 0, ex.dp
+        try:
+            for it in range(1, s.max_iterations + 1):
+                try:
+                    dp_aero, coefficients = ex.solve_aero(self.V_final)
+                    r = dp_aero - ex.dp
+                    interface = float(np.linalg.norm(r) / max(np.linalg.norm(dp_aero), 1e-300))
+                    if equilibrated and interface > s.growth_limit * best_interface:
+                        raise StepFailed(f"the interface residual grew to {interface:.3g}, "
+                                         f"{interface / best_interface:.3g} times its best")
+                    if interface < best_interface:      # the state this solve saw is the best yet
+                        ex.free(best)
+                        best, best_interface = ex.checkpoint(), interface
+                    self.coefficients = coefficients
+                    result = ex.solve_structure(accelerate(ex.dp, dp_aero), s.structure_iterations, tol)
+                    self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, result, interface,
+                                                accelerate.factor, coefficients, rollbacks=self.rollbacks))
+                    if result.stuck:
+                        raise StepFailed(_no_equilibrium(result))
+                    if not equilibrated and result.residual > s.divergence_factor * max(best_residual, s.tol):
+                        raise StepFailed(f"R_U grew to {result.residual:.3g}, over {s.divergence_factor:g} "
+                                         f"times its best {best_residual:.3g}")
+                    best_residual = min(best_residual, result.residual)
+                except StepFailed as exc:
+                    self._failed(str(exc), f"implicit iteration {it}")
+                    restarts += 1
+                    if restarts > s.max_restarts or best is None:
+                        raise CouplingError(f"implicit iteration {it}: {exc}; {restarts - 1} restarts "
+                                            "from the best state did not get past it") from exc
+                    ex.restore(best)
+                    omega = 0.5 * (omega or accelerate.omega)
+                    accelerate = acceleration.make(s.acceleration, omega)
+                    self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, None, None, omega,
+                                                self.coefficients, event=f"rollback: {exc}",
+                                                rollbacks=self.rollbacks))
+                    continue
+                if result.residual < s.tol and interface < s.interface_tol and not result.n_held:
+                    return True, it, dp_aero
+            return False, s.max_iterations, dp_aero
+        finally:
+            ex.free(best)
+
+
+def _no_equilibrium(result: StructureStep) -> str:
+    return (f"the structure has no equilibrium with these pressures: its Newton iteration "
+            f"converged while holding {result.n_held} loaded equations (nodes surrounded by slack "
+            "material carry pressure but have no stiffness)")
+
+
+def run(structure, aero, V_final: float, settings: Settings | None = None, progress=None) -> CouplingResult:
+    """Velocity stepping of an initialized structure FMU and aero FMU to V_final.
+
+    ``progress(row)`` is called after every exchange with the history row (a dict).
+    Raises CouplingError with the history when the run fails beyond recovery.
+    """
+    settings = settings or Settings()
+    settings.check()
+    if not math.isfinite(V_final) or V_final <= 0:
+        raise ValueError(f"V_final must be positive and finite, got {V_final!r}")
+    nc, ns = check_grids(structure, aero)
+    exchange, recorder = Exchange(structure, aero), Recorder(progress)
+    initial = exchange.x.reshape(ns + 1, nc + 1, 3).copy()
+    loop = VelocityStepping(exchange, V_final, settings, recorder)
+    reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
+    try:
+        if reuses:
+            aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
+        steps = loop.explicit()
+        if reuses:
+            aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
+        converged, iterations, dp = loop.implicit(steps)
+        defect = physical_defect(initial, exchange.x.reshape(ns + 1, nc + 1, 3), exchange.dp)
+        if converged and defect:
+            raise CouplingError(f"no physical equilibrium found: the coupled iteration converged, but {defect}")
+    except CouplingError as exc:
+        raise CouplingError(str(exc), recorder.rows) from exc
+    return CouplingResult(converged, exchange.x, dp, loop.coefficients, recorder.rows, steps, iterations,
+                          loop.rollbacks, exchange.timings, loop.notes)
+
+
 def _step(fmu, t):
+    seen = len(fmu.messages)
     try:
         fmu.step(t, 1.0)
     except Exception as exc:  # fmpy raises on fmi2Error / fmi2Discard
-        reasons = "; ".join(text for _, text in fmu.messages[-3:]) or str(exc)
-        raise CouplingError(f"{fmu.model_name} failed at pseudo-time {t:g}: {reasons}") from exc
+        reasons = "; ".join(text for _, text in fmu.messages[seen:][-3:]) or str(exc)
+        raise StepFailed(f"{fmu.model_name} failed at pseudo-time {t:g}: {reasons}") from exc

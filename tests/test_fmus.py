@@ -80,8 +80,8 @@ def test_model_description_follows_the_contract(built):
     assert float(s["E"].start) == case.E and s["E"].unit == "Pa"
     assert float(s["thickness"].start) == case.thickness
     assert float(s["prestrain"].start) == case.prestrain
-    assert float(s["relaxation"].start) == case.newton_relaxation
-    assert float(s["tangent_reuse"].start) == case.tangent_reuse and s["factorizations"].type == "Integer"
+    assert float(s["relaxation"].start) == 1.0 and s["step_length"].causality == "output"
+    assert float(s["tangent_reuse"].start) == 1e-5 and s["factorizations"].type == "Integer"
     assert float(a["alpha"].start) == pytest.approx(case.alpha, rel=1e-15)
     assert a["alpha"].unit == "rad" and a["alpha"].displayUnit == "deg"
     assert float(a["V_inf"].start) == pytest.approx(case.V_final, rel=1e-15)
@@ -105,15 +105,18 @@ def centre(case):
     return int(case.mesh.node(case.mesh.nc // 2, case.mesh.ns // 2))
 
 
+N_STEPS = 10   # load steps of the FMU-driven square, as in memwing.membrane.load_stepping
+
+
 def run_uniform_load_stepping(S, A, case, tol=1e-10, max_iterations=50):
     """Drive the pair exactly as memwing.membrane.load_stepping applies the pressure."""
     t = 0.0
-    for step in range(1, case.n_steps + 1):
-        A.set("p", case.q * step / case.n_steps)
-        for _ in range(max_iterations if step == case.n_steps else 1):
+    for step in range(1, N_STEPS + 1):
+        A.set("p", case.q * step / N_STEPS)
+        for _ in range(max_iterations if step == N_STEPS else 1):
             driver.gauss_seidel_step(S, A, t, 1.0)
             t += 1.0
-            if step == case.n_steps and S.get("residual") < tol:
+            if step == N_STEPS and S.get("residual") < tol:
                 break
     return t
 
@@ -122,9 +125,9 @@ def test_uniform_pressure_with_membrane_reproduces_library_square(built, instanc
     nc, ns = MESHES["square"]
     case = cases.get("square", nc=nc, ns=ns)
     m = case.membrane()
-    history = membrane.load_stepping(m, np.full(case.mesh.n_panels, case.q), n_steps=case.n_steps,
+    history = membrane.load_stepping(m, np.full(case.mesh.n_panels, case.q), n_steps=N_STEPS,
                                      prestrain=case.prestrain)
-    S = instances(built["square"]["MembraneStructure"]).initialize()
+    S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"tangent_reuse": 0.0})
     A = instances(built["square"]["UniformPressure"]).initialize(parameters={"V_ref": 0.0})
     run_uniform_load_stepping(S, A, case)
     k = centre(case)

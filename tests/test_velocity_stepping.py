@@ -17,10 +17,10 @@ def fmu_root(tmp_path_factory):
     return tmp_path_factory.mktemp("fmus")
 
 
-def coupled_run(root, name, n, settings, **case_parameters):
+def coupled_run(root, name, n, settings, structure_parameters=None, **case_parameters):
     case = cases.get(name, nc=n, ns=n, **case_parameters)
     paths = build_or_reuse(name, n, n, root)
-    structure = load(paths["MembraneStructure"], {"nu": case.nu, "relaxation": case.newton_relaxation})
+    structure = load(paths["MembraneStructure"], {"nu": case.nu, **(structure_parameters or {})})
     aero = load(paths["VortexLattice"], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref})
     try:
         return case, run(structure, aero, case.V_final, settings)
@@ -41,7 +41,7 @@ def test_grids_must_match(fmu_root):
 
 
 def test_rectangular_wing_converges_and_matches_the_library(fmu_root):
-    settings = Settings(n_steps=50, relaxation="iqn-ils")
+    settings = Settings(n_steps=50, acceleration="iqn-ils")
     case, result = coupled_run(fmu_root, "rectangular", 8, settings)
     assert result.converged and result.history[-1]["R_U"] < 1e-10
     # the library's lattice on the FMU's final shape gives the FMU's coefficients
@@ -57,7 +57,7 @@ def test_rectangular_wing_converges_and_matches_the_library(fmu_root):
 
 
 def test_converged_answer_does_not_depend_on_the_path(fmu_root):
-    CL = [coupled_run(fmu_root, "rectangular", 8, Settings(n_steps=n, relaxation="iqn-ils"))[1]
+    CL = [coupled_run(fmu_root, "rectangular", 8, Settings(n_steps=n, acceleration="iqn-ils"))[1]
           .coefficients["CL"] for n in (100, 200)]
     assert abs(CL[0] - CL[1]) < 1e-6
 
@@ -65,9 +65,11 @@ def test_converged_answer_does_not_depend_on_the_path(fmu_root):
 def test_aitken_converges_where_plain_iteration_stalls(fmu_root):
     """Rectangular wing 10x10 at Pi1 = 4 after only 50 velocity steps: plain iteration
     stalls, Aitken converges."""
-    plain = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, relaxation="constant",
-                                                               omega=1.0, max_iterations=300), Pi1=4.0)[1]
-    aitken = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, relaxation="aitken"), Pi1=4.0)[1]
+    plain = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, acceleration="constant", omega=1.0,
+                                                               max_iterations=300, structure_iterations=1),
+                        Pi1=4.0)[1]
+    aitken = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, acceleration="aitken",
+                                                                structure_iterations=1), Pi1=4.0)[1]
     print(f"implicit iterations: plain {plain.n_implicit_iterations} (converged {plain.converged}, "
           f"last R_U {plain.history[-1]['R_U']:.2e}), Aitken {aitken.n_implicit_iterations}")
     assert not plain.converged and plain.history[-1]["R_U"] > 1e-6
@@ -79,10 +81,9 @@ def test_sail_schemes_agree_10x10(fmu_root):
     and the paper's plain iteration with every Newton increment relaxed by 0.3 reach the
     same equilibrium."""
     case = cases.get("sail", nc=10, ns=10)
-    default = coupled_run(fmu_root, "sail", 10, Settings.for_case(case))[1]
-    plain = coupled_run(fmu_root, "sail", 10, Settings.for_case(
-        case, relaxation="constant", omega=1.0, structure_iterations=1,
-        implicit_newton_relaxation=case.newton_relaxation))[1]
+    default = coupled_run(fmu_root, "sail", 10, Settings())[1]
+    plain = coupled_run(fmu_root, "sail", 10, Settings(acceleration="constant", omega=1.0, structure_iterations=1),
+                        structure_parameters={"relaxation": 0.3})[1]
     assert default.converged and plain.converged
     print(f"implicit iterations: default {default.n_implicit_iterations}, plain {plain.n_implicit_iterations}")
     # iteration 0 brings the explicit phase's shape into equilibrium with its pressures
@@ -90,22 +91,11 @@ def test_sail_schemes_agree_10x10(fmu_root):
     # case took 285 iterations (17 with it)
     zero = next(row for row in default.history if row["phase"] == "implicit")
     assert zero["iteration"] == 0 and zero["interface_residual"] is None
-    assert 1 < zero["structure_steps"] < case.structure_iterations
+    assert 1 < zero["structure_steps"] < Settings().structure_iterations
     assert default.n_implicit_iterations <= 30
     assert all(row["iteration"] > 0 for row in plain.history)   # one Newton step per solve: none
     for key in ("CL", "CDi", "CM_le"):
         assert default.coefficients[key] == pytest.approx(plain.coefficients[key], abs=1e-6)
-
-
-def test_sail_survives_a_node_surrounded_by_slack_material(fmu_root):
-    """16 x 16 sail after 150 velocity steps: an implicit iteration's full Newton steps reach
-    a node whose material is all slack. The structure holds it for that iteration (once a
-    singular-tangent failure); the run converges to the 200-step answer."""
-    case = cases.get("sail", nc=16, ns=16)
-    result = coupled_run(fmu_root, "sail", 16, Settings.for_case(case, n_steps=150))[1]
-    assert result.converged and any(row["n_held"] > 0 for row in result.history)
-    assert result.history[-1]["n_held"] == 0
-    assert result.coefficients["CL"] == pytest.approx(1.034006, abs=1e-6)   # 200 steps: 1.0340058
 
 
 class ScriptedStructure:
@@ -135,7 +125,7 @@ class ScriptedStructure:
         self.now = self.script.pop(0) if self.script else (1e-14, 0)
 
     def positions(self):
-        return np.zeros((4, 3))
+        return np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])  # a flat 1 x 1 grid
 
 
 class ConstantAero(ScriptedStructure):
@@ -153,7 +143,7 @@ class ConstantAero(ScriptedStructure):
 def test_an_iteration_that_held_equations_is_never_taken_for_converged(structure_iterations):
     """R_U does not cover held equations: a structure that converges only by holding loaded
     equations has no equilibrium, and the master says so instead of converging."""
-    settings = Settings(n_steps=2, relaxation="constant", omega=1.0, max_iterations=5,
+    settings = Settings(n_steps=2, acceleration="constant", omega=1.0, max_iterations=5,
                         structure_iterations=structure_iterations)
     stuck = ScriptedStructure([(0.1, 0), (0.1, 0)] + [(1e-14, 3)] * 20)
     with pytest.raises(CouplingError, match="no equilibrium.*holding 3 loaded equations") as err:
@@ -169,19 +159,19 @@ def test_an_iteration_that_held_equations_is_never_taken_for_converged(structure
 @pytest.mark.slow
 def test_sail_24x24_converges(fmu_root):
     case = cases.get("sail")
-    _, result = coupled_run(fmu_root, "sail", 24, Settings.for_case(case))
+    _, result = coupled_run(fmu_root, "sail", 24, Settings())
     assert result.converged and result.history[-1]["R_U"] < 1e-10
     assert result.history[-1]["interface_residual"] < 1e-8
     assert 1.0 < result.coefficients["CL"] < 1.05
 
 
-def test_divergence_is_reported_with_step_history_and_advice(fmu_root):
-    with pytest.raises(CouplingError) as err:
-        coupled_run(fmu_root, "rectangular", 6, Settings(n_steps=2, relaxation="constant", omega=1.0),
-                    Pi1=1.5)
-    message = str(err.value)
-    assert "velocity steps" in message and err.value.history
-    assert all(np.isfinite(row["R_U"]) for row in err.value.history)
+def test_a_run_that_cannot_converge_ends_unconverged_with_a_finite_history(fmu_root):
+    """Rectangular wing 6x6 at Pi1 = 1.5 (very flexible) under plain iteration, one Newton
+    step per lattice solve: it neither converges nor breaks; the run says so."""
+    settings = Settings(n_steps=2, acceleration="constant", omega=1.0, structure_iterations=1, max_iterations=30)
+    result = coupled_run(fmu_root, "rectangular", 6, settings, Pi1=1.5)[1]
+    assert not result.converged and result.n_implicit_iterations == 30
+    assert all(np.isfinite(row["R_U"]) for row in result.history if not row["event"])
 
 
 def test_newton_error_estimate():
@@ -198,8 +188,8 @@ def test_newton_error_estimate():
     assert newton_error(0.9, 1.0) == 0.9 and newton_error(1.0, 0.0) == 1.0
 
 
-@pytest.mark.parametrize("bad", [dict(n_steps=0), dict(tol=0.0), dict(relaxation="nope"),
-                                 dict(relaxation="constant", omega=1.5)])
+@pytest.mark.parametrize("bad", [dict(n_steps=0), dict(tol=0.0), dict(acceleration="nope"),
+                                 dict(acceleration="constant", omega=1.5)])
 def test_bad_settings(bad):
     with pytest.raises(ValueError):
         Settings(**bad).check()

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from . import mesh as meshes
-from .membrane import Membrane, check_tangent_reuse
+from .membrane import Membrane
 from .nondim import dynamic_pressure
 from .wrinkle import check_material
 
@@ -41,12 +41,6 @@ class Case:
     thickness: float = D_FILM
     rho: float = RHO_AIR
     prestrain: float = 0.0       # artificial prestrain (Sec. III.A); 0 = sized to the first load
-    n_steps: int = 200           # explicit velocity steps
-    newton_relaxation: float = 1.0  # factor on every Newton increment (Eq. 2c)
-    relaxation: str = "aitken"   # the master's accelerator of the implicit phase
-    structure_iterations: int = 1  # structure Newton iterations per lattice solve (implicit phase)
-    implicit_newton_relaxation: float | None = None  # Newton relaxation of the implicit phase
-    tangent_reuse: float = 0.0   # Membrane.tangent_reuse: modified Newton this close to a factorization
     notes: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -58,11 +52,6 @@ class Case:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
         if not math.isfinite(self.alpha) or abs(self.alpha) >= math.pi / 2:
             raise ValueError(f"alpha must be finite and below 90 degrees, got {math.degrees(self.alpha)!r} deg")
-        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
-            raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
-        if not 0.0 < self.newton_relaxation <= 1.0:
-            raise ValueError(f"newton_relaxation must lie in (0, 1], got {self.newton_relaxation!r}")
-        check_tangent_reuse(self.tangent_reuse)
         if self.prestrain < 0 or not math.isfinite(self.prestrain):
             raise ValueError(f"prestrain must be finite and >= 0, got {self.prestrain!r}")
 
@@ -82,7 +71,6 @@ class Case:
 
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""
-        options.setdefault("tangent_reuse", self.tangent_reuse)
         return Membrane(self.mesh, self.E, self.nu, self.thickness, self.constraints,
                         span=self.span, **options)
 
@@ -91,7 +79,7 @@ def square(nc=16, ns=16, Pi1=10.0, nu=0.3, alpha_deg=0.0, chordwise="uniform") -
     """Fig. 4a: clamped square of side 1 m under uniform pressure p = q."""
     return Case("square", meshes.rectangle(1.0, 1.0, nc, ns, chordwise, "uniform", y0=0.0),
                 {"perimeter": "xyz"}, span=1.0, S_ref=1.0, c_ref=1.0, Pi1=Pi1,
-                alpha=math.radians(alpha_deg), nu=nu, aero="UniformPressure", n_steps=10,
+                alpha=math.radians(alpha_deg), nu=nu, aero="UniformPressure",
                 notes="all perimeter displacements fixed; pressure p = E d / (c Pi1^3)")
 
 
@@ -103,7 +91,7 @@ def elliptic(nc=8, ns=40, aspect_ratio=6.0, alpha_deg=1.0, nu=0.3, Pi1=10.0,
     span = math.pi * aspect_ratio / 4.0
     return Case("elliptic", meshes.ellipse(1.0, span, nc, ns, chordwise, "cosine"),
                 {"perimeter": "xyz"}, span=span, S_ref=math.pi * span / 4.0, c_ref=1.0, Pi1=Pi1,
-                alpha=math.radians(alpha_deg), nu=nu, n_steps=1,
+                alpha=math.radians(alpha_deg), nu=nu,
                 notes=f"rigid flat plate, aspect ratio {aspect_ratio:g}",
                 extra={"aspect_ratio": aspect_ratio})
 
@@ -113,7 +101,7 @@ def rectangular(nc=16, ns=16, Pi1=15.0, alpha_deg=15.0, nu=0.5, chordwise="unifo
     edge and both side edges fixed, trailing edge free."""
     return Case("rectangular", meshes.rectangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
                 {"leading_edge": "xyz", "side_edges": "xyz"}, span=2.0, S_ref=2.0, c_ref=1.0,
-                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, relaxation="iqn-ils",
+                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu,
                 notes="leading edge and side edges fixed (u = 0), trailing edge free")
 
 
@@ -126,12 +114,9 @@ def sail(nc=24, ns=24, Pi1=17.0, alpha_deg=20.0, nu=0.5, chordwise="uniform") ->
     """
     return Case("sail", meshes.triangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
                 {"luff": "xz", "head": "xyz", "clew": "xyz"}, span=2.0, S_ref=1.0, c_ref=1.0,
-                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu, n_steps=200, newton_relaxation=0.3,
-                relaxation="iqn-ils", structure_iterations=50, implicit_newton_relaxation=1.0,
-                tangent_reuse=1e-5,
+                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu,
                 notes="luff pinned, sliding along the mast (u2 free); head held by the halyard "
-                      "(u2 = 0); clew pinned; foot and leech free; no image sail; implicit phase: "
-                      "structure converged per lattice solve (full Newton steps), IQN-ILS on dp")
+                      "(u2 = 0); clew pinned; foot and leech free; no image sail")
 
 
 CASES = {"square": square, "elliptic": elliptic, "rectangular": rectangular, "sail": sail}
@@ -140,7 +125,7 @@ CASES = {"square": square, "elliptic": elliptic, "rectangular": rectangular, "sa
 def get(name: str, **parameters) -> Case:
     """The case ``name`` with parameters overridden: the factory's own (nc, ns, Pi1,
     alpha_deg, nu, chordwise, ...) and any :class:`Case` field (E, thickness, rho,
-    prestrain, n_steps). ``None`` values keep the default."""
+    prestrain). ``None`` values keep the default."""
     try:
         factory = CASES[name]
     except KeyError:
