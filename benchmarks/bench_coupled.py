@@ -24,7 +24,7 @@ from orchestrator.velocity_stepping import Settings, run
 
 def newton_yardstick(case, positions, dp, repeat=5, number=10):
     """Best time of one Membrane.newton_iteration (new tangent) at this state, seconds."""
-    membrane = case.membrane(tangent_reuse=0.0)
+    membrane = case.membrane()
     state = {"u": positions - case.mesh.nodes, "iteration": 1, "residual": 1.0}
     best = float("inf")
     for _ in range(repeat):
@@ -52,11 +52,12 @@ def main():
     t0 = time.perf_counter()
     paths = build_or_reuse(case.name, nc, ns, root)
     t_build = time.perf_counter() - t0
-    structure = load(paths["MembraneStructure"], {"relaxation": case.newton_relaxation})
+    structure = load(paths["MembraneStructure"])
     aero = load(paths[case.aero], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref}
                 if case.aero == "VortexLattice" else {})
-    settings = Settings.for_case(case, n_steps=args.steps, max_iterations=args.max_iterations,
-                                 explicit_refactor_interval=args.explicit_refactor_interval)
+    changes = dict(n_steps=args.steps, max_iterations=args.max_iterations,
+                   explicit_refactor_interval=args.explicit_refactor_interval)
+    settings = Settings(**{k: v for k, v in changes.items() if v is not None})
     try:
         t0 = time.perf_counter()
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):
@@ -71,7 +72,7 @@ def main():
     with threadpool_limits(limits=args.blas_threads, user_api="blas"):
         yardstick = newton_yardstick(case, result.positions, result.dp)
     print(f"{case.name} {nc}x{ns}: {settings.n_steps} explicit steps + {result.n_implicit_iterations} "
-          f"implicit iterations ({settings.relaxation}, Newton relaxation {case.newton_relaxation}), "
+          f"implicit iterations ({settings.acceleration}, {result.rollbacks} rollbacks), "
           f"converged: {result.converged}, last R_U {result.history[-1]['R_U']:.2e}")
     print(f"  FMU build (not in the total): {t_build:.2f} s")
     print(f"  total       {wall:8.3f} s   ({1e3 * wall / n:.2f} ms per exchange, {n} exchanges)")
@@ -87,7 +88,7 @@ def main():
           f"total / yardstick = {wall / yardstick:.0f}")
     print(f"  structure: {newton} Newton iterations ({1e3 * t.structure / newton:.1f} ms each, "
           f"{factorized} with a new tangent); "
-          f"aero: {settings.n_steps} explicit solves{reuse}, {result.n_implicit_iterations} at V_final")
+          f"aero: {result.n_explicit_steps} explicit solves{reuse}, {result.n_implicit_iterations} at V_final")
 
 
 if __name__ == "__main__":

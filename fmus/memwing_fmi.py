@@ -107,14 +107,6 @@ def _unflatten(arrays) -> Dict[str, Any]:
     return state
 
 
-def _copy_state(value):
-    if isinstance(value, dict):
-        return {k: _copy_state(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return value.copy()
-    return value
-
-
 class BufferedSlave(Fmi2Slave):
     """Fmi2Slave with numpy-buffered Real variables, full FMU state and non-fatal errors.
 
@@ -309,7 +301,8 @@ class BufferedSlave(Fmi2Slave):
         raise NotImplementedError
 
     def model_state(self):
-        """The library object's state (dict of arrays and scalars), or None."""
+        """A snapshot of the library object's state (dict of arrays and scalars), or None:
+        arrays the object changes in place are copies, arrays it only replaces may be shared."""
         return None
 
     def restore_model(self, state):
@@ -322,7 +315,9 @@ class BufferedSlave(Fmi2Slave):
             "ints": {name: int(getattr(self, name)) for name in self._int_names},
             "steps_done": self.steps_done,
             "failure": self.failure,
-            "model": _copy_state(self.model_state()) if self.model is not None else None,
+            # model_state() is a snapshot already: it copies what changes in place and shares
+            # what is only ever replaced (a checkpoint per velocity step must stay cheap)
+            "model": self.model_state() if self.model is not None else None,
         }
 
     def _set_fmu_state(self, state):
@@ -341,7 +336,7 @@ class BufferedSlave(Fmi2Slave):
         if model_state is not None:
             if self.model is None:
                 self.initialize_model()
-            self.restore_model(_copy_state(model_state))
+            self.restore_model(model_state)   # restore_model copies what it will change in place
         elif self.model is not None and self.model_state() is not None:
             self.model = None  # the state was taken before the model existed: rebuild lazily
 

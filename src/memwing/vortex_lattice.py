@@ -257,16 +257,16 @@ class VortexLattice:
 
     def get_state(self) -> dict:
         """The stored factorization and force-velocity matrix (what a later reuse depends
-        on), for checkpoints."""
-        copy = lambda a: None if a is None else a.copy()  # noqa: E731
+        on), for checkpoints. They are shared, not copied: a factorization replaces them and
+        nothing changes them in place."""
         lu, piv = self._lu if self._lu is not None else (None, None)
-        return {"lu": copy(lu), "piv": copy(piv), "velocity": copy(self._velocity)}
+        return {"lu": lu, "piv": piv, "velocity": self._velocity}   # never changed in place: shared
 
     def set_state(self, state: dict) -> None:
         no_lu = state["lu"] is None
-        self._lu = None if no_lu else (np.array(state["lu"]), np.array(state["piv"]))
+        self._lu = None if no_lu else (np.asarray(state["lu"]), np.asarray(state["piv"]))
         v = state.get("velocity")
-        self._velocity = None if no_lu or v is None else np.array(v)
+        self._velocity = None if no_lu or v is None else np.asarray(v)
 
     @property
     def prepared(self) -> bool:
