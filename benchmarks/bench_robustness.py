@@ -27,13 +27,15 @@ QUICK = [("sail", "8x8", []), ("sail", "32x32", []), ("rectangular", "16x16", ["
 
 
 def matrix():
-    runs = [(case, mesh, []) for case in ("sail", "rectangular") for mesh in MESHES]
+    """The whole matrix, cheapest runs first."""
+    runs = [(case, mesh, []) for mesh in MESHES[:4] + MESHES[7:] for case in ("sail", "rectangular")]
     runs += [("sail", "24x24", ["--alpha", a]) for a in ("5", "10", "30")]
     runs += [("sail", "24x24", ["--Pi1", p]) for p in ("8", "12", "40")]
     runs += [("sail", "24x24", ["--nu", "0.3"])]
     runs += [("rectangular", "24x24", ["--alpha", a]) for a in ("5", "25")]
     runs += [("rectangular", "24x24", ["--Pi1", p]) for p in ("5", "60")]
     runs += [("square", m, ["--Pi1", "10"]) for m in ("8x8", "16x16", "32x32", "64x64")]
+    runs += [(case, mesh, []) for mesh in MESHES[4:7] for case in ("sail", "rectangular")]
     return runs
 
 

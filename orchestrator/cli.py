@@ -128,7 +128,7 @@ def summary(case, result, wall):
         "CM_le": result.coefficients.get("CM_le"),
         "converged": result.converged, "n_explicit_steps": result.n_explicit_steps,
         "n_implicit_iterations": result.n_implicit_iterations,
-        "residual_history": [row["R_U"] for row in result.history],
+        "residual_history": [row["R_U"] for row in result.history if not row["event"]],
         "n_taut": last["n_taut"], "n_wrinkled": last["n_wrinkled"], "n_slack": last["n_slack"],
         "wall_time_s": wall,
         "time_split_s": {"aerodynamics": result.timings.aerodynamics,
