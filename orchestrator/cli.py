@@ -142,8 +142,13 @@ def summary(case, result, wall):
 def run_wing(case, args, out: Path) -> dict:
     """sail / rectangular: the coupled run with every file and figure."""
     t0 = time.perf_counter()
-    result = coupled(case, args, case.name, aero_parameters={
-        "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
+    try:
+        result = coupled(case, args, case.name, aero_parameters={
+            "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
+    except CouplingError as exc:   # keep the path that failed, for a look at what happened
+        if exc.history:
+            report.write_history(out / "failed-history.csv", exc.history)
+        raise
     wall = time.perf_counter() - t0
     data = summary(case, result, wall)
     data["acceleration"] = {"method": settings_from(args).acceleration, "omega": args.omega}

@@ -8,7 +8,7 @@ the step failed.
 * **Explicit phase**: velocity steps up to V_final, each one lattice solve and one Newton
   iteration of the structure with its pressures. The step size is controlled like an
   ODE integrator's: it starts at V_final / ``n_steps``, is halved after a failed step (an
-  FMU discarded it, or R_U grew more than ``growth_limit``-fold over the last step's), and
+  FMU discarded it: a singular tangent, no step that keeps the membrane whole), and
   doubled again, up to its start value, after ``steps_to_grow`` good steps in a row.
 * **Implicit phase** at V_final: the structure is brought into equilibrium with each set of
   pressures it is sent (up to ``structure_iterations`` Newton iterations, until the error
@@ -16,8 +16,10 @@ the step failed.
   once Newton contracts by theta < 1/2, Deuflhard's estimate), so the exchange is a map
   dp -> dp_aero whose fixed point the accelerator (constant, Aitken, IQN-ILS) finds.
   Iteration 0 brings the shape the explicit phase leaves into equilibrium with its last
-  pressures. Converged: R_U (Eq. 8) < ``tol``, the interface residual
-  |dp_aero - dp_sent| / |dp_aero| < ``interface_tol``, and no equation held (``n_held``:
+  pressures. The interface data are the pressures weighted by the square roots of the
+  panel areas, so that norms and least squares measure pressure fields as int dp^2 dA.
+  Converged: R_U (Eq. 8) < ``tol``, the interface residual
+  |dp_aero - dp_sent|_A / |dp_aero|_A < ``interface_tol``, and no equation held (``n_held``:
   nodes surrounded by slack material get a zero increment, which R_U does not cover).
   A failed iteration (an FMU discarded it, the structure found no equilibrium, R_U grew
   ``divergence_factor``-fold over its best, or, with the structure in equilibrium per
@@ -38,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from memwing.mesh import physical_defect
+from memwing.mesh import panel_normals, physical_defect
 
 from . import acceleration
 
@@ -69,7 +71,7 @@ class Settings:
     max_iterations: int = 300          # implicit iterations, restarts included
     acceleration: str = "iqn-ils"      # constant, aitken, iqn-ils
     omega: float | None = None         # constant factor / first Aitken or IQN-ILS factor
-    growth_limit: float = 10.0         # a step whose R_U (explicit) or interface residual (implicit) grows this much failed
+    growth_limit: float = 10.0         # an implicit iteration whose interface residual grows this much over its best failed
     divergence_factor: float = 1e4     # an implicit R_U this many times its best failed
     steps_to_grow: int = 4             # good explicit steps in a row before the step size doubles
     max_restarts: int = 10             # implicit rollbacks before giving up
@@ -273,8 +275,10 @@ def _row(phase, step, iteration, V, dV, structure: StructureStep | None, interfa
 class VelocityStepping:
     """The coupling loop over an :class:`Exchange`, writing rows to a :class:`Recorder`."""
 
-    def __init__(self, exchange: Exchange, V_final: float, settings: Settings, recorder: Recorder):
+    def __init__(self, exchange: Exchange, V_final: float, settings: Settings, recorder: Recorder,
+                 weights: np.ndarray):
         self.ex, self.V_final, self.settings, self.recorder = exchange, V_final, settings, recorder
+        self.weights = weights
         self.rollbacks = 0
         self.coefficients: dict = {}
         self.notes: list[str] = []
@@ -294,7 +298,7 @@ class VelocityStepping:
         s = self.settings
         dV_max = self.V_final / s.n_steps
         budget = s.max_steps or 10 * s.n_steps
-        ex, V, dV, step, good, tried, last_residual = self.ex, 0.0, dV_max, 0, 0, 0, math.inf
+        ex, V, dV, step, good, tried = self.ex, 0.0, dV_max, 0, 0, 0
         while V < self.V_final * (1 - 1e-12):
             if tried >= budget:
                 raise CouplingError(f"explicit phase: {budget} velocity steps tried, V = {V:.4g} of "
@@ -305,8 +309,6 @@ class VelocityStepping:
             try:
                 dp, coefficients = ex.solve_aero(V_next)
                 result = ex.solve_structure(dp)
-                if step > 1 and result.residual > s.growth_limit * last_residual:
-                    raise StepFailed(f"R_U grew from {last_residual:.3g} to {result.residual:.3g}")
                 self.coefficients = coefficients
                 self.recorder.record(**_row("explicit", step + 1, 1, V_next, V_next - V, result, None,
                                             None, coefficients, rollbacks=self.rollbacks))
@@ -323,14 +325,14 @@ class VelocityStepping:
                 continue
             finally:
                 ex.free(checkpoint)
-            V, step, good, last_residual = V_next, step + 1, good + 1, result.residual
+            V, step, good = V_next, step + 1, good + 1
             if good >= s.steps_to_grow and dV < dV_max:
                 dV, good = min(2.0 * dV, dV_max), 0
         return step
 
     def implicit(self, step: int):
         """Iterations at V_final until converged: (converged, iterations, dp_aero)."""
-        s, ex = self.settings, self.ex
+        s, ex, w = self.settings, self.ex, self.weights
         tol = s.tol / 10 if s.structure_tol is None else s.structure_tol
         omega = s.omega
         accelerate = acceleration.make(s.acceleration, omega)
@@ -354,8 +356,8 @@ class VelocityStepping:
             for it in range(1, s.max_iterations + 1):
                 try:
                     dp_aero, coefficients = ex.solve_aero(self.V_final)
-                    r = dp_aero - ex.dp
-                    interface = float(np.linalg.norm(r) / max(np.linalg.norm(dp_aero), 1e-300))
+                    y_sent, y_aero = w * ex.dp, w * dp_aero
+                    interface = float(np.linalg.norm(y_aero - y_sent) / max(np.linalg.norm(y_aero), 1e-300))
                     if equilibrated and interface > s.growth_limit * best_interface:
                         raise StepFailed(f"the interface residual grew to {interface:.3g}, "
                                          f"{interface / best_interface:.3g} times its best")
@@ -363,7 +365,7 @@ class VelocityStepping:
                         ex.free(best)
                         best, best_interface = ex.checkpoint(), interface
                     self.coefficients = coefficients
-                    result = ex.solve_structure(accelerate(ex.dp, dp_aero), s.structure_iterations, tol)
+                    result = ex.solve_structure(accelerate(y_sent, y_aero) / w, s.structure_iterations, tol)
                     self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, result, interface,
                                                 accelerate.factor, coefficients, rollbacks=self.rollbacks))
                     if result.stuck:
@@ -411,7 +413,12 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     nc, ns = check_grids(structure, aero)
     exchange, recorder = Exchange(structure, aero), Recorder(progress)
     initial = exchange.x.reshape(ns + 1, nc + 1, 3).copy()
-    loop = VelocityStepping(exchange, V_final, settings, recorder)
+    # The interface data are weighted by the square roots of the initial panel areas: the
+    # accelerator's least squares and the interface residual then measure pressure fields
+    # in the L2 norm of the surface (int dp^2 dA), i.e. by the forces they make, instead of
+    # letting the degenerate panels at a vanishing chord (the sail's head) dominate by dp alone.
+    weights = np.sqrt(0.5 * np.linalg.norm(panel_normals(initial), axis=-1)).ravel()
+    loop = VelocityStepping(exchange, V_final, settings, recorder, weights)
     reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
     try:
         if reuses:

@@ -45,6 +45,7 @@ H_GAUSS, DH_GAUSS = shape_functions(GAUSS_RS)
 PRESTRAIN_SCALE = 0.05
 MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton step may make
 MIN_STEP_LENGTH = 2.0**-20
+DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
 
 
 class ConvergenceError(RuntimeError):
@@ -469,9 +470,10 @@ class Membrane:
         return U, lambda b: lu.solve(b[order.new_to_old])[order.old_to_new]
 
     def _new_tangent_step(self, dp, prestrain):
-        """Increment from a newly assembled and factorized tangent: U, its solve function,
-        the number of equations without stiffness (after the first iteration), held at
-        U = 0, and how many of those carry an out-of-balance force (so are not in equilibrium)."""
+        """Increment from a newly assembled and factorized tangent: the system K, rhs, U, its
+        solve function, the number of equations without stiffness (after the first
+        iteration), held at U = 0, and how many of those carry an out-of-balance force (so are
+        not in equilibrium)."""
         K, rhs = self.system(dp, prestrain=prestrain)
         dead = self._dead_equations(K)
         if len(dead) and self.iteration == 0:
@@ -488,7 +490,7 @@ class Membrane:
             loaded = int(np.count_nonzero(np.abs(rhs[dead]) > 1e-12 * scale))
             K, rhs = self._hold(K, rhs, dead)
         U, solve = self._solve(K, rhs)
-        return U, solve, len(dead), loaded
+        return K, rhs, U, solve, len(dead), loaded
 
     def _reusable_tangent(self, dp):
         """The solve function of the stored tangent if ``tangent_reuse`` allows it here
@@ -509,10 +511,10 @@ class Membrane:
         return ", ".join(items) + more
 
     def step_length(self, dU: np.ndarray) -> float:
-        """The largest lambda in 1, 1/2, 1/4, ... with which u + lambda dU folds no element
-        (:func:`memwing.mesh.fold_defect`) and turns no element normal by more than
-        MAX_ROTATION: the globalization of the Newton step, a trust region on the rotations
-        that the linearization of Eq. (6) describes. ConvergenceError if there is none."""
+        """The largest lambda in 1, 1/2, 1/4, ... 2^-20 with which u + lambda dU folds no
+        element (:func:`memwing.mesh.fold_defect`) and turns no element normal by more than
+        MAX_ROTATION: a trust region on the rotations, which the linearization of Eq. (6)
+        describes only while they are small. 0 if there is none."""
         grid = self.mesh.grid
         n0 = panel_normals(grid(self.positions))
         n0 /= np.linalg.norm(n0, axis=-1, keepdims=True)
@@ -526,10 +528,30 @@ class Membrane:
                 if turn.min() >= cos_max:
                     return step
             step *= 0.5
-        trial = grid(self.positions + step * dU)
+        return 0.0
+
+    def _damped_step(self, K: sp.csc_matrix, rhs: np.ndarray, relaxation: float):
+        """A Levenberg–Marquardt increment, (K + mu diag|K|) U = rhs with the smallest mu in
+        1e-6, 1e-5, ... 1e3 whose full step :meth:`step_length` admits: where K is nearly
+        singular (material without stiffness across its tension, a follower load that
+        softens it) the Newton direction is dominated by that near-mechanism, and the
+        damped one turns from it toward the out-of-balance force. (U, 1.0), or (U, 0.0)
+        if none is admitted."""
+        cols = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))
+        diagonal = np.flatnonzero(K.indices == cols)
+        for mu in 10.0 ** np.arange(-6, 4):
+            damped = K.copy()
+            damped.data[diagonal] += mu * np.abs(K.data[diagonal])
+            U, _ = self._solve(damped, rhs)
+            if self.step_length(relaxation * self.expand(U)) == 1.0:
+                return U, 1.0
+        return U, 0.0
+
+    def _describe_stuck(self, dU) -> str:
+        trial = self.mesh.grid(self.positions + MIN_STEP_LENGTH * dU)
         why = fold_defect(trial) or f"element normals turn by more than {MAX_ROTATION:g} rad"
-        raise ConvergenceError(f"Newton iteration {self.iteration + 1}: no step along the increment, "
-                               f"down to {step:.2g} of it, keeps the membrane whole ({why})", [self.residual])
+        return (f"Newton iteration {self.iteration + 1}: no step along the increment, down to "
+                f"{MIN_STEP_LENGTH:.2g} of it and damped, keeps the membrane whole ({why})")
 
     def scaled_prestrain(self, dp, scale: float = PRESTRAIN_SCALE) -> float:
         """An artificial prestrain sized to the load: scale * (mean|dp| b / (E d))^(2/3).
@@ -570,14 +592,25 @@ class Membrane:
         reused = solve is not None
         if reused:
             U, n_dead, held = solve(self.out_of_balance(dp)), 0, 0
-        else:
-            U, solve, n_dead, held = self._new_tangent_step(dp, prestrain)
+            dU = relaxation * self.expand(U)
+            reused = np.all(np.isfinite(U)) and self.step_length(dU) == 1.0   # else a new tangent
+        if not reused:
+            K, rhs, U, solve, n_dead, held = self._new_tangent_step(dp, prestrain)
         residual = float(np.abs(U).sum() / self.span)
         if not np.isfinite(residual):
             raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
                                    "increment", [self.residual])
-        dU = relaxation * self.expand(U)
-        length = self.step_length(dU)
+        if reused:
+            length = 1.0
+        else:
+            dU = relaxation * self.expand(U)
+            length = self.step_length(dU)
+            if length < DAMPING_THRESHOLD:
+                damped, length = self._damped_step(K, rhs, relaxation)
+                if length:
+                    dU = relaxation * self.expand(damped)
+            if not length:
+                raise ConvergenceError(self._describe_stuck(dU), [self.residual])
         self.held = held
         if not reused:    # a prestrained or held tangent is not the state's own: never reused
             self.factorizations += 1
