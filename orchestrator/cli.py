@@ -67,7 +67,8 @@ def settings_from(args) -> Settings:
     """The master's settings: the defaults, changed by the options given."""
     given = dict(n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
                  max_iterations=args.max_iterations, acceleration=args.acceleration, omega=args.omega,
-                 structure_iterations=args.structure_iterations)
+                 structure_iterations=args.structure_iterations,
+                 explicit_newton_relaxation=args.newton_relaxation)
     return Settings(**{k: v for k, v in given.items() if v is not None})
 
 
@@ -283,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(defaults: 1 for constant, 0.5 otherwise)")
     r.add_argument("--newton-relaxation", type=float,
                    help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
-                        "(default: 1; the structure's step control keeps a full step from folding it)")
+                        "(default: 0.3 in the explicit phase, 1 in the implicit one)")
     r.add_argument("--tangent-reuse", type=float,
                    help="structure: solve with the last factorized tangent (modified Newton) while the "
                         "shape lies within this of its, as sum |u - u_f| / b (Eq. 8, dimensionless), and the "

@@ -6,7 +6,9 @@ shape, send its pressures, solve the structure, advance; restore the checkpoint 
 the step failed.
 
 * **Explicit phase**: velocity steps up to V_final, each one lattice solve and one Newton
-  iteration of the structure with its pressures. The step size is controlled like an
+  iteration of the structure with its pressures, under-relaxed by
+  ``explicit_newton_relaxation`` (Eq. 2c; the structure's own ``relaxation`` returns for the
+  implicit phase). The step size is controlled like an
   ODE integrator's: it starts at V_final / ``n_steps``, is halved after a failed step (an
   FMU discarded it: a singular tangent, no step that keeps the membrane whole), and
   doubled again, up to its start value, after ``steps_to_grow`` good steps in a row.
@@ -78,6 +80,7 @@ class Settings:
     structure_iterations: int = 50     # structure do_steps per lattice solve, implicit phase
     structure_tol: float | None = None  # their estimated error bound (default tol / 10)
     explicit_refactor_interval: int = 20  # aero FMU's refactor_interval in the explicit phase, if it has one
+    explicit_newton_relaxation: float | None = 0.3  # structure's relaxation (Eq. 2c) in the explicit phase, then back
 
     def check(self):
         for name in ("n_steps", "max_iterations", "steps_to_grow", "structure_iterations",
@@ -99,6 +102,9 @@ class Settings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 1):
                 raise ValueError(f"{name} must be finite and > 1, got {value!r}")
+        w = self.explicit_newton_relaxation
+        if w is not None and not (math.isfinite(w) and 0.0 < w <= 1.0):
+            raise ValueError(f"explicit_newton_relaxation must lie in (0, 1], got {w!r}")
         acceleration.make(self.acceleration, self.omega)
 
 
@@ -423,9 +429,15 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     try:
         if reuses:
             aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
+        w = settings.explicit_newton_relaxation if "relaxation" in structure.variables else None
+        if w is not None:
+            implicit_w = structure.get("relaxation")
+            structure.set("relaxation", w)
         steps = loop.explicit()
         if reuses:
             aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
+        if w is not None:
+            structure.set("relaxation", implicit_w)
         converged, iterations, dp = loop.implicit(steps)
         defect = physical_defect(initial, exchange.x.reshape(ns + 1, nc + 1, 3), exchange.dp)
         if converged and defect:

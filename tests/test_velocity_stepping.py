@@ -57,9 +57,13 @@ def test_rectangular_wing_converges_and_matches_the_library(fmu_root):
 
 
 def test_converged_answer_does_not_depend_on_the_path(fmu_root):
-    CL = [coupled_run(fmu_root, "rectangular", 8, Settings(n_steps=n, acceleration="iqn-ils"))[1]
-          .coefficients["CL"] for n in (100, 200)]
-    assert abs(CL[0] - CL[1]) < 1e-6
+    """Different velocity schedules and accelerators reach the same equilibrium."""
+    paths = [Settings(n_steps=100), Settings(n_steps=200), Settings(n_steps=60, acceleration="aitken")]
+    results = [coupled_run(fmu_root, "rectangular", 8, settings)[1] for settings in paths]
+    assert all(r.converged for r in results)
+    for key in ("CL", "CDi", "CM_le"):
+        values = [r.coefficients[key] for r in results]
+        assert max(values) - min(values) < 1e-8, (key, values)
 
 
 def test_aitken_converges_where_plain_iteration_stalls(fmu_root):
