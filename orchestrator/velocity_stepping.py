@@ -27,6 +27,9 @@ the step failed.
   ``divergence_factor``-fold over its best, or, with the structure in equilibrium per
   solve, the interface residual ``growth_limit``-fold over its best) restores the state
   with the best interface residual and restarts the accelerator with half its first factor.
+  When that fails ``max_restarts`` times, or iteration 0 fails, the explicit phase left the
+  shape too far behind its load: both FMUs go back to their state at the start and ramp
+  again with twice the steps, up to ``max_ramps`` times.
 
 Rollback needs fmi2GetFMUstate/fmi2SetFMUstate in both FMUs; with an FMU that lacks them
 the run keeps the fixed schedule and says so in ``CouplingResult.notes``. Every step,
@@ -62,6 +65,10 @@ class StepFailed(CouplingError):
     """One exchange failed (an FMU discarded its step, or a check failed): roll back."""
 
 
+class ImplicitFailed(CouplingError):
+    """The implicit phase found no way from the shape the explicit phase left: ramp again."""
+
+
 @dataclass
 class Settings:
     """Options of the master algorithm: one set for every case and mesh."""
@@ -76,7 +83,8 @@ class Settings:
     growth_limit: float = 10.0         # an implicit iteration whose interface residual grows this much over its best failed
     divergence_factor: float = 1e4     # an implicit R_U this many times its best failed
     steps_to_grow: int = 4             # good explicit steps in a row before the step size doubles
-    max_restarts: int = 10             # implicit rollbacks before giving up
+    max_restarts: int = 5              # implicit rollbacks before the ramp is taken again
+    max_ramps: int = 3                 # ramps again from the start, each with twice the steps
     structure_iterations: int = 50     # structure do_steps per lattice solve, implicit phase
     structure_tol: float | None = None  # their estimated error bound (default tol / 10)
     explicit_refactor_interval: int = 20  # aero FMU's refactor_interval in the explicit phase, if it has one
@@ -90,8 +98,10 @@ class Settings:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < self.n_steps):
             raise ValueError(f"max_steps must be an integer >= n_steps, got {self.max_steps!r}")
-        if int(self.max_restarts) != self.max_restarts or self.max_restarts < 0:
-            raise ValueError(f"max_restarts must be an integer >= 0, got {self.max_restarts!r}")
+        for name in ("max_restarts", "max_ramps"):
+            value = getattr(self, name)
+            if int(value) != value or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         for name in ("tol", "interface_tol"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0 < value < 1):
@@ -299,11 +309,12 @@ class VelocityStepping:
             raise CouplingError(f"{what}: {reason} (no rollback: an FMU cannot set its state)")
         self.rollbacks += 1
 
-    def explicit(self) -> int:
-        """Velocity steps up to V_final; returns the number of accepted steps."""
+    def explicit(self, n_steps: int) -> int:
+        """Velocity steps up to V_final, at most V_final / n_steps each; returns the number
+        of accepted steps."""
         s = self.settings
-        dV_max = self.V_final / s.n_steps
-        budget = s.max_steps or 10 * s.n_steps
+        dV_max = self.V_final / n_steps
+        budget = s.max_steps or 10 * n_steps
         ex, V, dV, step, good, tried = self.ex, 0.0, dV_max, 0, 0, 0
         while V < self.V_final * (1 - 1e-12):
             if tried >= budget:
@@ -355,8 +366,8 @@ class VelocityStepping:
                 if result.stuck:
                     raise StepFailed(_no_equilibrium(result))
             except StepFailed as exc:
-                raise CouplingError(f"implicit iteration 0 (the structure brought into equilibrium with "
-                                    f"the last explicit pressures): {exc}") from exc
+                raise ImplicitFailed(f"implicit iteration 0 (the structure brought into equilibrium with "
+                                     f"the last explicit pressures): {exc}") from exc
         best, best_interface, restarts, dp_aero = None, math.inf, 0, ex.dp
         try:
             for it in range(1, s.max_iterations + 1):
@@ -384,8 +395,8 @@ class VelocityStepping:
                     self._failed(str(exc), f"implicit iteration {it}")
                     restarts += 1
                     if restarts > s.max_restarts or best is None:
-                        raise CouplingError(f"implicit iteration {it}: {exc}; {restarts - 1} restarts "
-                                            "from the best state did not get past it") from exc
+                        raise ImplicitFailed(f"implicit iteration {it}: {exc}; {restarts - 1} restarts "
+                                             "from the best state did not get past it") from exc
                     ex.restore(best)
                     omega = 0.5 * (omega or accelerate.omega)
                     accelerate = acceleration.make(s.acceleration, omega)
@@ -426,24 +437,42 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     weights = np.sqrt(0.5 * np.linalg.norm(panel_normals(initial), axis=-1)).ravel()
     loop = VelocityStepping(exchange, V_final, settings, recorder, weights)
     reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
+    w = settings.explicit_newton_relaxation if "relaxation" in structure.variables else None
+    implicit_w = structure.get("relaxation") if w is not None else None
+    n_steps = settings.n_steps
     try:
-        if reuses:
-            aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
-        w = settings.explicit_newton_relaxation if "relaxation" in structure.variables else None
-        if w is not None:
-            implicit_w = structure.get("relaxation")
-            structure.set("relaxation", w)
-        steps = loop.explicit()
-        if reuses:
-            aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
-        if w is not None:
-            structure.set("relaxation", implicit_w)
-        converged, iterations, dp = loop.implicit(steps)
+        for ramp in range(settings.max_ramps + 1):
+            if reuses:
+                aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
+            if w is not None:
+                structure.set("relaxation", w)
+            if ramp == 0:
+                start = exchange.checkpoint()   # holds the explicit-phase parameters too
+            try:
+                steps = loop.explicit(n_steps)
+                if reuses:
+                    aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
+                if w is not None:
+                    structure.set("relaxation", implicit_w)
+                converged, iterations, dp = loop.implicit(steps)
+                break
+            except ImplicitFailed as exc:
+                if start is None or ramp == settings.max_ramps:
+                    raise
+                # the explicit phase left the shape too far behind its load: ramp again from
+                # the start with steps half as large
+                exchange.restore(start)
+                n_steps *= 2
+                recorder.record(**_row("explicit", 0, 0, 0.0, V_final / n_steps, None, None, None,
+                                       loop.coefficients, event=f"ramp again with {n_steps} steps: {exc}",
+                                       rollbacks=loop.rollbacks))
         defect = physical_defect(initial, exchange.x.reshape(ns + 1, nc + 1, 3), exchange.dp)
         if converged and defect:
             raise CouplingError(f"no physical equilibrium found: the coupled iteration converged, but {defect}")
     except CouplingError as exc:
         raise CouplingError(str(exc), recorder.rows) from exc
+    finally:
+        exchange.free(start if "start" in locals() else None)
     return CouplingResult(converged, exchange.x, dp, loop.coefficients, recorder.rows, steps, iterations,
                           loop.rollbacks, exchange.timings, loop.notes)
 

@@ -145,3 +145,13 @@ def _after(structure, n_explicit):
 
     structure.step = shifted
     return structure
+
+
+def test_an_implicit_phase_that_keeps_failing_ramps_again_with_twice_the_steps():
+    """More failures than restarts: both toys go back to their start and ramp again."""
+    structure = ToyStructure(fail_implicit=Settings().max_restarts + 1)
+    aero = ToyAero(structure, gain=0.005)
+    result = run(_after(structure, 11), aero, 10.0, Settings(n_steps=10, structure_iterations=2))
+    ramps = [r for r in result.history if r["event"] and r["event"].startswith("ramp again")]
+    assert result.converged and len(ramps) == 1 and "20 steps" in ramps[0]["event"]
+    assert result.n_explicit_steps == 20 and not structure.states

@@ -289,10 +289,8 @@ def test_non_converging_newton_raises_with_history_and_no_nan():
     M = clamped_square(6)
     with pytest.raises(mb.ConvergenceError) as err:
         mb.load_stepping(M, 1e3 * E * D, n_steps=1, prestrain=1e-3, max_iterations=4)
-    # a pressure of 1000 E d: no step of the first iteration keeps the normals within the
-    # trust region, so it stops there, with the state untouched
-    assert "keeps the membrane whole" in str(err.value) and err.value.history == []
-    assert np.all(M.u == 0) and M.iteration == 0
+    assert len(err.value.history) == 4
+    assert np.all(np.isfinite(M.u))
 
 
 def test_scaled_prestrain_gives_the_same_equilibrium():

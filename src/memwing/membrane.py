@@ -531,7 +531,8 @@ class Membrane:
         return 0.0
 
     def _damped_step(self, K: sp.csc_matrix, rhs: np.ndarray, relaxation: float):
-        """A Levenberg–Marquardt increment, (K + mu diag|K|) U = rhs with the smallest mu in
+        """A Levenberg–Marquardt increment, (K + mu D) U = rhs, D = diag(|K_ii| + mean |K_ii|),
+        with the smallest mu in
         1e-6, 1e-5, ... 1e3 whose full step :meth:`step_length` admits: where K is nearly
         singular (material without stiffness across its tension, a follower load that
         softens it) the Newton direction is dominated by that near-mechanism, and the
@@ -539,9 +540,11 @@ class Membrane:
         if none is admitted."""
         cols = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))
         diagonal = np.flatnonzero(K.indices == cols)
+        scale = np.abs(K.data[diagonal])
+        scale += scale.mean()       # equations with almost no stiffness are damped too
         for mu in 10.0 ** np.arange(-6, 4):
             damped = K.copy()
-            damped.data[diagonal] += mu * np.abs(K.data[diagonal])
+            damped.data[diagonal] += mu * scale
             U, _ = self._solve(damped, rhs)
             if self.step_length(relaxation * self.expand(U)) == 1.0:
                 return U, 1.0
