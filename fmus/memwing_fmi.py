@@ -247,6 +247,51 @@ class BufferedSlave(Fmi2Slave):
                 idx, values = idx[~frozen], values[~frozen]
         self._buf[idx] = values
 
+    # ---------------------------------------------- Integer, Boolean, String accessors
+    # Never raise: pythonfmu 0.7 turns an exception here into fmi2Fatal, after which freeing
+    # the instance crashed the host. A reference that names no variable of the type is
+    # logged at fmi2Error and reads as 0, False or "" (the call itself returns fmi2OK: that
+    # status is pythonfmu's binary's to choose, and it has no other).
+    def _typed(self, vrs, kind, what):
+        found = [self.vars.get(int(vr)) if 0 <= int(vr) < len(self.vars) else None for vr in vrs]
+        bad = [int(vr) for vr, var in zip(vrs, found) if not isinstance(var, kind)]
+        if bad:
+            self.log(f"a master {what} value references that are not {kind.__name__} variables "
+                     f"{bad[:10]}: ignored", Fmi2Status.error)
+        return [var if isinstance(var, kind) else None for var in found]
+
+    def get_integer(self, vrs):
+        return [int(var.getter()) if var is not None else 0 for var in self._typed(vrs, Integer, "read")]
+
+    def set_integer(self, vrs, values):
+        for var, value in zip(self._typed(vrs, Integer, "set"), values):
+            if var is None:
+                continue
+            if self._frozen is not None and var.variability == Fmi2Variability.fixed:
+                self.log(f"fixed parameter {var.name} cannot change after initialization; the new "
+                         "value is ignored", Fmi2Status.error)
+                continue
+            var.setter(int(value))
+
+    def _no_such_variables(self, vrs, what):
+        if len(vrs):   # memwing FMUs have no Boolean and no String variables
+            self.log(f"a master {what} value references {list(vrs)[:10]}: this FMU has no such "
+                     "variables; ignored", Fmi2Status.error)
+
+    def get_boolean(self, vrs):
+        self._no_such_variables(vrs, "read Boolean")
+        return [False] * len(vrs)
+
+    def set_boolean(self, vrs, values):
+        self._no_such_variables(vrs, "set Boolean")
+
+    def get_string(self, vrs):
+        self._no_such_variables(vrs, "read String")
+        return [""] * len(vrs)
+
+    def set_string(self, vrs, values):
+        self._no_such_variables(vrs, "set String")
+
     # ------------------------------------------------------------ life cycle
     def exit_initialization_mode(self):
         self._frozen = np.zeros(self._buf.size, dtype=bool)

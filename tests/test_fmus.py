@@ -397,3 +397,22 @@ def test_rollback_with_a_reused_tangent_repeats_the_run(built, instances):
         np.testing.assert_array_equal(S.positions(), first[k][1])
         assert (S.get("residual"), S.get_integer("factorizations")) == (first[k][0], first[k][2])
     assert not errors(S)
+
+
+@pytest.mark.parametrize("name", ["MembraneStructure", "VortexLattice", "UniformPressure"])
+def test_bad_references_of_every_type_are_logged_not_fatal(built, instances, name):
+    """getInteger([999999]) once made the FMU answer fmi2Fatal, and closing it then
+    segfaulted the host. Every bad reference is logged at fmi2Error and reads as 0 / False /
+    ""; fixed Integers refuse new values after initialization; the instance closes."""
+    fmu = instances(built["sail"][name]).initialize()
+    nc = fmu.get_integer("nc")
+    assert fmu.fmu.getInteger([999999]) == [0]
+    assert fmu.fmu.getBoolean([0, 1]) == [0, 0] and fmu.fmu.getString([2]) == [b""]
+    fmu.fmu.setInteger([999999], [3])
+    fmu.fmu.setBoolean([1], [True])
+    fmu.fmu.setString([2], ["x"])
+    fmu.set_integer("nc", nc + 1)
+    assert fmu.get_integer("nc") == nc
+    texts = [text for status, text in fmu.messages if status == 3]
+    for words in ("not Integer variables [999999]", "no such variables", "fixed parameter nc"):
+        assert any(words in text for text in texts), words
