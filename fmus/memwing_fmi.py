@@ -327,17 +327,34 @@ class BufferedSlave(Fmi2Slave):
             self.log(f"{self.modelName} '{self.instance_name}' cannot step: {self.failure}",
                      Fmi2Status.error)
             return False
+        before = self._buf.copy()
         try:
+            if not (np.isfinite(current_time) and np.isfinite(step_size) and step_size > 0):
+                raise ValueError(f"the communication step must be finite and > 0 (FMI 2.0), got "
+                                 f"t = {current_time}, h = {step_size}")
             if self.model is None:
                 self.initialize_model()
             self.step(current_time, step_size)
+            bad = [self.vars[vr].name for vr in self._output_vrs if not np.isfinite(self._buf[self._real_of_vr[vr]])]
+            if bad:
+                raise ValueError(f"non-finite output(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}")
         except Exception as exc:
+            self._buf = before     # outputs (V_used too) as they were before the step
             self.log(f"{self.modelName} '{self.instance_name}': step at t = {current_time:g} "
                      f"failed, outputs left unchanged: {type(exc).__name__}: {exc}",
                      Fmi2Status.error)
             return False
         self.steps_done += 1
         return True
+
+    @property
+    def _output_vrs(self):
+        """Value references of the Real outputs."""
+        vrs = getattr(self, "_output_vrs_cache", None)
+        if vrs is None:
+            vrs = self._output_vrs_cache = [vr for vr, i in enumerate(self._real_of_vr)
+                                            if i >= 0 and self.vars[vr].causality == Fmi2Causality.output]
+        return vrs
 
     def initialize_model(self):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -354,8 +371,12 @@ class BufferedSlave(Fmi2Slave):
         pass
 
     # ------------------------------------------------------------------ state
+    def _identity(self) -> str:
+        return f"{self.modelName} {self.nc}x{self.ns}, {self._buf.size} reals"
+
     def _get_fmu_state(self):
         return {
+            "identity": self._identity(),
             "buf": self._buf.copy(),
             "ints": {name: int(getattr(self, name)) for name in self._int_names},
             "steps_done": self.steps_done,
@@ -366,6 +387,12 @@ class BufferedSlave(Fmi2Slave):
         }
 
     def _set_fmu_state(self, state):
+        identity = state.get("identity") if isinstance(state, dict) else None
+        if identity != self._identity():
+            self.log(f"{self.modelName} '{self.instance_name}': refused an FMU state of "
+                     f"{identity or 'unknown origin'} (this is {self._identity()}); the state is "
+                     "unchanged", Fmi2Status.error)
+            return
         try:
             self._restore_fmu_state(state)
         except Exception as exc:
@@ -448,6 +475,8 @@ class AeroSlave(BufferedSlave):
 
     def speed(self, current_time, step_size):
         V_inf = self.value("V_inf")
+        if not (np.isfinite(V_inf) and V_inf >= 0):
+            raise ValueError(f"V_inf must be finite and >= 0, got {V_inf}")
         ramp = self.value("ramp_time")
         if ramp < 0 or not np.isfinite(ramp):
             raise ValueError(f"ramp_time must be >= 0, got {ramp}")

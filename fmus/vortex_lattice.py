@@ -38,8 +38,9 @@ class VortexLattice(AeroSlave):
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
 
     def initialize_model(self):
-        from memwing.vortex_lattice import VortexLattice as Lattice
+        from memwing.vortex_lattice import VortexLattice as Lattice, check_angle
 
+        check_angle(self.value("alpha"))
         case = self.case()
         self.model = Lattice(self.nc, self.ns)
         # moments about the undeformed root leading edge, whatever the deformation

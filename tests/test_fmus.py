@@ -416,3 +416,52 @@ def test_bad_references_of_every_type_are_logged_not_fatal(built, instances, nam
     texts = [text for status, text in fmu.messages if status == 3]
     for words in ("not Integer variables [999999]", "no such variables", "fixed parameter nc"):
         assert any(words in text for text in texts), words
+
+
+def test_uniform_pressure_refuses_non_finite_speed_and_pressure(built, instances):
+    A = instances(built["square"]["UniformPressure"]).initialize()
+    A.step(0.0, 1.0)
+    dp, V_used = A.get("dp"), A.get("V_used")
+    for name, value in (("V_inf", np.nan), ("V_inf", np.inf), ("p", np.nan)):
+        A.set("V_inf", 3.0)
+        A.set("p", 40.0)
+        A.set(name, value)
+        with pytest.raises(FMUStepError):
+            A.step(1.0, 1.0)
+        np.testing.assert_array_equal(A.get("dp"), dp)
+        assert A.get("V_used") == V_used        # outputs unchanged by a failed step
+    assert any("V_inf must be finite" in t for t in errors(A)) and any("non-finite output" in t for t in errors(A))
+
+
+@pytest.mark.parametrize("h", [0.0, -1.0, np.nan, np.inf])
+def test_a_step_size_that_is_not_positive_and_finite_is_discarded(built, instances, h):
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    S.set("dp", 50.0)
+    with pytest.raises(FMUStepError):
+        S.step(0.0, h)
+    assert any("communication step must be finite and > 0" in t for t in errors(S))
+    assert S.get_integer("iteration") == 0
+
+
+def test_an_angle_of_attack_of_90_degrees_or_more_is_refused(built, instances):
+    A = instances(built["sail"]["VortexLattice"]).initialize(parameters={"alpha": np.radians(115.0)})
+    with pytest.raises(FMUStepError):
+        A.step(0.0, 1.0)
+    assert any("below 90 degrees" in t for t in errors(A))
+    with pytest.raises(ValueError, match="below 90 degrees"):
+        library_lattice(cases.get("sail", nc=4, ns=4)).solve(cases.get("sail", nc=4, ns=4).mesh.nodes,
+                                                            5.0, alpha=np.radians(90.0))
+
+
+def test_another_fmus_state_is_refused_and_the_state_kept(built, instances):
+    S = instances(built["square"]["MembraneStructure"]).initialize()
+    A = instances(built["square"]["UniformPressure"]).initialize()
+    S.set("dp", 50.0)
+    S.step(0.0, 1.0)
+    foreign = A.fmu.serializeFMUState(A.fmu.getFMUState())
+    z = S.get("z")
+    S.fmu.setFMUState(S.fmu.deserializeFMUState(foreign))
+    assert any("refused an FMU state of UniformPressure" in t for t in errors(S))
+    np.testing.assert_array_equal(S.get("z"), z)
+    S.step(1.0, 1.0)                      # still usable
+    assert S.get_integer("iteration") == 2

@@ -237,7 +237,7 @@ class VortexLattice:
 
     def system_matrix(self, positions, alpha: float) -> np.ndarray:
         """The matrix :meth:`solve` factors: Eq. 10a in vortex-ring form, order q = i*ns + j."""
-        _check_angle(alpha)
+        check_angle(alpha)
         return self._ring_influence(self._geometry(positions, alpha))
 
     def influence_matrix(self, positions, alpha: float) -> np.ndarray:
@@ -252,7 +252,7 @@ class VortexLattice:
     def factorize(self, positions, alpha: float, prepare_reuse: bool = False) -> None:
         """Assemble the system at these positions and store its LU for
         ``solve(..., reuse_factorization=True)`` (see :meth:`solve` for ``prepare_reuse``)."""
-        _check_angle(alpha)
+        check_angle(alpha)
         self._factorize(self._geometry(positions, alpha), prepare_reuse)
 
     def get_state(self) -> dict:
@@ -318,7 +318,7 @@ class VortexLattice:
         change of geometry, a few times larger than Biot–Savart's at the new geometry.
         """
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
-        _check_angle(alpha)
+        check_angle(alpha)
         geo = self._geometry(positions, alpha)
         ref = self.reference(geo.grid) if any(v is None for v in (S_ref, c_ref, moment_point)) else {}
         S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
@@ -407,9 +407,10 @@ def _positive(name, value):
     return float(value)
 
 
-def _check_angle(alpha):
-    if not np.isfinite(alpha):
-        raise ValueError(f"alpha must be finite, got {alpha!r}")
+def check_angle(alpha):
+    if not (np.isfinite(alpha) and abs(alpha) < 0.5 * np.pi):
+        raise ValueError(f"alpha must be finite and below 90 degrees in magnitude (a lattice of "
+                         f"attached flow), got {np.degrees(alpha)!r} deg")
 
 
 def spanwise_loading(result: VortexLatticeResult) -> dict:
