@@ -409,3 +409,29 @@ def test_cached_material_state_follows_in_place_changes_of_u():
     M.u[:, :2] *= -1.0                     # in place: compressed in its plane, all slack
     assert M.counts() != before[0] and M.counts()[2] > 0
     assert not np.array_equal(M.internal_force(), before[1])
+
+
+def test_bad_constraints_and_inputs_are_named():
+    m = mesh.rectangle(1.0, 1.0, 4, 4, y0=0.0)
+    with pytest.raises(ValueError, match="unknown node set 'lead'.*leading_edge"):
+        mb.Membrane(m, E, 0.3, D, {"lead": "xyz"})
+    for nodes in ([25], [-1], [1.5]):       # out of range, negative (never wrapped), not an index
+        with pytest.raises(ValueError, match="node indices 0..24"):
+            mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"}, extra_constraints=((nodes, "z"),))
+    M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
+    with pytest.raises(ValueError, match="5 values for a lattice of 16 panels"):
+        M.newton_iteration(np.ones(5))
+    with pytest.raises(ValueError, match=r"shape \(25, 3\)"):
+        M.u = np.zeros((24, 3))
+    with pytest.raises(ValueError, match="lacks"):
+        M.set_state({"u": np.zeros((25, 3))})
+    with pytest.raises(ValueError, match="nothing to solve"):
+        mb.Membrane(mesh.rectangle(1.0, 1.0, 1, 1, y0=0.0), E, 0.3, D, {"perimeter": "xyz"})
+
+
+def test_a_mechanism_is_named_before_newton_wanders_along_it():
+    """Held at one corner only, the membrane can rotate freely: named at the first iteration."""
+    M = mb.Membrane(mesh.rectangle(1.0, 1.0, 4, 4, y0=0.0), E, 0.3, D, {"le_root": "xyz"})
+    with pytest.raises(ValueError, match="rigid-body motion free.*rotation"):
+        M.newton_iteration(100.0, prestrain=1e-3)
+    assert M.iteration == 0 and not M.u.any()

@@ -286,7 +286,7 @@ class Membrane:
         if not self.span > 0:
             raise ValueError(f"span b must be positive, got {self.span!r}")
         self._number_equations(quads)
-        self.u = np.zeros((self.mesh.n_nodes, 3))
+        self._u = np.zeros((self.mesh.n_nodes, 3))
         self.iteration = 0
         self.factorizations = 0   # iterations with a new tangent (fewer under tangent_reuse)
         self.held = 0             # loaded equations the last iteration held at a zero increment
@@ -296,9 +296,25 @@ class Membrane:
         self._tangent = None   # the last factorized tangent, for tangent_reuse
         self._cached_state = None  # (material, u, _material_state(u)) of the last state asked for
 
+    @property
+    def u(self) -> np.ndarray:
+        """Nodal displacements ^t u (n_nodes, 3), m."""
+        return self._u
+
+    @u.setter
+    def u(self, value):
+        value = np.asarray(value, dtype=float)
+        if value.shape != (self.mesh.n_nodes, 3) or not np.all(np.isfinite(value)):
+            raise ValueError(f"displacements u must be finite, of shape ({self.mesh.n_nodes}, 3); "
+                             f"got shape {value.shape}")
+        self._u = value
+
     # -- DOF numbering and sparse pattern ---------------------------------------------
     def _number_equations(self, quads):
         fixed = np.zeros((self.mesh.n_nodes, 3), dtype=bool)
+        for name in self.constraints:
+            if isinstance(name, str) and name not in self.mesh.node_sets:
+                raise ValueError(f"unknown node set {name!r}; this mesh has {sorted(self.mesh.node_sets)}")
         items = [(self.mesh.node_sets[name] if isinstance(name, str) else name, comps)
                  for name, comps in self.constraints.items()] + list(self.extra_constraints)
         for nodes, comps in items:
@@ -306,7 +322,11 @@ class Membrane:
             bad = set(comps) - set(_COMPONENTS)
             if bad:
                 raise ValueError(f"unknown displacement component(s) {sorted(bad)}; use x, y, z")
-            fixed[np.atleast_1d(np.asarray(nodes, dtype=int))[:, None], [_COMPONENTS[c] for c in comps]] = True
+            nodes = np.atleast_1d(np.asarray(nodes))
+            if nodes.dtype.kind not in "iu" or nodes.ndim != 1 or not np.all((nodes >= 0) & (nodes < self.mesh.n_nodes)):
+                raise ValueError(f"constrained nodes must be node indices 0..{self.mesh.n_nodes - 1}, "
+                                 f"got {nodes.ravel()[:10].tolist()}")
+            fixed[nodes[:, None], [_COMPONENTS[c] for c in comps]] = True
         rep = self.mesh.representative
         group_fixed = np.zeros_like(fixed)
         np.logical_or.at(group_fixed, rep, fixed)
@@ -317,11 +337,38 @@ class Membrane:
                     f"unconstrained system: no displacement in {name} is fixed, so the membrane "
                     "has a free rigid-body translation; add constraints"
                 )
+        self._fixed = fixed
         eq_rep = -np.ones((self.mesh.n_nodes, 3), dtype=np.int64)
         free_rep = ~fixed & (rep == np.arange(self.mesh.n_nodes))[:, None]
         eq_rep[free_rep] = np.arange(free_rep.sum())
         self.n_eq = int(free_rep.sum())
+        if self.n_eq == 0:
+            raise ValueError(f"the supports fix every displacement of this {self.mesh.nc}x{self.mesh.ns} "
+                             "lattice: there is nothing to solve (a finer mesh has free nodes)")
         self._build_pattern(eq_rep[rep], quads)
+
+    def check_supports(self):
+        """ValueError naming a rigid-body motion (translation, or rotation about an axis
+        through the centroid) that the supports leave free: a mechanism the membrane's
+        stiffness cannot stop, along which Newton would wander without end. The first Newton
+        iteration calls it."""
+        fixed = self._fixed
+        X = self.mesh.nodes - self.mesh.nodes.mean(axis=0)
+        modes = np.zeros((6, self.mesh.n_nodes, 3))
+        modes[[0, 1, 2], :, [0, 1, 2]] = 1.0
+        for k, axis in enumerate(np.eye(3)):
+            modes[3 + k] = np.cross(axis, X)
+        constrained = modes[:, fixed]                                    # (6, fixed DOFs)
+        free = np.abs(np.linalg.svd(constrained, compute_uv=False)) if fixed.any() else np.zeros(1)
+        scale = max(np.ptp(X, axis=0).max(), 1e-300)
+        if fixed.sum() < 6 or free.size < 6 or free.min() <= 1e-9 * scale * max(free.max(), 1e-300):
+            names = ("translation along x", "translation along y", "translation along z",
+                     "rotation about x", "rotation about y", "rotation about z")
+            _, _, vt = np.linalg.svd(constrained.T if fixed.any() else np.zeros((1, 6)))
+            loose = vt[-1]
+            name = names[int(np.argmax(np.abs(loose)))]
+            raise ValueError(f"the supports leave a rigid-body motion free (a mechanism, mostly "
+                             f"{name} through the centroid): fix more displacement components")
 
     def _build_pattern(self, dof_eq, quads):
         """Equation numbers (n_nodes, 3; -1 if fixed) and the fixed sparse pattern of K,
@@ -367,7 +414,10 @@ class Membrane:
         return (self.mesh.nodes + u)[self.mesh.quads]
 
     def _check_pressure(self, dp):
-        dp = np.broadcast_to(np.asarray(dp, dtype=float), (self.mesh.n_panels,))
+        dp = np.asarray(dp, dtype=float)
+        if dp.shape not in ((), (1,), (self.mesh.n_panels,)):
+            raise ValueError(f"pressures dp: {dp.size} values for a lattice of {self.mesh.n_panels} panels")
+        dp = np.broadcast_to(dp, (self.mesh.n_panels,))
         if not np.all(np.isfinite(dp)):
             raise ValueError("pressures dp must be finite (got NaN or infinity)")
         return dp
@@ -591,6 +641,8 @@ class Membrane:
         if prestrain < 0 or not np.isfinite(prestrain):
             raise ValueError(f"prestrain must be finite and >= 0, got {prestrain!r}")
         dp = self._check_pressure(dp)
+        if self.iteration == 0:
+            self.check_supports()
         solve = None if prestrain or not self.tangent_reuse else self._reusable_tangent(dp)
         reused = solve is not None
         if reused:
@@ -657,6 +709,9 @@ class Membrane:
                 "step_length": self.last_step_length, "tangent": tangent}
 
     def set_state(self, state: dict) -> None:
+        missing = {"u", "iteration", "residual"} - set(state)
+        if missing:
+            raise ValueError(f"membrane state lacks {sorted(missing)}")
         u = np.asarray(state["u"], dtype=float)
         if u.shape != self.u.shape:
             raise ValueError(f"state has displacements of shape {u.shape}, expected {self.u.shape}")
