@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,7 @@ from build_fmus import parse_mesh
 from memwing import cases, vortex_lattice
 from memwing.membrane import check_tangent_reuse
 
-from . import acceleration, report
+from . import acceleration, interrupt, report
 from .fmu import build_or_reuse, load
 from .velocity_stepping import CouplingError, Settings, run
 
@@ -40,6 +41,7 @@ class Progress:
         self._last = 0.0
 
     def __call__(self, row):
+        interrupt.check()
         now = time.perf_counter()
         final = row["phase"] == "implicit" and row["R_U"] < 1e-9
         if not self.interactive and now - self._last < 2.0 and not final and not row["event"]:
@@ -143,13 +145,8 @@ def summary(case, result, wall):
 def run_wing(case, args, out: Path) -> dict:
     """sail / rectangular: the coupled run with every file and figure."""
     t0 = time.perf_counter()
-    try:
-        result = coupled(case, args, case.name, aero_parameters={
-            "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
-    except CouplingError as exc:   # keep the path that failed, for a look at what happened
-        if exc.history:
-            report.write_history(out / "failed-history.csv", exc.history)
-        raise
+    result = coupled(case, args, case.name, aero_parameters={
+        "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
     wall = time.perf_counter() - t0
     data = summary(case, result, wall)
     data["acceleration"] = {"method": settings_from(args).acceleration, "omega": args.omega}
@@ -267,11 +264,11 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="memwing", description=__doc__,
+    parser = argparse.ArgumentParser(prog="memwing", description=__doc__, epilog=EXIT_CODES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run one of the paper's cases through the FMUs",
-                       formatter_class=_Help)
+                       formatter_class=_Help, epilog=EXIT_CODES)
     r.add_argument("case", choices=sorted(cases.CASES), help="the configuration (paper Sec. III)")
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
     r.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size: the step "
@@ -306,12 +303,41 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--blas-threads", type=int, default=1,
                    help="BLAS threads for the lattice's LU; one is fastest for the paper's lattice "
                         "sizes, and a second thread on a busy 2-core machine slowed a 576-panel LU 20-fold")
-    r.add_argument("--fmu-dir", type=Path, default=Path("fmu-build"),
-                   help="where the FMUs are built and reused from")
+    r.add_argument("--fmu-dir", type=Path,
+                   help="where the FMUs are built and reused from (default: $MEMWING_FMU_CACHE, else "
+                        "~/.cache/memwing/fmus; safe to share between concurrent runs)")
     return parser
 
 
+EXIT_CODES = """exit status: 0 converged; 1 the run failed (no equilibrium found, an FMU
+failed, an FMU could not be built or loaded); 2 bad options or input, an output folder that
+cannot be written, a lattice too large for this machine; 3 not converged in
+--max-iterations (the results say so); 130 interrupted (Ctrl-C; 143 for SIGTERM)"""
+
+
+def memory_estimate(nc: int, ns: int) -> float:
+    """Bytes a run on an nc x ns lattice needs at its peak, roughly: the dense influence
+    matrix, its LU and a temporary (3 Np^2 doubles), the force-velocity matrix of the reuse
+    solves (3 Np^2, stored up to 1 GiB) and 200 MB for the interpreter, libraries and the
+    structure."""
+    n = nc * ns
+    return 8.0 * 3 * n * n + min(24.0 * n * n, 2.0**30) + 2e8
+
+
+def available_memory() -> float:
+    """Bytes of memory available now (MemAvailable), or the physical memory."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+
+
 def main(argv=None) -> int:
+    """The memwing command; returns its exit status (EXIT_CODES)."""
     args = build_parser().parse_args(argv)
     nc, ns = args.mesh or (None, None)
     overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu)
@@ -323,17 +349,39 @@ def main(argv=None) -> int:
         args.acceleration = args.acceleration or args.old_relaxation
     try:
         check_options(args)
+        if args.mesh:                   # before the lattice itself is made
+            need, have = memory_estimate(*args.mesh), available_memory()
+            if need > 0.8 * have:
+                raise ValueError(f"a {nc}x{ns} lattice needs about {need / 2**30:.3g} GiB of memory; "
+                                 f"{have / 2**30:.3g} GiB are available")
         case = cases.get(args.case, **overrides)
-    except (ValueError, TypeError) as exc:
+        if args.case != "elliptic":
+            case.membrane()             # the supports and the lattice, checked before any build
+        out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
+        results = report.ResultSet(out)
+    except (ValueError, TypeError, OSError) as exc:
         print(f"memwing: {exc}", file=sys.stderr)
         return 2
-    out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
     try:
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):
-            data = RUNNERS[args.case](case, args, out)
-    except (CouplingError, ValueError) as exc:
+            data = RUNNERS[args.case](case, args, results.path)
+        interrupt.check()
+        results.publish()
+    except CouplingError as exc:
+        results.discard()
+        if exc.history:        # keep the path that failed, for a look at what happened
+            failed = out.parent / f"{out.name}.failed-history.csv"
+            report.write_history(failed, exc.history)
+            exc = f"{exc} (its path: {failed})"
         print(f"memwing: {exc}", file=sys.stderr)
         return 1
+    except (ValueError, OSError, RuntimeError) as exc:   # FMUStepError, FMULoadError, a build that failed
+        results.discard()
+        print(f"memwing: {exc}", file=sys.stderr)
+        return 1
+    except BaseException:
+        results.discard()
+        raise
     print_summary(data)
     print(f"results in {out}/")
     if not data["converged"]:

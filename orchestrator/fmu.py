@@ -23,6 +23,10 @@ class FMUStepError(RuntimeError):
         self.status = status
 
 
+class FMULoadError(RuntimeError):
+    """An FMU file that cannot be read or instantiated."""
+
+
 class LoadedFMU:
     """One instance of a built FMU in this process, driven through fmpy's ``FMU2Slave``.
 
@@ -37,16 +41,28 @@ class LoadedFMU:
 
         import numpy as np
         from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
+        from fmpy.fmi2 import fmi2Real, fmi2ValueReference
 
         self._np, self._ct = np, ctypes
         self._pvr, self._preal = ctypes.POINTER(fmi2ValueReference), ctypes.POINTER(fmi2Real)
-        self.path = Path(path)
-        self.description = read_model_description(str(path))
+        self.path, self.echo = Path(path), echo
+        try:
+            self.description = read_model_description(str(path))
+        except Exception as exc:       # a corrupt or foreign file: say which, in one line
+            raise FMULoadError(f"cannot read the FMU {path}: {type(exc).__name__}: {exc}") from exc
         self.unzip_dir = extract(str(path), unzipdir=unzip_dir)
+        _UNZIPPED.append(self.unzip_dir)   # removed at exit, whatever happens to the instance
+        try:
+            self._instantiate(np, ctypes, instance_name)
+        except Exception as exc:
+            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+            raise FMULoadError(f"cannot instantiate the FMU {path}: {type(exc).__name__}: {exc}") from exc
+
+    def _instantiate(self, np, ctypes, instance_name):
+        from fmpy.fmi2 import FMU2Slave
+
         self.model_name = self.description.modelName
         self.messages: list[tuple[int, str]] = []
-        self.echo = echo
         self.variables = {v.name: v for v in self.description.modelVariables}
         self._refs: dict[str, object] = {}
         arrays: dict[str, list] = {}
@@ -150,7 +166,6 @@ class LoadedFMU:
         finally:
             self.fmu.fmi2FreeInstance(self.fmu.component)
             _LOG_TARGETS.pop(self.instance_name, None)
-            _UNZIPPED.append(self.unzip_dir)
 
 
 _LIBRARIES: list = []   # every FMU binary loaded in this process; none is ever unloaded
@@ -255,8 +270,21 @@ def load(path, parameters=None, **options) -> LoadedFMU:
     return LoadedFMU(path, **options).initialize(parameters=parameters)
 
 
-def _sources_digest(build_fmus) -> str:
-    """Digest of everything an FMU is built from (slaves, plumbing, memwing, builder)."""
+def cache_root() -> Path:
+    """The FMU cache: $MEMWING_FMU_CACHE, else memwing/fmus in the user's cache folder
+    ($XDG_CACHE_HOME, default ~/.cache), the same from any working directory."""
+    import os
+
+    if os.environ.get("MEMWING_FMU_CACHE"):
+        return Path(os.environ["MEMWING_FMU_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "memwing" / "fmus"
+
+
+def _build_key(build_fmus, case: str, nc: int, ns: int, extra: dict) -> str:
+    """Digest of everything an FMU is built from: the slaves, plumbing, memwing and builder
+    sources, the case, its lattice and overrides."""
+    import json
+
     import memwing
 
     files = sorted(Path(build_fmus.FMU_SOURCES).glob("*.py")) + sorted(
@@ -265,20 +293,80 @@ def _sources_digest(build_fmus) -> str:
     for f in files:
         h.update(f.name.encode())
         h.update(f.read_bytes())
+    h.update(json.dumps({"case": case, "nc": nc, "ns": ns, "overrides": extra}, sort_keys=True).encode())
     return h.hexdigest()
 
 
-def build_or_reuse(case: str, nc: int, ns: int, root, extra=None) -> dict:
-    """Paths of the case's three FMUs under ``root``, built only if missing or stale."""
+def check_built(path, model: str, case: str, nc: int, ns: int, extra: dict) -> str | None:
+    """What is wrong with the FMU at ``path`` as the ``model`` of that case and lattice: not
+    a whole archive, another model, another case; None if nothing."""
+    import json
+    import zipfile
+
+    from fmus.memwing_fmi import CASE_FILE
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            if z.testzip() is not None:
+                return f"{path} is corrupt"
+            names = set(z.namelist())
+            if "modelDescription.xml" not in names:
+                return f"{path} has no modelDescription.xml"
+            found = re.search(rb'modelName="([^"]*)"', z.read("modelDescription.xml"))
+            if not found or found.group(1).decode() != model:
+                return f"{path} is not a {model} FMU"
+            built_for = json.loads(z.read(f"resources/{CASE_FILE}"))
+    except (OSError, zipfile.BadZipFile, KeyError, ValueError) as exc:
+        return f"{path} cannot be read: {exc}"
+    wanted = {"case": case, "nc": nc, "ns": ns, "overrides": extra}
+    if built_for != wanted:
+        return f"{path} was built for {built_for}, not {wanted}"
+    return None
+
+
+def build_or_reuse(case: str, nc: int, ns: int, root=None, extra=None) -> dict:
+    """Paths of the case's three FMUs under ``root`` (default :func:`cache_root`), built only
+    if missing, stale or damaged.
+
+    A build goes to a folder of its own and is renamed into place whole, so concurrent runs
+    share the cache safely: each sees a complete folder or builds one; a reader never sees
+    a half-written FMU. The folder's name holds a digest of the sources and the case, and
+    every FMU in it is checked (a whole archive, its model, its case) before it is used.
+    """
+    import os
+    import tempfile
+
     import build_fmus
 
     extra = dict(extra or {})
+    root = Path(root) if root is not None else cache_root()
+    key = _build_key(build_fmus, case, nc, ns, extra)
     tag = "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(extra.items()))
-    out = Path(root) / f"{case}-{nc}x{ns}{tag}"
-    stamp = out / "sources.sha256"
+    out = root / f"{case}-{nc}x{ns}{tag}-{key[:12]}"
     paths = {name: out / f"{name}.fmu" for name in build_fmus.SLAVES}
-    digest = _sources_digest(build_fmus)
-    if not (all(p.exists() for p in paths.values()) and stamp.exists() and stamp.read_text() == digest):
-        paths = build_fmus.build(case, nc, ns, out, extra)
-        stamp.write_text(digest)
+
+    def problems():
+        return [p for name, path in paths.items() if (p := check_built(path, name, case, nc, ns, extra))]
+
+    if out.is_dir() and not problems():
+        return paths
+    root.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".part"))
+    try:
+        build_fmus.build(case, nc, ns, stage, extra)
+        (stage / "build.sha256").write_text(key + "\n")
+        if out.is_dir():                       # damaged: move it aside, then replace it
+            old = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".old"))
+            os.replace(out, old / "fmus")
+            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.replace(stage, out)
+        except OSError:                        # another run put a folder there first
+            if problems():
+                raise
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    missing = problems()
+    if missing:
+        raise RuntimeError("the FMU build did not give usable FMUs: " + "; ".join(missing))
     return paths

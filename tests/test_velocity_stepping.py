@@ -255,3 +255,47 @@ def test_memwing_rejects_bad_arguments(capsys):
     assert "Poisson" in capsys.readouterr().err
     assert cli.main(["run", "sail", "--tangent-reuse", "-1", "--mesh", "4x4", "--fmu-dir", "/nonexistent"]) == 2
     assert "tangent_reuse must be finite and >= 0" in capsys.readouterr().err
+
+
+def test_a_result_folder_holds_one_whole_run(tmp_path, fmu_root, monkeypatch):
+    """Interrupted while writing, the folder keeps the earlier run whole; files get the
+    umask's permissions; every file is in the manifest with the run id of results.json."""
+    out = tmp_path / "rect"
+    args = ["run", "rectangular", "--mesh", "4x4", "--steps", "20", "--out", str(out), "--fmu-dir", str(fmu_root)]
+    assert cli.main(args) == 0
+    first = json.loads((out / "results.json").read_text())
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["run_id"] == first["run_id"] and "loads.csv" in manifest["files"]
+    assert (out / "loads.csv").stat().st_mode & 0o777 == 0o666 & ~cli.report.UMASK
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli.report, "figure_shape", interrupted)     # after some files are written
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(args + ["--alpha", "20"])
+    assert json.loads((out / "results.json").read_text()) == first
+    assert sorted(p.name for p in out.iterdir()) == sorted([*manifest["files"], "manifest.json"])
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_bad_output_and_oversized_lattices_are_refused_before_computing(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli.main(["run", "sail", "--mesh", "4x4", "--out", str(blocker / "sub"), "--fmu-dir", str(tmp_path)]) == 2
+    assert "memwing:" in capsys.readouterr().err and not list(tmp_path.glob("sail-*"))
+    assert cli.main(["run", "sail", "--mesh", "100000x100000", "--fmu-dir", str(tmp_path)]) == 2
+    assert "GiB of memory" in capsys.readouterr().err
+    assert cli.main(["run", "square", "--mesh", "1x1", "--fmu-dir", str(tmp_path)]) == 2
+    assert "nothing to solve" in capsys.readouterr().err
+    for bad in (["--newton-relaxation", "0"], ["--newton-relaxation", "1.5"], ["--tol", "inf"],
+                ["--blas-threads", "0"], ["--Pi1", "1e300"], ["--Pi1", "1e-120"]):
+        assert cli.main(["run", "sail", "--mesh", "4x4", "--fmu-dir", str(tmp_path), *bad]) == 2, bad
+        assert capsys.readouterr().err.startswith("memwing: ")
+
+
+def test_an_fmu_that_fails_is_a_one_line_error(tmp_path, fmu_root, capsys):
+    assert cli.main(["run", "elliptic", "--mesh", "1x1", "--aspect-ratio", "6", "--out", str(tmp_path / "e"),
+                     "--fmu-dir", str(fmu_root)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("memwing: ") and len(err.strip().splitlines()) == 1 and "Traceback" not in err

@@ -54,6 +54,8 @@ class Case:
             raise ValueError(f"alpha must be finite and below 90 degrees, got {math.degrees(self.alpha)!r} deg")
         if self.prestrain < 0 or not math.isfinite(self.prestrain):
             raise ValueError(f"prestrain must be finite and >= 0, got {self.prestrain!r}")
+        if not (math.isfinite(self.V_final) and self.V_final > 0):   # q is checked on the way
+            raise ValueError(f"Pi1 = {self.Pi1!r} gives a free-stream speed of {self.V_final!r} m/s")
 
     @property
     def q(self) -> float:

@@ -31,7 +31,14 @@ def pi2(prestrain: float, E: float, thickness: float, q: float, span: float) -> 
 def dynamic_pressure(Pi1: float, E: float, thickness: float, span: float) -> float:
     """q = E d / (b Pi1^3): the dynamic (or applied) pressure that gives Pi1."""
     _positive(Pi1=Pi1, E=E, thickness=thickness, span=span)
-    return E * thickness / (span * Pi1 ** 3)
+    try:
+        q = E * thickness / (span * Pi1 ** 3)
+    except (OverflowError, ZeroDivisionError):
+        q = math.nan
+    if not (math.isfinite(q) and q > 0):
+        raise ValueError(f"Pi1 = {Pi1!r} gives no finite, positive dynamic pressure "
+                         f"(E d / (b Pi1^3) = {q!r} Pa): choose Pi1 of order 1 to 1000")
+    return q
 
 
 def speed(Pi1: float, E: float, thickness: float, span: float, rho: float) -> float:

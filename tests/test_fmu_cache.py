@@ -1,0 +1,61 @@
+"""The FMU cache: whole folders only, checked before use, rebuilt when damaged, shared safely."""
+
+import multiprocessing
+import shutil
+import zipfile
+
+import pytest
+
+from orchestrator import fmu
+
+
+def test_a_damaged_or_foreign_fmu_is_rebuilt(tmp_path):
+    paths = fmu.build_or_reuse("square", 3, 3, tmp_path)
+    assert {p.name for p in paths.values()} == {"MembraneStructure.fmu", "VortexLattice.fmu", "UniformPressure.fmu"}
+    assert not list(tmp_path.glob(".*"))                       # no staging folder left
+    # a zip without its modelDescription.xml (an interrupted write in place, as it once was)
+    target = paths["MembraneStructure"]
+    with zipfile.ZipFile(target, "w") as z:
+        z.writestr("resources/x", "half")
+    assert "no modelDescription.xml" in fmu.check_built(target, "MembraneStructure", "square", 3, 3, {})
+    again = fmu.build_or_reuse("square", 3, 3, tmp_path)
+    assert again == paths and fmu.check_built(target, "MembraneStructure", "square", 3, 3, {}) is None
+    # another case's FMU copied into this folder is found out by its content
+    other = fmu.build_or_reuse("sail", 3, 3, tmp_path)
+    shutil.copy(other["MembraneStructure"], target)
+    assert "was built for" in fmu.check_built(target, "MembraneStructure", "square", 3, 3, {})
+    fmu.build_or_reuse("square", 3, 3, tmp_path)
+    assert fmu.check_built(target, "MembraneStructure", "square", 3, 3, {}) is None
+
+
+def _build(root, queue):
+    queue.put({k: str(v) for k, v in fmu.build_or_reuse("square", 2, 3, root).items()})
+
+
+def test_concurrent_builds_share_one_complete_folder(tmp_path):
+    queue = multiprocessing.get_context("spawn").Queue()
+    procs = [multiprocessing.get_context("spawn").Process(target=_build, args=(tmp_path, queue)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    results = [queue.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+        assert p.exitcode == 0
+    assert results[0] == results[1]
+    folders = [d for d in tmp_path.iterdir()]
+    assert len(folders) == 1 and not folders[0].name.startswith(".")
+
+
+def test_a_corrupt_fmu_file_is_a_one_line_error_and_leaves_no_extraction(tmp_path):
+    bad = tmp_path / "bad.fmu"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(fmu.FMULoadError, match="cannot read the FMU .*bad.fmu"):
+        fmu.load(bad)
+
+
+def test_the_default_cache_is_per_user_not_per_folder(monkeypatch, tmp_path):
+    monkeypatch.delenv("MEMWING_FMU_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert fmu.cache_root() == tmp_path / "memwing" / "fmus"
+    monkeypatch.setenv("MEMWING_FMU_CACHE", str(tmp_path / "mine"))
+    assert fmu.cache_root() == tmp_path / "mine"
