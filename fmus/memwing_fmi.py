@@ -238,14 +238,22 @@ class BufferedSlave(Fmi2Slave):
         keep = idx >= 0
         if not keep.all():
             vrs, idx, values = [vr for vr, k in zip(vrs, keep) if k], idx[keep], values[keep]
-        if self._frozen is not None:
-            frozen = self._frozen[idx]
-            if frozen.any():
-                names = sorted({self.vars[int(vr)].name for vr, f in zip(vrs, frozen) if f})
-                self.log(f"fixed parameter(s) {names} cannot change after initialization; "
-                         "the new value is ignored", Fmi2Status.error)
-                idx, values = idx[~frozen], values[~frozen]
+        refused = self._outputs[idx] if self._frozen is None else self._outputs[idx] | self._frozen[idx]
+        if refused.any():
+            names = sorted({self.vars[int(vr)].name for vr, f in zip(vrs, refused) if f})
+            self.log(f"output(s) or fixed parameter(s) {names[:10]} cannot be set (fixed parameters "
+                     "only before initialization ends); the new value is ignored", Fmi2Status.error)
+            idx, values = idx[~refused], values[~refused]
         self._buf[idx] = values
+
+    @property
+    def _outputs(self) -> np.ndarray:
+        """Per buffer index: whether it holds an output."""
+        mask = getattr(self, "_outputs_cache", None)
+        if mask is None or mask.size != self._buf.size:
+            mask = self._outputs_cache = np.zeros(self._buf.size, dtype=bool)
+            mask[[self._real_of_vr[vr] for vr in self._output_vrs]] = True
+        return mask
 
     # ---------------------------------------------- Integer, Boolean, String accessors
     # Never raise: pythonfmu 0.7 turns an exception here into fmi2Fatal, after which freeing
