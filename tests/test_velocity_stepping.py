@@ -299,3 +299,37 @@ def test_an_fmu_that_fails_is_a_one_line_error(tmp_path, fmu_root, capsys):
                      "--fmu-dir", str(fmu_root)]) == 1
     err = capsys.readouterr().err
     assert err.startswith("memwing: ") and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_ctrl_c_is_reported_as_interrupted_with_status_130(tmp_path, fmu_root):
+    """The memwing command under SIGINT in the middle of its coupling loop: one line, status
+    130, no result folder and no staging folder left."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sail"
+    code = ("import sys; from orchestrator.interrupt import main; "
+            f"sys.argv = ['memwing', 'run', 'sail', '--mesh', '8x8', '--steps', '4000', '--out', {str(out)!r}, "
+            f"'--fmu-dir', {str(fmu_root)!r}]; sys.exit(main())")
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:               # the progress lines of the explicit phase
+        lines.append(line)
+        if "explicit" in line:
+            break
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130
+    assert rest.strip().endswith("memwing: interrupted") and "Traceback" not in rest
+    assert not out.exists() and not list(tmp_path.glob(".*"))
+
+
+def test_an_unwritable_fmu_cache_is_a_one_line_error(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli.main(["run", "sail", "--mesh", "4x4", "--out", str(tmp_path / "o"), "--fmu-dir", str(blocker / "c")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("memwing: ") and len(err.strip().splitlines()) == 1
