@@ -67,11 +67,14 @@ class IQNILS(Constant):
     """Interface quasi-Newton with an inverse Jacobian from least squares (IQN-ILS,
     Degroote et al. 2009, as in preCICE): columns of residual differences V and
     candidate differences W from this sequence; x_next = x + W a + r with V a ~ -r.
-    The first iteration of a sequence relaxes with the constant omega."""
+    The first iteration of a sequence relaxes with the constant omega. ``max_columns`` (100,
+    preCICE's usual number of reused iterations) bounds the secant pairs kept: they must span
+    the directions in which the Jacobian has eigenvalues outside the unit circle, whose number
+    grows with the mesh (30 stalled the 48x48 sail at an interface residual of 3e-7)."""
 
     name = "iqn-ils"
 
-    def __init__(self, omega: float = 0.5, max_columns: int = 30, filter_tol: float = 1e-10):
+    def __init__(self, omega: float = 0.5, max_columns: int = 100, filter_tol: float = 1e-10):
         super().__init__(omega)
         self.max_columns = max_columns
         self.filter_tol = filter_tol
