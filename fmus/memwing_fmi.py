@@ -343,8 +343,9 @@ class BufferedSlave(Fmi2Slave):
             if self.model is None:
                 self.initialize_model()
             self.step(current_time, step_size)
-            bad = [self.vars[vr].name for vr in self._output_vrs if not np.isfinite(self._buf[self._real_of_vr[vr]])]
-            if bad:
+            if not np.isfinite(self._buf[self._outputs]).all():
+                bad = [self.vars[vr].name for vr in self._output_vrs
+                       if not np.isfinite(self._buf[self._real_of_vr[vr]])]
                 raise ValueError(f"non-finite output(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}")
         except Exception as exc:
             self._buf = before     # outputs (V_used too) as they were before the step
