@@ -253,20 +253,28 @@ def figure_chordwise(path, result, stations, title):
 
 def figure_convergence(path, history, title):
     """The convergence path of the velocity stepping (paper Fig. 6b), with the explicit
-    step sizes and the rollbacks (red lines)."""
+    step sizes, the implicit phases (shaded), the rollbacks (red) and the ramps taken again
+    (purple)."""
     plt = pyplot()
     n = np.arange(1, len(history) + 1)
     fig, (ax, ax_dv, ax3) = plt.subplots(3, 1, figsize=(7, 8), sharex=True, height_ratios=[2, 1, 1])
-    rolled = [k + 1 for k, r in enumerate(history) if r.get("event")]
+    events = [(k + 1, r["event"]) for k, r in enumerate(history) if r.get("event")]
+    rolled = [k for k, e in events if e.startswith("rollback")]
+    ramps = [k for k, e in events if not e.startswith("rollback")]
     done = [k for k, r in enumerate(history) if not r.get("event")]
     ax.semilogy(n[done], [max(history[k]["R_U"], 1e-17) for k in done], "k-", lw=1, label="R_U (Eq. 8)")
-    implicit = [k for k, r in enumerate(history) if r["phase"] == "implicit"]
-    if implicit:
-        ax.axvline(implicit[0] + 1, color="0.6", ls="--", lw=0.8)
-        ax.text(implicit[0] + 1, ax.get_ylim()[1], " implicit", va="top", fontsize=8, color="0.4")
-    for a in (ax, ax_dv):
+    phase = [r["phase"] for r in history]
+    starts = [k for k in range(len(phase)) if phase[k] == "implicit" and (k == 0 or phase[k - 1] != "implicit")]
+    for a in (ax, ax_dv, ax3):
+        for k in starts:       # the implicit phases shaded, up to the next ramp (or the end)
+            end = next((j for j in ramps if j > k + 1), len(history))
+            a.axvspan(k + 1, end, color="0.93", lw=0)
         for k in rolled:
             a.axvline(k, color="tab:red", lw=0.6, alpha=0.7)
+        for k in ramps:
+            a.axvline(k, color="tab:purple", ls="--", lw=1)
+    for k in starts:
+        ax.text(k + 1, ax.get_ylim()[1], " implicit", va="top", fontsize=8, color="0.4")
     ax.set_ylabel("R_U")
     if "CL" in history[0]:
         ax2 = ax.twinx()
@@ -275,7 +283,8 @@ def figure_convergence(path, history, title):
     explicit = [k for k in done if history[k]["phase"] == "explicit"]
     ax_dv.semilogy(n[explicit], [history[k]["dV"] for k in explicit], "k.", ms=2)
     ax_dv.set_ylabel("velocity step [m/s]")
-    ax_dv.set_title(f"{len(rolled)} rollback(s)", fontsize=8, loc="right")
+    ax_dv.set_title(f"{len(rolled)} rollback(s) (red)" + (f", {len(ramps)} ramp(s) again (purple)" if ramps else ""),
+                    fontsize=8, loc="right")
     for key, colour in (("n_taut", "k"), ("n_wrinkled", "tab:blue"), ("n_slack", "tab:red")):
         ax3.plot(n[done], [history[k][key] for k in done], color=colour, label=key[2:])
     ax3.set_xlabel("exchange (velocity step, then implicit iteration)")
