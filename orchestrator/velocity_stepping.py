@@ -439,7 +439,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     reuses = "refactor_interval" in aero.variables   # our VortexLattice; optional in the contract
     w = settings.explicit_newton_relaxation if "relaxation" in structure.variables else None
     implicit_w = structure.get("relaxation") if w is not None else None
-    n_steps = settings.n_steps
+    n_steps, start = settings.n_steps, None
     try:
         for ramp in range(settings.max_ramps + 1):
             if reuses:
@@ -472,7 +472,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     except CouplingError as exc:
         raise CouplingError(str(exc), recorder.rows) from exc
     finally:
-        exchange.free(start if "start" in locals() else None)
+        exchange.free(start)
     return CouplingResult(converged, exchange.x, dp, loop.coefficients, recorder.rows, steps, iterations,
                           loop.rollbacks, exchange.timings, loop.notes)
 
