@@ -352,21 +352,17 @@ class Membrane:
         through the centroid) that the supports leave free: a mechanism the membrane's
         stiffness cannot stop, along which Newton would wander without end. The first Newton
         iteration calls it."""
-        fixed = self._fixed
         X = self.mesh.nodes - self.mesh.nodes.mean(axis=0)
         modes = np.zeros((6, self.mesh.n_nodes, 3))
         modes[[0, 1, 2], :, [0, 1, 2]] = 1.0
         for k, axis in enumerate(np.eye(3)):
             modes[3 + k] = np.cross(axis, X)
-        constrained = modes[:, fixed]                                    # (6, fixed DOFs)
-        free = np.abs(np.linalg.svd(constrained, compute_uv=False)) if fixed.any() else np.zeros(1)
-        scale = max(np.ptp(X, axis=0).max(), 1e-300)
-        if fixed.sum() < 6 or free.size < 6 or free.min() <= 1e-9 * scale * max(free.max(), 1e-300):
+        # the modes' components on the fixed DOFs: a mode with none there is free
+        _, sv, vt = np.linalg.svd(modes[:, self._fixed].T, full_matrices=True)
+        if sv.size < 6 or sv.min() <= 1e-9 * sv.max():
             names = ("translation along x", "translation along y", "translation along z",
                      "rotation about x", "rotation about y", "rotation about z")
-            _, _, vt = np.linalg.svd(constrained.T if fixed.any() else np.zeros((1, 6)))
-            loose = vt[-1]
-            name = names[int(np.argmax(np.abs(loose)))]
+            name = names[int(np.argmax(np.abs(vt[-1])))]
             raise ValueError(f"the supports leave a rigid-body motion free (a mechanism, mostly "
                              f"{name} through the centroid): fix more displacement components")
 
@@ -385,6 +381,8 @@ class Membrane:
         self._k_indices = (unique % self.n_eq).astype(np.int32)
         self._k_indptr = np.concatenate(
             [[0], np.cumsum(np.bincount(unique // self.n_eq, minlength=self.n_eq))]).astype(np.int32)
+        self._k_columns = np.repeat(np.arange(self.n_eq), np.diff(self._k_indptr))   # column of each entry
+        self._k_diagonal = np.flatnonzero(self._k_indices == self._k_columns)
         self._f_keep = np.flatnonzero(nodal.ravel() >= 0)
         self._f_slot = nodal.ravel()[self._f_keep]
 
@@ -479,15 +477,14 @@ class Membrane:
         diag = np.abs(K.diagonal())
         return np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
 
-    @staticmethod
-    def _hold(K: sp.csc_matrix, rhs: np.ndarray, eqs: np.ndarray):
+    def _hold(self, K: sp.csc_matrix, rhs: np.ndarray, eqs: np.ndarray):
         """K and rhs with the equations ``eqs`` replaced by U_eqs = 0."""
         K = K.copy()
-        cols = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))    # column of each entry
+        cols = self._k_columns
         hold = np.zeros(K.shape[0], dtype=bool)
         hold[eqs] = True
         K.data[hold[K.indices] | hold[cols]] = 0.0
-        K.data[(K.indices == cols) & hold[cols]] = 1.0
+        K.data[self._k_diagonal[hold]] = 1.0
         rhs = rhs.copy()
         rhs[eqs] = 0.0
         return K, rhs
@@ -572,8 +569,8 @@ class Membrane:
         step = 1.0
         while step >= MIN_STEP_LENGTH:
             trial = grid(self.positions + step * dU)
-            if fold_defect(trial) is None:
-                n1 = panel_normals(trial)
+            n1 = panel_normals(trial)
+            if fold_defect(trial, n1) is None:
                 turn = np.einsum("...k,...k->...", n0, n1) / np.linalg.norm(n1, axis=-1)
                 if turn.min() >= cos_max:
                     return step
@@ -588,8 +585,7 @@ class Membrane:
         softens it) the Newton direction is dominated by that near-mechanism, and the
         damped one turns from it toward the out-of-balance force. (U, 1.0), or (U, 0.0)
         if none is admitted."""
-        cols = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))
-        diagonal = np.flatnonzero(K.indices == cols)
+        diagonal = self._k_diagonal
         scale = np.abs(K.data[diagonal])
         scale += scale.mean()       # equations with almost no stiffness are damped too
         for mu in 10.0 ** np.arange(-6, 4):

@@ -111,11 +111,12 @@ def panel_normals(grid: np.ndarray) -> np.ndarray:
     return np.cross(grid[1:, 1:] - grid[:-1, :-1], grid[1:, :-1] - grid[:-1, 1:])
 
 
-def fold_defect(grid: np.ndarray) -> str | None:
+def fold_defect(grid: np.ndarray, n: np.ndarray | None = None) -> str | None:
     """What makes a deformed lattice (ns+1, nc+1, 3) unusable, naming the first panel
     (i, j): a panel without area, one folded or self-intersecting (a corner turning against
-    its normal), or normals flipped between neighbours; None if there is nothing."""
-    n = panel_normals(grid)
+    its normal), or normals flipped between neighbours; None if there is nothing.
+    ``n``: the grid's :func:`panel_normals`, if they are at hand."""
+    n = panel_normals(grid) if n is None else n
     area = 0.5 * np.linalg.norm(n, axis=-1)
     extent = np.ptp(grid.reshape(-1, 3), axis=0).max()
     tol = 1e-12 * extent**2
@@ -144,10 +145,10 @@ def physical_defect(initial: np.ndarray, current: np.ndarray, dp: np.ndarray) ->
     (:func:`fold_defect`), panels turned inside out against their initial orientation, or
     pressures doing negative work on the displacement (the membrane moved against its
     load, measured along the initial normals); None if there is none of these."""
-    defect = fold_defect(current)
+    n0, n = panel_normals(initial), panel_normals(current)
+    defect = fold_defect(current, n)
     if defect:
         return defect
-    n0, n = panel_normals(initial), panel_normals(current)
     inverted = np.argwhere(np.einsum("...k,...k->...", n0, n) <= 0)
     if inverted.size:
         j, i = inverted[0]

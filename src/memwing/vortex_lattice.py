@@ -162,10 +162,10 @@ class VortexLattice:
         lead, trail = g[:, :-1], g[:, 1:]                     # side edges on lines j = 0..ns
         quarter = lead + 0.25 * (trail - lead)
         le_mid, te_mid = 0.5 * (g[:-1, :-1] + g[1:, :-1]), 0.5 * (g[:-1, 1:] + g[1:, 1:])
-        defect = fold_defect(g)
+        n = panel_normals(g)
+        defect = fold_defect(g, n)
         if defect:
             raise ValueError(defect)
-        n = panel_normals(g)
         area = 0.5 * np.linalg.norm(n, axis=-1)
         n = n / (2.0 * area[..., None])
         # Each side line j as a polyline Q_0, x_1, Q_1, x_2, ..., Q_{nc-1}, x_nc (Q: quarter
