@@ -124,6 +124,7 @@ class BufferedSlave(Fmi2Slave):
         self._slices: Dict[str, slice] = {}
         self._arrays = set()
         self._real_of_vr: List[int] = []       # buffer index per value reference, -1 if not Real
+        self._outputs = np.zeros(0, dtype=bool)  # per buffer index: an output?
         self._int_names: List[str] = []
         self.failure: str | None = None
         self._frozen = None                    # after initialization: fixed parameters
@@ -187,6 +188,7 @@ class BufferedSlave(Fmi2Slave):
             self._real_of_vr.append(index)
             self.register_variable(var, nested=False)
         self._buf = np.array(self._starts, dtype=float)
+        self._outputs = np.append(self._outputs, np.full(count, causality == Fmi2Causality.output))
 
     def add_integer(self, name, description, causality=Fmi2Causality.output,
                     variability=Fmi2Variability.discrete):
@@ -245,15 +247,6 @@ class BufferedSlave(Fmi2Slave):
                      "only before initialization ends); the new value is ignored", Fmi2Status.error)
             idx, values = idx[~refused], values[~refused]
         self._buf[idx] = values
-
-    @property
-    def _outputs(self) -> np.ndarray:
-        """Per buffer index: whether it holds an output."""
-        mask = getattr(self, "_outputs_cache", None)
-        if mask is None or mask.size != self._buf.size:
-            mask = self._outputs_cache = np.zeros(self._buf.size, dtype=bool)
-            mask[[self._real_of_vr[vr] for vr in self._output_vrs]] = True
-        return mask
 
     # ---------------------------------------------- Integer, Boolean, String accessors
     # Never raise: pythonfmu 0.7 turns an exception here into fmi2Fatal, after which freeing
@@ -344,8 +337,8 @@ class BufferedSlave(Fmi2Slave):
                 self.initialize_model()
             self.step(current_time, step_size)
             if not np.isfinite(self._buf[self._outputs]).all():
-                bad = [self.vars[vr].name for vr in self._output_vrs
-                       if not np.isfinite(self._buf[self._real_of_vr[vr]])]
+                bad = [self.vars[vr].name for vr, i in enumerate(self._real_of_vr)
+                       if i >= 0 and self._outputs[i] and not np.isfinite(self._buf[i])]
                 raise ValueError(f"non-finite output(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}")
         except Exception as exc:
             self._buf = before     # outputs (V_used too) as they were before the step
@@ -355,15 +348,6 @@ class BufferedSlave(Fmi2Slave):
             return False
         self.steps_done += 1
         return True
-
-    @property
-    def _output_vrs(self):
-        """Value references of the Real outputs."""
-        vrs = getattr(self, "_output_vrs_cache", None)
-        if vrs is None:
-            vrs = self._output_vrs_cache = [vr for vr, i in enumerate(self._real_of_vr)
-                                            if i >= 0 and self.vars[vr].causality == Fmi2Causality.output]
-        return vrs
 
     def initialize_model(self):  # pragma: no cover - abstract
         raise NotImplementedError
