@@ -2,8 +2,10 @@
 
 One ``do_step`` = one modified Newton-Raphson iteration of :class:`memwing.membrane.Membrane`
 with the pressure jumps ``dp`` it holds; the first iteration uses the artificial
-prestrain (parameter ``prestrain``). Outputs are the current node positions, the
-residual R_U of that iteration and the Gauss-point counts of the wrinkle states.
+prestrain (parameter ``prestrain``), unless the membrane carries a real, persistent
+isotropic prestrain (parameter ``pretension``, eps0 of Pi2 = eps0 E d / (q b)), which makes
+that device unnecessary. Outputs are the current node positions, the residual R_U of that
+iteration and the Gauss-point counts of the wrinkle states.
 """
 
 from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
@@ -29,6 +31,11 @@ class MembraneStructure(BufferedSlave):
         self.add_real("prestrain", None, case.prestrain, "1",
                       "artificial isotropic prestrain of the first loaded iteration only "
                       "(Sec. III.A); 0 = sized to that iteration's pressures", **par)
+        # the case's pretension once memwing.cases.Case has that field, else none
+        self.add_real("pretension", None, getattr(case, "pretension", 0.0), "1",
+                      "persistent isotropic prestrain eps0 of the membrane (Pi2 = eps0 E d / (q b), "
+                      "Eq. 11): in the material's strain throughout, prestress E eps0 / (1 - nu); "
+                      "when > 0 the artificial prestrain is not used", **par)
         self.add_real("relaxation", None, 1.0, "1",
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
@@ -62,7 +69,8 @@ class MembraneStructure(BufferedSlave):
     def initialize_model(self):
         self.model = self.case(E=self.value("E"), nu=self.value("nu"),
                                thickness=self.value("thickness"),
-                               prestrain=self.value("prestrain")).membrane()
+                               prestrain=self.value("prestrain")).membrane(
+            pretension=self.value("pretension"))
 
     def step(self, current_time, step_size):
         dp = self.value("dp")

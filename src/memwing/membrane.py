@@ -46,6 +46,7 @@ PRESTRAIN_SCALE = 0.05
 MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton step may make
 MIN_STEP_LENGTH = 2.0**-20
 DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
+ISOTROPIC = np.array([1.0, 1.0, 0.0])   # an equal biaxial strain (1, 1, 0), Voigt
 
 
 class ConvergenceError(RuntimeError):
@@ -220,6 +221,18 @@ class _SymmetricOrder:
         return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
 
 
+def check_pretension(value: float) -> float:
+    """``value`` if it is a valid Membrane.pretension (finite, >= 0), else ValueError."""
+    try:
+        ok = bool(np.isfinite(value) and value >= 0)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"pretension (the initial isotropic prestrain eps0) must be finite "
+                         f"and >= 0, got {value!r}")
+    return float(value)
+
+
 def check_tangent_reuse(value: float) -> float:
     """``value`` if it is a valid Membrane.tangent_reuse (finite, >= 0), else ValueError."""
     if not np.isfinite(value) or value < 0:
@@ -232,7 +245,8 @@ class GaussState:
     """Per-Gauss-point results, arrays shaped (elements, 9, ...)."""
 
     state: np.ndarray              # wrinkle.TAUT / WRINKLED / SLACK
-    strain: np.ndarray             # Green strain, Voigt, local initial frame
+    strain: np.ndarray             # Green strain, Voigt, local initial frame (without the
+                                   # pretension: the material law sees strain + eps0 (1, 1, 0))
     stress: np.ndarray             # second Piola–Kirchhoff stress, Voigt, local initial frame
     principal_stress: np.ndarray   # (.., 2) sigma1 >= sigma2
     direction: np.ndarray          # (.., 3) unit vector of sigma1, pushed to the current shape
@@ -261,6 +275,12 @@ class Membrane:
     measure of Eq. 8, sum |u - u_f| / b), the pressures within ``tangent_reuse`` relative of
     its, and the last reused solve with unchanged pressures contracted the increment by 4.
     0 (default) factorizes a new tangent every iteration.
+    ``pretension`` is a real, persistent initial isotropic prestrain eps0 >= 0 (Pi2 =
+    eps0 E d / (q b), Eq. 11): the material law (stress, internal force, both parts of the
+    tangent) sees the Green strain + eps0 (1, 1, 0) throughout the solve, so the undeformed
+    membrane carries the isotropic prestress E eps0 / (1 - nu). It is unrelated to the
+    artificial ``prestrain`` of the first iteration (:meth:`first_prestrain`), which it makes
+    unnecessary. 0 (default) is the unstressed membrane.
     """
 
     mesh: Mesh
@@ -273,10 +293,12 @@ class Membrane:
     consistent: bool = True
     load_stiffness: bool = True
     tangent_reuse: float = 0.0
+    pretension: float = 0.0
 
     def __post_init__(self):
         wrinkle.check_material(self.E, self.nu)
         check_tangent_reuse(self.tangent_reuse)
+        self.pretension = check_pretension(self.pretension)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
             raise ValueError(f"thickness must be positive and finite, got {self.thickness!r}")
         quads = self.mesh.quads
@@ -420,20 +442,27 @@ class Membrane:
             raise ValueError("pressures dp must be finite (got NaN or infinity)")
         return dp
 
+    def material_strain(self, e: np.ndarray, prestrain: float = 0.0) -> np.ndarray:
+        """The strain the material law sees for Green strains e (..., 3): e + (pretension +
+        prestrain) (1, 1, 0); e itself (the same array, bit for bit) when both are 0."""
+        extra = self.pretension + prestrain
+        return e + extra * ISOTROPIC if extra else e
+
     def _material_state(self, u=None):
-        """Element nodes x, F, Green strain and wrinkle response at displacement u (default
-        the current one). The last is kept: the FMU asks for the counts after an iteration
-        and the next iteration starts from the same state. The cache is checked against a
-        copy of u (and the material), so changing u in place is safe."""
+        """Element nodes x, F, Green strain and wrinkle response (to the Green strain plus
+        the pretension, :meth:`material_strain`) at displacement u (default the current
+        one). The last is kept: the FMU asks for the counts after an iteration and the next
+        iteration starts from the same state. The cache is checked against a copy of u
+        (and the material, pretension included), so changing u in place is safe."""
         u = self.u if u is None else u
-        key = (self.E, self.nu, self.consistent)
+        key = (self.E, self.nu, self.consistent, self.pretension)
         cached = self._cached_state
         if cached is not None and cached[0] == key and np.array_equal(cached[1], u):
             return cached[2]
         x = self._element_positions(u)
         F = deformation_gradient(x, self.geometry)
         e = green_strain(F, self.geometry)
-        state = x, F, e, wrinkle.respond(e, self.E, self.nu, self.consistent)
+        state = x, F, e, wrinkle.respond(self.material_strain(e), self.E, self.nu, self.consistent)
         self._cached_state = (key, np.array(u, dtype=float), state)
         return state
 
@@ -457,12 +486,13 @@ class Membrane:
 
         ``prestrain`` adds an equal biaxial strain to the state from which the tangent is
         assembled (not to F): the artificial prestrain that lets a flat, unstressed
-        membrane take its first step (Sec. III.A).
+        membrane take its first step (Sec. III.A). The ``pretension``, by contrast, is in
+        both (it is part of the material's strain).
         """
         dp = self._check_pressure(dp)
         x, F, e, resp = self._material_state(u)
         if prestrain:
-            prestrained = e + prestrain * np.array([1.0, 1.0, 0.0])
+            prestrained = self.material_strain(e, prestrain)
             resp_k = wrinkle.respond(prestrained, self.E, self.nu, self.consistent)
         else:
             resp_k = resp
@@ -525,7 +555,7 @@ class Membrane:
         dead = self._dead_equations(K)
         if len(dead) and self.iteration == 0:
             raise ValueError(f"singular system: no stiffness at {self._describe(dead)} (a flat, "
-                             "unstressed membrane needs the artificial prestrain)")
+                             "unstressed membrane needs the artificial prestrain, or a pretension)")
         if len(dead) == self.n_eq:
             raise ValueError("singular system: no stiffness anywhere (all the material is slack); "
                              "take more load or velocity steps, or relax the Newton increments more")
@@ -618,8 +648,16 @@ class Membrane:
 
     def first_prestrain(self, dp, prestrain: float = 0.0) -> float:
         """The artificial prestrain for the next iteration with pressures dp: ``prestrain``,
-        or :meth:`scaled_prestrain` if it is 0, on the first iteration; 0 after it."""
-        return 0.0 if self.iteration else (prestrain or self.scaled_prestrain(dp))
+        or :meth:`scaled_prestrain` if it is 0, on the first iteration; 0 after it.
+
+        Always 0 for a membrane with ``pretension`` > 0: its real prestress already gives
+        the flat membrane its transverse stiffness (the first tangent is the prestressed
+        membrane's own, the linear membrane of tension E d eps0 / (1 - nu)), so no
+        artificial device is needed and ``prestrain`` is ignored.
+        """
+        if self.iteration or self.pretension > 0:
+            return 0.0
+        return prestrain or self.scaled_prestrain(dp)
 
     def newton_iteration(self, dp, prestrain: float = 0.0, relaxation: float = 1.0) -> float:
         """One modified Newton–Raphson iteration (Eq. 6) with under-relaxation (Eq. 2c).
@@ -749,7 +787,7 @@ def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 
 
     Each step takes one Newton iteration (explicit) unless ``converge_every_step``; the
     last step iterates until R_U < tol. The very first iteration uses the artificial
-    prestrain (:meth:`Membrane.first_prestrain`). Raises ConvergenceError (with the
+    prestrain (:meth:`Membrane.first_prestrain`; none with a pretension). Raises ConvergenceError (with the
     history) on divergence or when the last step does not converge in ``max_iterations``.
     """
     if int(n_steps) != n_steps or n_steps < 1:

@@ -28,6 +28,15 @@ def pi2(prestrain: float, E: float, thickness: float, q: float, span: float) -> 
     return prestrain * E * thickness / (q * span)
 
 
+def pretension(Pi2: float, E: float, thickness: float, q: float, span: float) -> float:
+    """The isotropic prestrain eps0 = Pi2 q b / (E d) that gives Pi2 (the inverse of
+    :func:`pi2`), for ``Membrane(..., pretension=eps0)``."""
+    _positive(E=E, thickness=thickness, q=q, span=span)
+    if not math.isfinite(Pi2) or Pi2 < 0:
+        raise ValueError(f"Pi2 must be finite and >= 0, got {Pi2!r}")
+    return Pi2 * q * span / (E * thickness)
+
+
 def dynamic_pressure(Pi1: float, E: float, thickness: float, span: float) -> float:
     """q = E d / (b Pi1^3): the dynamic (or applied) pressure that gives Pi1."""
     _positive(Pi1=Pi1, E=E, thickness=thickness, span=span)
