@@ -2,9 +2,9 @@
 """Build the memwing FMUs (MembraneStructure, VortexLattice, UniformPressure) for one case.
 
     python build_fmus.py --case square --mesh 8x8 --out fmu-build/square-8x8
-    python build_fmus.py --case sail --mesh 10x10 --ssp        # also write SSP files
+    python build_fmus.py --case-file my_wing.toml --ssp         # also write SSP files
 
-Each FMU carries the case (name, lattice size, overrides) in
+Each FMU carries the whole case (lattice nodes, node sets, supports, material, flow) in
 ``resources/memwing_case.json`` and a copy of the ``memwing`` package in
 ``resources/memwing_lib`` (used only when the host's Python cannot import memwing), so it
 runs in any Python with numpy and scipy. The FMUs' start values are the case's values.
@@ -50,48 +50,92 @@ def parse_mesh(text: str) -> tuple[int, int]:
 
 
 def parse_override(text: str) -> tuple[str, object]:
+    """KEY=VALUE of --set: a case-file key (``flow.alpha_deg``) or a short name (``alpha_deg``,
+    memwing.cases.SHORT_KEYS), the value as JSON (``3``, ``0.5``, ``"cosine"``) or text."""
+    from memwing.cases import SHORT_KEYS
+
     key, sep, value = text.partition("=")
-    if not sep or not key.isidentifier():
-        raise argparse.ArgumentTypeError(f"override must look like NAME=VALUE, got {text!r}")
+    key = key.strip()
+    if not sep or not all(part.isidentifier() for part in key.split(".")):
+        raise argparse.ArgumentTypeError(f"override must look like KEY=VALUE, got {text!r}")
+    if "." not in key:
+        if key not in SHORT_KEYS:
+            raise argparse.ArgumentTypeError(f"unknown parameter {key!r}: give a case-file key "
+                                             f"(TABLE.KEY) or one of {', '.join(sorted(SHORT_KEYS))}")
+        key = SHORT_KEYS[key]
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:
         return key, value
 
 
-def _stage(stage: Path, case: str, nc: int, ns: int, overrides: dict) -> list[Path]:
-    """Files every FMU carries: the case description, the support module, memwing."""
+def _stage(stage: Path, case) -> list[Path]:
+    """Files every FMU carries: the case, the support module, memwing."""
     import memwing
 
-    from memwing import cases
-
-    cases.get(case, nc=nc, ns=ns, **overrides)  # fail here, not inside the FMU
     case_file = stage / CASE_FILE
-    case_file.write_text(json.dumps({"case": case, "nc": nc, "ns": ns, "overrides": overrides},
-                                    indent=1))
+    case_file.write_text(json.dumps(case.to_dict()))
     lib = stage / LIB_DIR
     shutil.copytree(Path(memwing.__file__).parent, lib / "memwing",
                     ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     return [case_file, FMU_SOURCES / SUPPORT_MODULE, lib]
 
 
-def build(case: str, nc: int, ns: int, out: Path | str | None = None, overrides: dict | None = None,
-          models=tuple(SLAVES)) -> dict[str, Path]:
-    """Build the FMUs of ``models`` for ``case`` on an nc x ns lattice; returns name -> path."""
-    from pythonfmu import FmuBuilder
-
-    overrides = dict(overrides or {})
-    out = Path(out) if out is not None else DEFAULT_OUT / f"{case}-{nc}x{ns}"
+def build(case, out: Path | str | None = None, models=tuple(SLAVES)) -> dict[str, Path]:
+    """Build the FMUs of ``models`` for ``case`` (a :class:`memwing.cases.Case`); returns
+    name -> path."""
+    out = Path(out) if out is not None else DEFAULT_OUT / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
     out.mkdir(parents=True, exist_ok=True)
     built = {}
     with tempfile.TemporaryDirectory(prefix="memwing_fmu_") as tmp:
-        project_files = _stage(Path(tmp), case, nc, ns, overrides)
+        project_files = _stage(Path(tmp), case)
         for name in models:
-            path = FmuBuilder.build_FMU(FMU_SOURCES / SLAVES[name], dest=out / f"{name}.fmu",
-                                        project_files=project_files,
-                                        canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-            built[name] = Path(path)
+            built[name] = _build_fmu(FMU_SOURCES / SLAVES[name], out / f"{name}.fmu", project_files)
     return built
+
+
+def _build_fmu(script: Path, dest: Path, project_files: list[Path]) -> Path:
+    """One FMU of the slave ``script`` with memwing's project files; with FMU state."""
+    from pythonfmu import FmuBuilder
+
+    return Path(FmuBuilder.build_FMU(script, dest=dest, project_files=project_files,
+                                     canGetAndSetFMUstate=True, canSerializeFMUstate=True))
+
+
+def build_aero(script, case, nc: int | None = None, ns: int | None = None, out=None,
+               overrides: dict | None = None) -> Path:
+    """Build a user's aerodynamic slave ``script`` (a subclass of ``memwing_fmi.AeroSlave``,
+    docs/aero_models.md) as an FMU for ``case``, with the files memwing's own FMUs carry (the
+    case, memwing_fmi.py, the memwing package); returns its path.
+
+    ``case``: a :class:`memwing.cases.Case`, or a paper case's name or a case file, to which
+    ``nc``, ``ns`` and ``overrides`` (case-file keys or short names, as ``--set``) apply.
+    ``out``: a folder (default as :func:`build`), where the FMU is named after the slave's
+    class, or a path ending in ``.fmu``. The module name (the script's stem) must differ from
+    memwing's own and from any other slave loaded into the same interpreter.
+    """
+    from memwing import cases
+
+    script = Path(script).resolve()
+    if script.suffix != ".py" or not script.is_file():
+        raise ValueError(f"the aero script must be an existing .py file, got {script}")
+    if script.name in (*SLAVES.values(), SUPPORT_MODULE):
+        raise ValueError(f"the aero script's module name {script.stem!r} is taken by memwing's own "
+                         "FMU sources; rename the script")
+    if isinstance(case, cases.Case):
+        if nc is not None or ns is not None or overrides:
+            raise ValueError("nc, ns and overrides apply to a case name or file, not to a Case")
+    else:
+        changes = {cases.SHORT_KEYS.get(k, k): v for k, v in (overrides or {}).items()}
+        changes.update({k: v for k, v in (("mesh.nc", nc), ("mesh.ns", ns)) if v is not None})
+        case = cases.load(case, changes)[0]
+    out = Path(out) if out is not None else DEFAULT_OUT / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
+    if out.suffix != ".fmu":
+        out.mkdir(parents=True, exist_ok=True)
+    if str(FMU_SOURCES) not in sys.path:   # the builder imports the script, which imports memwing_fmi
+        sys.path.insert(0, str(FMU_SOURCES))
+    with tempfile.TemporaryDirectory(prefix="memwing_fmu_") as tmp:
+        return _build_fmu(script, out, _stage(Path(tmp), case))
 
 
 # ----------------------------------------------------------------------------- SSP
@@ -164,12 +208,17 @@ def write_ssp(fmus: dict, nc: int, ns: int, aero: str = "VortexLattice", path=No
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--case", required=True, help="a case of memwing.cases, e.g. square, elliptic, rectangular, sail")
-    parser.add_argument("--mesh", required=True, type=parse_mesh, help="lattice size NCxNS (chordwise x spanwise panels)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--case", help="a case file (FILE.toml) or one of the paper's cases: square, "
+                       "elliptic, rectangular, sail")
+    which.add_argument("--case-file", dest="case", help="a case file (the same as --case FILE.toml)")
+    parser.add_argument("--mesh", type=parse_mesh, help="lattice size NCxNS (chordwise x spanwise panels; "
+                        "default: the case's)")
     parser.add_argument("--out", type=Path, default=None,
-                        help=f"output folder (default {DEFAULT_OUT.relative_to(ROOT)}/CASE-NCxNS)")
+                        help=f"output folder (default {DEFAULT_OUT.relative_to(ROOT)}/NAME-NCxNS)")
     parser.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
-                        metavar="NAME=VALUE", help="override a case field (repeatable)")
+                        metavar="KEY=VALUE", help="override a case-file key, e.g. flow.alpha_deg=10 "
+                        "or alpha_deg=10 (repeatable)")
     parser.add_argument("--ssp", action="store_true", help="also write VortexLattice.ssp and UniformPressure.ssp")
     parser.add_argument("--ramp-steps", type=float, default=20.0,
                         help="ramp_time of the aero FMU in the SSP files (steps of size 1; default 20)")
@@ -177,22 +226,37 @@ def main(argv=None) -> int:
                         help="factor on the structure's Newton increments in the SSP files "
                              "(--relaxation is its deprecated name)")
     parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment")
+    parser.add_argument("--aero-script", type=Path, default=None, metavar="PATH",
+                        help="build only this aerodynamic slave script (an AeroSlave subclass, "
+                             "docs/aero_models.md) with memwing's plumbing, instead of memwing's FMUs")
     args = parser.parse_args(argv)
-    nc, ns = args.mesh
+    if args.aero_script and args.ssp:
+        parser.error("--ssp writes the systems of memwing's own FMUs; it does not take --aero-script")
+    from memwing import cases
+
+    overrides = dict(args.overrides)
+    if args.mesh:
+        overrides.update({"mesh.nc": args.mesh[0], "mesh.ns": args.mesh[1]})
     try:
-        fmus = build(args.case, nc, ns, args.out, dict(args.overrides))
+        case = cases.load(args.case, overrides)[0]
+        if case.analysis != "rigid":
+            case.membrane()                 # the supports, checked before the build
+        if args.aero_script:
+            path = build_aero(args.aero_script, case, out=args.out)
+            fmus = {path.stem: path}
+        else:
+            fmus = build(case, args.out)
     except (KeyError, ValueError, TypeError) as exc:
-        print(f"build_fmus: cannot build case {args.case!r} on {nc}x{ns}: {exc}", file=sys.stderr)
+        print(f"build_fmus: cannot build case {args.case!r}: {exc}", file=sys.stderr)
         return 2
+    nc, ns = case.mesh.nc, case.mesh.ns
     for name, path in fmus.items():
         print(f"{name}: {path}")
     if args.ssp:
         for aero in AERO_MODELS:
             aero_parameters = {"ramp_time": args.ramp_steps}
             if aero == "UniformPressure":
-                from memwing import cases
-
-                aero_parameters["V_ref"] = cases.get(args.case, nc=nc, ns=ns, **dict(args.overrides)).V_final
+                aero_parameters["V_ref"] = case.V_final
             ssp = write_ssp(fmus, nc, ns, aero, structure_parameters={"relaxation": args.newton_relaxation},
                             aero_parameters=aero_parameters, stop_time=args.stop_time)
             print(f"SSP {aero}: {ssp}")

@@ -50,7 +50,7 @@ def main():
     case = cases.get(args.case, nc=nc, ns=ns)
     root = args.fmu_dir or tempfile.mkdtemp(prefix="memwing-bench-")
     t0 = time.perf_counter()
-    paths = build_or_reuse(case.name, nc, ns, root)
+    paths = build_or_reuse(case, root)
     t_build = time.perf_counter() - t0
     structure = load(paths["MembraneStructure"])
     aero = load(paths[case.aero], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref}

@@ -87,7 +87,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="memwing_bench_") as tmp:
         for g, n in enumerate(args.grids):
             t0 = time.perf_counter()
-            fmus = build_fmus.build(CASE, n, n, Path(tmp) / f"{n}x{n}", OVERRIDES,
+            fmus = build_fmus.build(cases.get(CASE, nc=n, ns=n, **OVERRIDES), Path(tmp) / f"{n}x{n}",
                                     models=("MembraneStructure", "VortexLattice"))
             build_s = time.perf_counter() - t0
             S = LoadedFMU(fmus["MembraneStructure"]).initialize()

@@ -33,7 +33,7 @@ from orchestrator.velocity_stepping import run
 
 
 def converged_state(case, fmu_dir):
-    paths = build_or_reuse(case.name, case.mesh.nc, case.mesh.ns, fmu_dir, extra=case.extra)
+    paths = build_or_reuse(case, fmu_dir)
     structure = load(paths["MembraneStructure"], {"nu": case.nu})
     aero = load(paths["VortexLattice"], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref})
     try:

@@ -48,6 +48,66 @@ def ensure_memwing():
 
 ensure_memwing()
 
+# FMU binaries whose interpreter guard is released by a C atexit handler (real paths)
+_GUARDS_RELEASED_AT_EXIT: set = set()
+
+
+def started_by_fmu_binary() -> bool:
+    """Whether this interpreter was started by an FMU binary (a non-Python host): pythonfmu's
+    binary calls ``Py_Initialize`` without a command line, so ``sys.orig_argv`` is empty; a
+    ``python`` process always has its command line there."""
+    return getattr(sys, "orig_argv", None) == []
+
+
+def release_guard_at_exit(resources) -> List[str]:
+    """In a non-Python host on Linux, make exit release the interpreter guard of the FMU
+    binaries under ``resources/..`` before the C++ runtime destroys it; returns the binaries
+    newly registered.
+
+    pythonfmu 0.7's binary holds its interpreter guard (``PyState``, whose thread started
+    Python and finalizes it) in a static ``std::shared_ptr``. At exit the C++ runtime
+    destroys that pointer, then the library's ELF destructor calls
+    ``finalizePythonInterpreter``, which assigns ``nullptr`` to the destroyed pointer and
+    releases its control block a second time: a write into freed memory, or, with an
+    instance still alive, ``Py_Finalize`` after libpython's and numpy's own destructors
+    (glibc then aborts the exit). Registering the binary's own ``finalizePythonInterpreter``
+    with libc's ``__cxa_atexit`` (what ``atexit`` does; a raw C function pointer, no Python
+    callback: it must run without the GIL) makes it run before that static destructor,
+    which was registered when the binary was loaded: the pointer is then null for both
+    later paths. The binary is pinned (``RTLD_NODELETE``) so the handler stays mapped even
+    if the host unloads it. Never raises."""
+    if not sys.platform.startswith("linux") or not resources or not started_by_fmu_binary():
+        return []
+    import ctypes
+
+    registered = []
+    try:
+        binaries = os.path.join(os.path.dirname(os.path.realpath(os.path.normpath(resources))),
+                                "binaries") + os.sep
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
+            mapped = {parts[5].strip() for parts in (line.split(None, 5) for line in maps)
+                      if len(parts) == 6}
+        libraries = sorted({os.path.realpath(path) for path in mapped if path.endswith(".so")})
+        cxa_atexit = ctypes.CDLL(None).__cxa_atexit
+        cxa_atexit.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        cxa_atexit.restype = ctypes.c_int
+    except Exception:   # a host that exits uncleanly is better than an FMU that fails
+        return registered
+    for path in libraries:
+        if not path.startswith(binaries) or path in _GUARDS_RELEASED_AT_EXIT:
+            continue
+        try:
+            # loaded by the host already: RTLD_NOLOAD only finds it, RTLD_NODELETE pins it
+            binary = ctypes.CDLL(path, mode=os.RTLD_NOW | os.RTLD_NOLOAD | os.RTLD_NODELETE)
+            hook = binary.finalizePythonInterpreter
+            if cxa_atexit(ctypes.cast(hook, ctypes.c_void_p).value, None, None) == 0:
+                _GUARDS_RELEASED_AT_EXIT.add(path)
+                registered.append(path)
+        except Exception:   # not loaded, or not a pythonfmu binary
+            continue
+    return registered
+
+
 # unit name -> (SI base-unit exponents, display units {name: factor to the unit})
 UNITS = {
     "m": ({"m": 1}, {}),
@@ -120,6 +180,7 @@ class BufferedSlave(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        release_guard_at_exit(self.resources)   # non-Python hosts only: a clean exit
         self._starts: List[float] = []
         self._slices: Dict[str, slice] = {}
         self._arrays = set()
@@ -151,14 +212,14 @@ class BufferedSlave(Fmi2Slave):
                     return json.load(f)
         raise FileNotFoundError(f"{CASE_FILE} not found in the FMU resources {folders}")
 
-    def case(self, **overrides):
-        """The memwing case this FMU was built for, with extra overrides."""
-        from memwing import cases
+    def case(self, **fields):
+        """The memwing case this FMU was built for (a :class:`memwing.cases.Case`), with
+        some of its fields replaced."""
+        from dataclasses import replace
 
-        info = self.case_info
-        kwargs = dict(info.get("overrides", {}))
-        kwargs.update(overrides)
-        return cases.get(info["case"], nc=self.nc, ns=self.ns, **kwargs)
+        from memwing.cases import Case
+
+        return replace(Case.from_dict(self.case_info), **fields)
 
     # ------------------------------------------------------------- registration
     def add_real(self, name, size=None, start=0.0, unit=None, description=None,

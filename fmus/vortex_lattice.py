@@ -43,8 +43,10 @@ class VortexLattice(AeroSlave):
         check_angle(self.value("alpha"))
         case = self.case()
         self.model = Lattice(self.nc, self.ns)
-        # moments about the undeformed root leading edge, whatever the deformation
-        self.moment_point = self.model.reference(self.model.grid(case.mesh.nodes))["moment_point"]
+        # moments about the case's point (default the undeformed root leading edge),
+        # whatever the deformation
+        self.moment_point = (self.model.reference(self.model.grid(case.mesh.nodes))["moment_point"]
+                             if case.moment_point is None else case.moment_point)
 
     def step(self, current_time, step_size):
         if self.refactor_interval < 1:

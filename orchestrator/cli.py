@@ -1,15 +1,16 @@
-"""The ``memwing`` command: run the paper's cases through the FMUs and write the results.
+"""The ``memwing`` command: run a case through the FMUs and write the results.
 
     memwing run sail --mesh 24x24 --out results/sail
-    memwing run rectangular
+    memwing run my_wing.toml --alpha 8
+    memwing run rectangular --aero strip_theory/StripTheory.fmu
     memwing run square            # Pi1 sweep 5, 10, 20, 40 (Fig. 4a)
     memwing run elliptic          # aspect ratios 4, 6, 8 (Fig. 4b)
+    memwing check-aero my_aero.fmu
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -18,13 +19,11 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from build_fmus import parse_mesh
+from build_fmus import parse_mesh, parse_override
 from memwing import cases, vortex_lattice
-from memwing.membrane import check_tangent_reuse
 
-from . import acceleration, interrupt, report
-from .fmu import build_or_reuse, load
-from .velocity_stepping import CouplingError, Settings, run
+from . import acceleration, api, interrupt, report
+from .velocity_stepping import CouplingError
 
 SQUARE_PI1 = (5.0, 10.0, 20.0, 40.0)
 ELLIPTIC_ASPECT_RATIOS = (4.0, 6.0, 8.0)
@@ -65,133 +64,49 @@ class Progress:
             self.stream.write("\n")
 
 
-def settings_from(args) -> Settings:
-    """The master's settings: the defaults, changed by the options given."""
-    given = dict(n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
-                 max_iterations=args.max_iterations, acceleration=args.acceleration, omega=args.omega,
-                 structure_iterations=args.structure_iterations,
-                 explicit_newton_relaxation=args.newton_relaxation)
-    return Settings(**{k: v for k, v in given.items() if v is not None})
+def solver_options(args) -> dict:
+    """The master's options given on the command line (None: the file's or the default)."""
+    return dict(n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
+                max_iterations=args.max_iterations, acceleration=args.acceleration, omega=args.omega,
+                structure_iterations=args.structure_iterations, newton_relaxation=args.newton_relaxation,
+                tangent_reuse=args.tangent_reuse)
 
 
-def structure_options(args) -> dict:
-    """MembraneStructure parameters set by options (the FMU's start values otherwise)."""
-    options = {"relaxation": args.newton_relaxation, "tangent_reuse": args.tangent_reuse}
-    return {k: v for k, v in options.items() if v is not None}
+def case_overrides(args) -> dict:
+    """Case-file keys set by options (--set last, so it wins)."""
+    return {"flow.Pi1": args.Pi1, "flow.alpha_deg": args.alpha, "material.nu": args.nu,
+            "material.Pi2": args.Pi2, "planform.aspect_ratio": args.aspect_ratio, **dict(args.overrides)}
 
 
-def check_options(args) -> None:
-    """Every option checked before anything is built or run (ValueError naming it)."""
-    settings_from(args).check()
-    w = args.newton_relaxation
-    if w is not None and not (math.isfinite(w) and 0.0 < w <= 1.0):
-        raise ValueError(f"--newton-relaxation must lie in (0, 1], got {w!r}")
-    if args.tangent_reuse is not None:
-        check_tangent_reuse(args.tangent_reuse)
-    if args.blas_threads < 1:
-        raise ValueError(f"--blas-threads must be a positive integer, got {args.blas_threads!r}")
-
-
-def coupled(case, args, label, aero_parameters=None):
-    """Build (or reuse) the case's FMUs and run velocity stepping: the CouplingResult."""
-    paths = build_or_reuse(case.name, case.mesh.nc, case.mesh.ns, args.fmu_dir, extra=case.extra)
-    structure = load(paths["MembraneStructure"], {
-        "E": case.E, "nu": case.nu, "thickness": case.thickness, "prestrain": case.prestrain,
-        **structure_options(args)})
-    aero = load(paths[case.aero], aero_parameters or {})
-    settings = settings_from(args)
+def coupled(case, options, args, label):
+    """One run of ``case`` through the FMUs with a progress line: an api.Result."""
     progress = Progress(label, case.V_final)
     try:
-        return run(structure, aero, case.V_final, settings, progress)
+        return api.run_case(case, options, args.aero, args.fmu_dir, progress)
     finally:
         progress.close()
-        structure.close()
-        aero.close()
 
 
-def gauss_state(case, positions):
-    """Stresses and wrinkle states of the case's membrane at the structure FMU's positions."""
-    membrane = case.membrane()
-    membrane.u = positions - case.mesh.nodes
-    return membrane.gauss_state()
+def run_single(case, options, args, out: Path) -> dict:
+    """One case: its result files and results.json."""
+    result = (api.run_case(case, options, args.aero, args.fmu_dir) if case.analysis == "rigid"
+              else coupled(case, options, args, case.name))
+    result.write_files(out)
+    return result.summary()
 
 
-def lattice_result(case, positions):
-    """The library's lattice solve at the final shape, for the loading profiles."""
-    return vortex_lattice.VortexLattice(case.mesh.nc, case.mesh.ns).solve(
-        positions, case.V_final, alpha=case.alpha, rho=case.rho, S_ref=case.S_ref, c_ref=case.c_ref)
-
-
-def summary(case, result, wall):
-    last = result.history[-1]
-    return {
-        "case": case.name, "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": case.Pi1,
-        "alpha_deg": case.alpha_deg, "nu": case.nu,
-        "CL": result.coefficients.get("CL"), "CDi": result.coefficients.get("CDi"),
-        "CM_le": result.coefficients.get("CM_le"),
-        "converged": result.converged, "n_explicit_steps": result.n_explicit_steps,
-        "n_implicit_iterations": result.n_implicit_iterations,
-        "residual_history": [row["R_U"] for row in result.history if not row["event"]],
-        "n_taut": last["n_taut"], "n_wrinkled": last["n_wrinkled"], "n_slack": last["n_slack"],
-        "wall_time_s": wall,
-        "time_split_s": {"aerodynamics": result.timings.aerodynamics,
-                         "structure": result.timings.structure, "exchange": result.timings.exchange},
-        "V_final": case.V_final, "q": case.q, "S_ref": case.S_ref, "c_ref": case.c_ref,
-        "span": case.span, "boundary_conditions": case.notes, "rollbacks": result.rollbacks,
-        "notes": result.notes,
-    }
-
-
-def run_wing(case, args, out: Path) -> dict:
-    """sail / rectangular: the coupled run with every file and figure."""
-    t0 = time.perf_counter()
-    result = coupled(case, args, case.name, aero_parameters={
-        "alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref})
-    wall = time.perf_counter() - t0
-    data = summary(case, result, wall)
-    data["acceleration"] = {"method": settings_from(args).acceleration, "omega": args.omega}
-    data["structure_options"] = structure_options(args)
-    gauss = gauss_state(case, result.positions)
-    z = result.positions[:, 2] / case.c_ref
-    data["max_camber_z_over_c"] = float(np.abs(z).max())
-    aero = lattice_result(case, result.positions)
-    title = f"{case.name}, {case.mesh.nc}x{case.mesh.ns}, Pi1 = {case.Pi1:g}, alpha = {case.alpha_deg:g} deg, nu = {case.nu:g}"
-    stations = (0.1, 0.3, 0.5, 0.7, 0.9) if case.name == "sail" else (0.5, 0.7, 0.9)
-    report.write_loads(out / "loads.csv", case, aero)
-    span_load = vortex_lattice.spanwise_loading(aero)
-    keys = list(span_load)
-    report.write_csv(out / "spanwise.csv", keys, np.column_stack([span_load[k] for k in keys]).tolist())
-    report.write_history(out / "history.csv", result.history)
-    report.write_vtu(out / "shape.vtu", case, result.positions, gauss, aero.dp)
-    report.figure_stresses(out / "stresses.png", case, gauss, "principal stresses: " + title)
-    report.figure_shape(out / "shape.png", case, result.positions, "equilibrium shape: " + title)
-    report.figure_chordwise(out / "chordwise_loading.png", aero, stations, "chordwise loading: " + title)
-    report.figure_convergence(out / "convergence.png", result.history, "convergence path: " + title)
-    report.figure_sections(out / "sections.png", case, result.positions, stations, "cross sections: " + title)
-    report.write_json(out / "results.json", data)
-    return data
-
-
-def run_square(case, args, out: Path) -> dict:
+def run_square(case, options, args, out: Path) -> dict:
     """Fig. 4a through UniformPressure + MembraneStructure: centre deflection vs Pi1."""
     sweep, first = [], None
-    centre = case.mesh.node(case.mesh.nc // 2, case.mesh.ns // 2)
-    for Pi1 in ([case.Pi1] if args.Pi1 else SQUARE_PI1):
-        c = cases.replace(case, Pi1=Pi1)
-        t0 = time.perf_counter()
-        result = coupled(c, args, f"square Pi1={Pi1:g}", aero_parameters={"p": c.q, "V_ref": c.V_final})
-        data = summary(c, result, time.perf_counter() - t0)
-        w = float(result.positions[centre, 2] - c.mesh.nodes[centre, 2])
-        data.update(w_centre_over_c=w / c.c_ref, k=w / c.c_ref * Pi1, k_reference=K_SQUARE.get(c.nu))
+    for Pi1 in SQUARE_PI1:
+        c = api.resolve_case("square", (case.mesh.nc, case.mesh.ns), {**case_overrides(args), "flow.Pi1": Pi1})[0]
+        result = coupled(c, options, args, f"square Pi1={Pi1:g}")
+        data = result.summary()
+        data["k_reference"] = K_SQUARE.get(c.nu)
         sweep.append(data)
-        if first is None:
-            first = (c, result)
-    c, result = first
-    report.write_vtu(out / "shape.vtu", c, result.positions, gauss_state(c, result.positions),
-                     np.full(c.mesh.n_panels, c.q))
-    report.write_history(out / "history.csv", result.history)
-    report.figure_shape(out / "shape.png", c, result.positions, f"clamped square, Pi1 = {c.Pi1:g}")
-    report.figure_convergence(out / "convergence.png", result.history, f"clamped square, Pi1 = {c.Pi1:g}")
+        first = first or result
+    first.write_files(out)
+    c = first.case
     report.write_csv(out / "deflection.csv", ["Pi1", "w_over_c", "k"],
                      [(d["Pi1"], d["w_centre_over_c"], d["k"]) for d in sweep])
     p = np.linspace(4, 42, 100)
@@ -204,28 +119,19 @@ def run_square(case, args, out: Path) -> dict:
     return data
 
 
-def run_elliptic(case, args, out: Path) -> dict:
-    """Fig. 4b: the VortexLattice FMU alone on rigid flat elliptic plates."""
-    ratios = [case.extra["aspect_ratio"]] if args.aspect_ratio else ELLIPTIC_ASPECT_RATIOS
+def run_elliptic(case, options, args, out: Path) -> dict:
+    """Fig. 4b: the VortexLattice FMU alone on rigid flat elliptic plates of aspect ratio 4, 6, 8."""
     sweep = []
-    for A in ratios:
-        c = cases.get("elliptic", nc=case.mesh.nc, ns=case.mesh.ns, aspect_ratio=A, alpha_deg=case.alpha_deg)
-        t0 = time.perf_counter()
-        paths = build_or_reuse("elliptic", c.mesh.nc, c.mesh.ns, args.fmu_dir, extra=c.extra)
-        aero = load(paths["VortexLattice"], {"alpha": c.alpha, "rho": c.rho, "S_ref": c.S_ref, "c_ref": c.c_ref})
-        try:
-            for axis, values in zip("xyz", c.mesh.nodes.T):
-                aero.set(axis, values)
-            aero.set("V_inf", c.V_final)
-            aero.step(0.0, 1.0)
-            CL, CDi, CM = aero.get("CL"), aero.get("CDi"), aero.get("CM_le")
-        finally:
-            aero.close()
+    for A in ELLIPTIC_ASPECT_RATIOS:
+        c = api.resolve_case("elliptic", (case.mesh.nc, case.mesh.ns),
+                             {**case_overrides(args), "planform.aspect_ratio": A})[0]
+        result = api.run_case(c, options, args.aero, args.fmu_dir)
         helmbold = float(vortex_lattice.helmbold_lift_slope(A))
-        sweep.append({"aspect_ratio": A, "CL": CL, "CDi": CDi, "CM_le": CM, "CL_alpha": CL / c.alpha,
-                      "CL_alpha_helmbold": helmbold,
+        sweep.append({"aspect_ratio": A, "CL": result.CL, "CDi": result.CDi, "CM_le": result.CM_le,
+                      "CL_alpha": result.CL / c.alpha, "CL_alpha_helmbold": helmbold,
                       "CL_alpha_lifting_line": float(vortex_lattice.lifting_line_lift_slope(A)),
-                      "relative_to_helmbold": CL / c.alpha / helmbold - 1, "wall_time_s": time.perf_counter() - t0})
+                      "relative_to_helmbold": result.CL / c.alpha / helmbold - 1,
+                      "wall_time_s": sum(result.time_split_s.values())})
     report.write_csv(out / "lift_slope.csv", list(sweep[0]), [list(d.values()) for d in sweep])
     A = np.linspace(3, 9, 100)
     curves = [(A, vortex_lattice.helmbold_lift_slope(A), "k-", "Helmbold"),
@@ -233,7 +139,7 @@ def run_elliptic(case, args, out: Path) -> dict:
     report.figure_sweep(out / "lift_slope.png", [d["aspect_ratio"] for d in sweep], [d["CL_alpha"] for d in sweep],
                         "memwing (FMU)", curves, "aspect ratio A", "CL_alpha [1/rad]",
                         f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")
-    data = {"case": "elliptic", "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": None,
+    data = {"case": "elliptic", "analysis": "rigid", "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": None,
             "alpha_deg": case.alpha_deg, "nu": case.nu, "CL": sweep[0]["CL"], "CDi": sweep[0]["CDi"],
             "CM_le": sweep[0]["CM_le"], "converged": True, "n_explicit_steps": 0,
             "n_implicit_iterations": 0, "residual_history": [], "n_taut": None, "n_wrinkled": None,
@@ -242,7 +148,14 @@ def run_elliptic(case, args, out: Path) -> dict:
     return data
 
 
-RUNNERS = {"square": run_square, "elliptic": run_elliptic, "rectangular": run_wing, "sail": run_wing}
+def runner(args):
+    """The paper's Fig. 4 sweeps for ``memwing run square`` / ``elliptic`` without the swept
+    option; one case otherwise."""
+    if args.case == "square" and args.Pi1 is None and "flow.Pi1" not in dict(args.overrides):
+        return run_square
+    if args.case == "elliptic" and args.aspect_ratio is None and "planform.aspect_ratio" not in dict(args.overrides):
+        return run_elliptic
+    return run_single
 
 
 def print_summary(data, stream=sys.stdout):
@@ -267,10 +180,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="memwing", description=__doc__, epilog=EXIT_CODES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run one of the paper's cases through the FMUs",
+    r = sub.add_parser("run", help="run a case (a case file or one of the paper's) through the FMUs",
                        formatter_class=_Help, epilog=EXIT_CODES)
-    r.add_argument("case", choices=sorted(cases.CASES), help="the configuration (paper Sec. III)")
+    r.add_argument("case", help="a case file FILE.toml (docs/case_files.md), or one of the paper's cases: "
+                   + ", ".join(cases.PAPER_CASES_NAMES) + " (examples/cases/NAME.toml)")
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
+    r.add_argument("--aero", type=Path, help="an aero FMU to couple instead of memwing's VortexLattice "
+                   "(docs/aero_models.md); every report then comes from its outputs")
+    r.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="set a case-file key, e.g. flow.alpha_deg=10, "
+                   "material.E=2e9, or a short name (alpha_deg=10); repeatable")
     r.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size: the step "
                    "halves after a failed step and grows back after good ones (default: 200)")
     r.add_argument("--acceleration", choices=sorted(acceleration.METHODS),
@@ -290,22 +209,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--structure-iterations", type=int,
                    help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
                         "estimated error < tol/10 (default: 50)")
-    r.add_argument("--tol", type=float, default=1e-10, help="tolerance on R_U (Eq. 8), dimensionless")
-    r.add_argument("--interface-tol", type=float, default=1e-8,
-                   help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless")
-    r.add_argument("--max-iterations", type=int, default=300, help="implicit iterations at the final speed")
+    r.add_argument("--tol", type=float, help="tolerance on R_U (Eq. 8), dimensionless (default: 1e-10)")
+    r.add_argument("--interface-tol", type=float,
+                   help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless (default: 1e-8)")
+    r.add_argument("--max-iterations", type=int, help="implicit iterations at the final speed (default: 300)")
     r.add_argument("--Pi1", type=float, help="aeroelastic parameter (E d / (q b))^(1/3), dimensionless "
                    "(square: one value instead of the sweep 5, 10, 20, 40)")
+    r.add_argument("--Pi2", type=float, help="pretension parameter eps0 E d / (q b) (Eq. 11), dimensionless")
     r.add_argument("--alpha", type=float, help="angle of attack, degrees")
     r.add_argument("--nu", type=float, help="Poisson's ratio, dimensionless")
-    r.add_argument("--aspect-ratio", type=float, help="elliptic only: one aspect ratio instead of 4, 6, 8")
-    r.add_argument("--out", type=Path, help="output folder (default results/CASE-NCxNS)")
+    r.add_argument("--aspect-ratio", type=float, help="a rectangle's or an ellipse's aspect ratio (elliptic: "
+                   "one value instead of 4, 6, 8)")
+    r.add_argument("--out", type=Path, help="output folder (default results/NAME-NCxNS)")
     r.add_argument("--blas-threads", type=int, default=1,
                    help="BLAS threads for the lattice's LU; one is fastest for the paper's lattice "
                         "sizes, and a second thread on a busy 2-core machine slowed a 576-panel LU 20-fold")
     r.add_argument("--fmu-dir", type=Path,
                    help="where the FMUs are built and reused from (default: $MEMWING_FMU_CACHE, else "
                         "~/.cache/memwing/fmus; safe to share between concurrent runs)")
+    c = sub.add_parser("check-aero", help="check that an aero FMU honours memwing's contract")
+    c.add_argument("fmu", help="the FMU file")
     return parser
 
 
@@ -339,24 +262,28 @@ def available_memory() -> float:
 def main(argv=None) -> int:
     """The memwing command; returns its exit status (EXIT_CODES)."""
     args = build_parser().parse_args(argv)
-    nc, ns = args.mesh or (None, None)
-    overrides = dict(nc=nc, ns=ns, Pi1=args.Pi1, alpha_deg=args.alpha, nu=args.nu)
-    if args.case == "elliptic":
-        overrides["aspect_ratio"] = args.aspect_ratio
+    if args.command == "check-aero":
+        from . import check_aero
+
+        return check_aero.main([args.fmu])
     if args.old_relaxation is not None:
         print("memwing: --relaxation is deprecated; it names the accelerator, now --acceleration "
               "(--newton-relaxation is the factor on the Newton increments)", file=sys.stderr)
         args.acceleration = args.acceleration or args.old_relaxation
     try:
-        check_options(args)
+        if args.blas_threads < 1:
+            raise ValueError(f"--blas-threads must be a positive integer, got {args.blas_threads!r}")
         if args.mesh:                   # before the lattice itself is made
             need, have = memory_estimate(*args.mesh), available_memory()
             if need > 0.8 * have:
-                raise ValueError(f"a {nc}x{ns} lattice needs about {need / 2**30:.3g} GiB of memory; "
-                                 f"{have / 2**30:.3g} GiB are available")
-        case = cases.get(args.case, **overrides)
-        if args.case != "elliptic":
+                raise ValueError(f"a {args.mesh[0]}x{args.mesh[1]} lattice needs about {need / 2**30:.3g} GiB "
+                                 f"of memory; {have / 2**30:.3g} GiB are available")
+        case, solver = api.resolve_case(args.case, args.mesh, case_overrides(args))
+        options = api.resolve_options(solver, **solver_options(args))
+        if case.analysis != "rigid":
             case.membrane()             # the supports and the lattice, checked before any build
+        if args.aero is not None and not args.aero.is_file():
+            raise ValueError(f"--aero {args.aero}: no such FMU file")
         out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
         results = report.ResultSet(out)
     except (ValueError, TypeError, OSError) as exc:
@@ -364,7 +291,7 @@ def main(argv=None) -> int:
         return 2
     try:
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):
-            data = RUNNERS[args.case](case, args, results.path)
+            data = runner(args)(case, options, args, results.path)
         interrupt.check()
         results.publish()
     except CouplingError as exc:
@@ -383,9 +310,12 @@ def main(argv=None) -> int:
         results.discard()
         raise
     print_summary(data)
+    for note in data.get("notes") or ():
+        print(f"note: {note}")
     print(f"results in {out}/")
     if not data["converged"]:
-        print(f"memwing: not converged to R_U < {args.tol:g} in {args.max_iterations} implicit "
+        s = options.settings
+        print(f"memwing: not converged to R_U < {s.tol:g} in {s.max_iterations} implicit "
               "iterations (results.json says converged: false); try more --max-iterations",
               file=sys.stderr)
         return 3

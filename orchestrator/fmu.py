@@ -280,9 +280,9 @@ def cache_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "memwing" / "fmus"
 
 
-def _build_key(build_fmus, case: str, nc: int, ns: int, extra: dict) -> str:
+def _build_key(build_fmus, case) -> str:
     """Digest of everything an FMU is built from: the slaves, plumbing, memwing and builder
-    sources, the case, its lattice and overrides."""
+    sources, and the case's geometry (its lattice, node sets and supports)."""
     import json
 
     import memwing
@@ -293,17 +293,18 @@ def _build_key(build_fmus, case: str, nc: int, ns: int, extra: dict) -> str:
     for f in files:
         h.update(f.name.encode())
         h.update(f.read_bytes())
-    h.update(json.dumps({"case": case, "nc": nc, "ns": ns, "overrides": extra}, sort_keys=True).encode())
+    h.update(json.dumps(case.geometry(), sort_keys=True).encode())
     return h.hexdigest()
 
 
-def check_built(path, model: str, case: str, nc: int, ns: int, extra: dict) -> str | None:
-    """What is wrong with the FMU at ``path`` as the ``model`` of that case and lattice: not
-    a whole archive, another model, another case; None if nothing."""
+def check_built(path, model: str, case) -> str | None:
+    """What is wrong with the FMU at ``path`` as the ``model`` of ``case``: not a whole
+    archive, another model, another geometry (lattice, node sets, supports); None if nothing."""
     import json
     import zipfile
 
     from fmus.memwing_fmi import CASE_FILE
+    from memwing.cases import GEOMETRY
 
     try:
         with zipfile.ZipFile(path) as z:
@@ -318,42 +319,45 @@ def check_built(path, model: str, case: str, nc: int, ns: int, extra: dict) -> s
             built_for = json.loads(z.read(f"resources/{CASE_FILE}"))
     except (OSError, zipfile.BadZipFile, KeyError, ValueError) as exc:
         return f"{path} cannot be read: {exc}"
-    wanted = {"case": case, "nc": nc, "ns": ns, "overrides": extra}
-    if built_for != wanted:
-        return f"{path} was built for {built_for}, not {wanted}"
+    wanted = case.geometry()
+    differ = [k for k in GEOMETRY if built_for.get(k) != wanted[k]]
+    if differ:
+        return (f"{path} was built for another case ({built_for.get('name')!r}, "
+                f"{built_for.get('nc')}x{built_for.get('ns')}): its {', '.join(differ)} differ")
     return None
 
 
-def build_or_reuse(case: str, nc: int, ns: int, root=None, extra=None) -> dict:
-    """Paths of the case's three FMUs under ``root`` (default :func:`cache_root`), built only
-    if missing, stale or damaged.
+def build_or_reuse(case, root=None) -> dict:
+    """Paths of the three FMUs of ``case`` (a :class:`memwing.cases.Case`) under ``root``
+    (default :func:`cache_root`), built only if missing, stale or damaged.
 
-    A build goes to a folder of its own and is renamed into place whole, so concurrent runs
-    share the cache safely: each sees a complete folder or builds one; a reader never sees
-    a half-written FMU. The folder's name holds a digest of the sources and the case, and
-    every FMU in it is checked (a whole archive, its model, its case) before it is used.
+    FMUs are keyed by the case's geometry (lattice, node sets, supports): cases that differ
+    only in their parameters (material, alpha, speed, reference values) share them, and the
+    master sets those parameters when it loads them. A build goes to a folder of its own and
+    is renamed into place whole, so concurrent runs share the cache safely: each sees a
+    complete folder or builds one; a reader never sees a half-written FMU. The folder's name
+    holds a digest of the sources and the geometry, and every FMU in it is checked (a whole
+    archive, its model, its geometry) before it is used.
     """
     import os
     import tempfile
 
     import build_fmus
 
-    extra = dict(extra or {})
     root = Path(root) if root is not None else cache_root()
-    key = _build_key(build_fmus, case, nc, ns, extra)
-    tag = "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(extra.items()))
-    out = root / f"{case}-{nc}x{ns}{tag}-{key[:12]}"
+    key = _build_key(build_fmus, case)
+    out = root / f"{re.sub(r'[^A-Za-z0-9_.-]+', '_', case.name)}-{case.mesh.nc}x{case.mesh.ns}-{key[:12]}"
     paths = {name: out / f"{name}.fmu" for name in build_fmus.SLAVES}
 
     def problems():
-        return [p for name, path in paths.items() if (p := check_built(path, name, case, nc, ns, extra))]
+        return [p for name, path in paths.items() if (p := check_built(path, name, case))]
 
     if out.is_dir() and not problems():
         return paths
     root.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".part"))
     try:
-        build_fmus.build(case, nc, ns, stage, extra)
+        build_fmus.build(case, stage)
         (stage / "build.sha256").write_text(key + "\n")
         if out.is_dir():                       # damaged: move it aside, then replace it
             old = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".old"))

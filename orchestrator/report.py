@@ -1,8 +1,8 @@
 """Result files of a run: JSON, CSV, VTU and PNG figures like the paper's, written atomically.
 
 Stresses and wrinkle states are post-processed with the library from the structure
-FMU's final node positions (they are a function of the displacement alone); loads come
-from the aero FMU's panel pressures.
+FMU's final node positions (they are a function of the displacement alone); every load
+comes from the aero FMU's own panel pressures (memwing.loads), whichever model it is.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from memwing import vortex_lattice, wrinkle
+from memwing import loads, wrinkle
 
 STATE_COLOURS = {wrinkle.TAUT: "k", wrinkle.WRINKLED: "tab:blue", wrinkle.SLACK: "tab:red"}
 
@@ -130,12 +130,14 @@ def pyplot():
 
 # -- files ----------------------------------------------------------------------------
 
-def write_loads(path, case, result: vortex_lattice.VortexLatticeResult) -> None:
-    """Panel loads: index, (i, j), centroid, area, normal, dp and dp/q."""
-    nc = case.mesh.nc
-    centroids = result.nodes[case.mesh.quads].mean(axis=1)
-    rows = [(p, p % nc, p // nc, *centroids[p], result.areas[p], *result.normals[p],
-             result.dp[p], result.dp[p] / result.q) for p in range(case.mesh.n_panels)]
+def write_loads(path, case, positions, dp) -> None:
+    """Panel loads on the shape ``positions``: index, (i, j), centroid, area, unit normal,
+    dp (the aero FMU's) and dp/q."""
+    nc, ns = case.mesh.nc, case.mesh.ns
+    p = loads.panels(positions, nc, ns)
+    k = np.arange(nc * ns)
+    table = np.column_stack([k, k % nc, k // nc, p["centroid"], p["area"], p["normal"], dp, dp / case.q])
+    rows = [[int(r[0]), int(r[1]), int(r[2]), *r[3:].tolist()] for r in table]
     write_csv(path, ["panel", "i", "j", "x", "y", "z", "area", "nx", "ny", "nz", "dp_Pa", "dp_over_q"], rows)
 
 
@@ -197,14 +199,18 @@ def figure_stresses(path, case, gauss, title):
     cell = c / max(case.mesh.nc, case.mesh.ns)
     scale = 0.4 * cell / max(np.percentile(s[:, 0], 90), 1e-300)
     state = gauss.state.ravel()
-    for code, colour in STATE_COLOURS.items():
+    from matplotlib.collections import LineCollection
+
+    for code, colour in STATE_COLOURS.items():   # one collection per state: thousands of lines
         k = state == code
+        segments = []
         for d, sv in ((d1, s[:, 0]), (d2, s[:, 1])):
             length = np.minimum(scale * np.clip(sv[k], 0, None), cell)
             half = (d[k] * length[:, None])[:, :2]
-            seg = np.stack([pos[k, :2] - half, pos[k, :2] + half], axis=1) / c
-            ax.plot(seg[..., 0].T, seg[..., 1].T, color=colour, lw=0.6)
-        ax.plot([], [], color=colour, label=f"{wrinkle.STATE_NAMES[code]} ({k.sum()})")
+            segments.append(np.stack([pos[k, :2] - half, pos[k, :2] + half], axis=1) / c)
+        ax.add_collection(LineCollection(np.concatenate(segments), colors=colour, linewidths=0.6,
+                                         label=f"{wrinkle.STATE_NAMES[code]} ({k.sum()})"))
+    ax.autoscale_view()
     ax.set_aspect("equal")
     ax.set_xlabel("x / c")
     ax.set_ylabel("y / c")
@@ -235,11 +241,11 @@ def figure_shape(path, case, positions, title):
     plt.close(fig)
 
 
-def figure_chordwise(path, result, stations, title):
+def figure_chordwise(path, case, positions, dp, stations, title):
     """Chordwise loading dp/q at span stations (paper Figs. 6a, 8a)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    xc, load = vortex_lattice.chordwise_loading(result, stations)
+    xc, load = loads.chordwise(positions, case.mesh.nc, case.mesh.ns, dp, case.q, stations)
     for eta, x, p in zip(stations, xc, load):
         ax.plot(x, p, "o-", ms=3, label=f"span station {eta:.2f}")
     ax.set_xlabel("x / c (local chord)")

@@ -18,7 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import build_fmus  # noqa: E402
+import build_fmus
+from memwing import cases  # noqa: E402
 from orchestrator import fmu as driver  # noqa: E402
 from orchestrator.fmu import LoadedFMU  # noqa: E402
 
@@ -38,7 +39,7 @@ def setup(request, tmp_path_factory):
     case = request.param
     (nc, ns), aero, aero_par, struct_par, steps = SETUPS[case]
     out = tmp_path_factory.mktemp(case)
-    fmus = build_fmus.build(case, nc, ns, out, models=("MembraneStructure", aero))
+    fmus = build_fmus.build(cases.get(case, nc=nc, ns=ns), out, models=("MembraneStructure", aero))
     ssp = build_fmus.write_ssp(fmus, nc, ns, aero, structure_parameters=struct_par,
                                aero_parameters=aero_par, stop_time=steps * STEP)
     return dict(case=case, nc=nc, ns=ns, aero=aero, aero_par=aero_par, struct_par=struct_par,

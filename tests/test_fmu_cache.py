@@ -6,30 +6,31 @@ import zipfile
 
 import pytest
 
+from memwing import cases
 from orchestrator import fmu
 
 
 def test_a_damaged_or_foreign_fmu_is_rebuilt(tmp_path):
-    paths = fmu.build_or_reuse("square", 3, 3, tmp_path)
+    paths = fmu.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
     assert {p.name for p in paths.values()} == {"MembraneStructure.fmu", "VortexLattice.fmu", "UniformPressure.fmu"}
     assert not list(tmp_path.glob(".*"))                       # no staging folder left
     # a zip without its modelDescription.xml (an interrupted write in place, as it once was)
     target = paths["MembraneStructure"]
     with zipfile.ZipFile(target, "w") as z:
         z.writestr("resources/x", "half")
-    assert "no modelDescription.xml" in fmu.check_built(target, "MembraneStructure", "square", 3, 3, {})
-    again = fmu.build_or_reuse("square", 3, 3, tmp_path)
-    assert again == paths and fmu.check_built(target, "MembraneStructure", "square", 3, 3, {}) is None
+    assert "no modelDescription.xml" in fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3))
+    again = fmu.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
+    assert again == paths and fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3)) is None
     # another case's FMU copied into this folder is found out by its content
-    other = fmu.build_or_reuse("sail", 3, 3, tmp_path)
+    other = fmu.build_or_reuse(cases.get("sail", nc=3, ns=3), tmp_path)
     shutil.copy(other["MembraneStructure"], target)
-    assert "was built for" in fmu.check_built(target, "MembraneStructure", "square", 3, 3, {})
-    fmu.build_or_reuse("square", 3, 3, tmp_path)
-    assert fmu.check_built(target, "MembraneStructure", "square", 3, 3, {}) is None
+    assert "was built for another case" in fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3))
+    fmu.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
+    assert fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3)) is None
 
 
 def _build(root, queue):
-    queue.put({k: str(v) for k, v in fmu.build_or_reuse("square", 2, 3, root).items()})
+    queue.put({k: str(v) for k, v in fmu.build_or_reuse(cases.get("square", nc=2, ns=3), root).items()})
 
 
 def test_concurrent_builds_share_one_complete_folder(tmp_path):

@@ -11,6 +11,7 @@ from fmpy.fmi1 import FMICallException
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from memwing import cases
 from orchestrator.fmu import build_or_reuse, load
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")   # overflows of 1e300 inputs, caught
@@ -34,7 +35,7 @@ operation = st.one_of(
 
 @pytest.fixture(scope="module")
 def fmus(tmp_path_factory):
-    return build_or_reuse("sail", 2, 2, tmp_path_factory.mktemp("fuzz"))
+    return build_or_reuse(cases.get("sail", nc=2, ns=2), tmp_path_factory.mktemp("fuzz"))
 
 
 @pytest.mark.parametrize("name", ["MembraneStructure", "VortexLattice", "UniformPressure"])

@@ -26,7 +26,7 @@ MESHES = {"square": (6, 6), "elliptic": (4, 6), "rectangular": (4, 4), "sail": (
 def built(tmp_path_factory):
     """name of case -> {model name: path of the built FMU}."""
     root = tmp_path_factory.mktemp("fmus")
-    return {case: build_fmus.build(case, nc, ns, root / case) for case, (nc, ns) in MESHES.items()}
+    return {case: build_fmus.build(cases.get(case, nc=nc, ns=ns), root / case) for case, (nc, ns) in MESHES.items()}
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ def fmu_root(tmp_path_factory):
 
 def coupled_run(root, name, n, settings, structure_parameters=None, **case_parameters):
     case = cases.get(name, nc=n, ns=n, **case_parameters)
-    paths = build_or_reuse(name, n, n, root)
+    paths = build_or_reuse(case, root)
     structure = load(paths["MembraneStructure"], {"nu": case.nu, **(structure_parameters or {})})
     aero = load(paths["VortexLattice"], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref})
     try:
@@ -30,8 +30,8 @@ def coupled_run(root, name, n, settings, structure_parameters=None, **case_param
 
 
 def test_grids_must_match(fmu_root):
-    s = load(build_or_reuse("square", 4, 4, fmu_root)["MembraneStructure"])
-    a = load(build_or_reuse("square", 3, 4, fmu_root)["UniformPressure"])
+    s = load(build_or_reuse(cases.get("square", nc=4, ns=4), fmu_root)["MembraneStructure"])
+    a = load(build_or_reuse(cases.get("square", nc=3, ns=4), fmu_root)["UniformPressure"])
     try:
         with pytest.raises(ValueError, match="mesh mismatch.*MembraneStructure is 4x4.*UniformPressure is 3x4"):
             check_grids(s, a)

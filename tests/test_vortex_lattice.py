@@ -5,7 +5,8 @@ import pytest
 
 from memwing import mesh
 from memwing.biot_savart import Filaments
-from memwing.vortex_lattice import VELOCITY_POINTS, VortexLattice, chordwise_loading, spanwise_loading
+from memwing import loads
+from memwing.vortex_lattice import VELOCITY_POINTS, VortexLattice
 
 ALPHA = np.radians(1.0)
 
@@ -165,7 +166,7 @@ def test_high_aspect_ratio_section_lift_slope():
     A = 100
     m = mesh.rectangle(1.0, A, 4, 100)
     r = VortexLattice(4, 100).solve(m.nodes, 10.0, ALPHA)
-    s = spanwise_loading(r)
+    s = loads.spanwise(r.nodes, r.nc, r.ns, r.dp, r.alpha, r.q, r.c_ref)
     cl_mid = np.interp(0.5, s["eta"], s["cl"])
     assert cl_mid / ALPHA == pytest.approx(2 * np.pi * A / (A + 2), rel=0.02)
     assert r.CM_le == pytest.approx(-r.CL / 4, rel=0.01)  # lift at the quarter chord, nose-down
@@ -334,11 +335,15 @@ def test_velocity_matrix_matches_biot_savart_in_row_blocks(nc, ns, velocity_at):
 def test_spanwise_and_chordwise_loading():
     m = elliptic_plate(6, 8, 40)
     r = VortexLattice(8, 40).solve(m.nodes, 10.0, np.radians(3))
-    s = spanwise_loading(r)
+    s = loads.spanwise(r.nodes, r.nc, r.ns, r.dp, r.alpha, r.q, r.c_ref)
     inner = np.abs(s["eta"] - 0.5) < 0.4
     assert np.ptp(s["cl"][inner]) < 0.03 * s["cl"].mean()  # elliptic loading: nearly constant cl
-    assert np.sum(s["lift_per_span"] * s["width"]) == pytest.approx(r.lift, rel=1e-9)
-    x_c, load = chordwise_loading(r, [0.25, 0.5])
+    # the strips' pressure forces add up to the panels' and, on a flat plate, to the lattice's lift
+    # (the Kutta-Joukowski forces there are normal to the plate but for the induced drag)
+    pressure_lift = np.sum(r.dp * r.areas * (r.normals @ [-np.sin(r.alpha), 0, np.cos(r.alpha)]))
+    assert np.sum(s["lift_per_span"] * s["width"]) == pytest.approx(pressure_lift, rel=1e-12)
+    assert pressure_lift == pytest.approx(r.lift, rel=1e-2)
+    x_c, load = loads.chordwise(r.nodes, r.nc, r.ns, r.dp, r.q, [0.25, 0.5])
     assert x_c.shape == load.shape == (2, 8)
     assert np.all((x_c > 0) & (x_c < 1)) and np.all(np.diff(load, axis=1) < 0)
     mid = np.interp(0.5, s["eta"], s["cl"])

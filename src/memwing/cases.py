@@ -1,26 +1,31 @@
-"""The paper's four configurations as data (Sec. III).
+"""A configuration (planform, supports, material, flow) as data, and the paper's four cases.
 
-Every case is dimensional (SI) but set by its nondimensional parameters: the material
-(E, d) is a sailcloth-like film, and the free-stream speed follows from Pi1 (Eq. 11),
-``q = E d / (b Pi1^3)``. Results depend only on Pi1, alpha, nu, the planform and the
-boundary conditions.
+A :class:`Case` is dimensional (SI). It is made in Python, or read from a case file
+(:func:`load`, format in :mod:`memwing.case_file`); the paper's four cases (Sec. III) are
+case files under ``examples/cases/`` and :func:`get` reads them by name. Results depend
+only on Pi1 (Eq. 11; the free-stream speed follows from ``q = E d / (b Pi1^3)``), Pi2,
+alpha, nu, the planform and the supports. :meth:`Case.to_dict` / :meth:`Case.from_dict`
+carry a case exactly (node positions included) into the FMUs built for it.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import inspect
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
+import numpy as np
+
+from . import case_file
 from . import mesh as meshes
 from .membrane import Membrane
-from .nondim import dynamic_pressure
+from .nondim import dynamic_pressure, pi2
 from .wrinkle import check_material
 
-E_FILM = 1.0e9       # Pa, a polyester sailcloth film
-D_FILM = 2.0e-4      # m
-RHO_AIR = 1.225      # kg/m3
+PAPER_CASES = Path(__file__).resolve().parents[2] / "examples" / "cases"
+ANALYSES = case_file.ANALYSES
+# the parts of a case an FMU is built from; the rest are its parameters, set when it is loaded
+GEOMETRY = ("nodes", "nc", "ns", "node_sets", "constraints", "span", "moment_point", "analysis")
 
 
 @dataclass(frozen=True)
@@ -36,13 +41,14 @@ class Case:
     Pi1: float
     alpha: float                 # rad
     nu: float
-    aero: str = "VortexLattice"  # or "UniformPressure"
-    E: float = E_FILM
-    thickness: float = D_FILM
-    rho: float = RHO_AIR
-    prestrain: float = 0.0       # artificial prestrain (Sec. III.A); 0 = sized to the first load
+    E: float
+    thickness: float
+    rho: float = 1.225
+    analysis: str = "aeroelastic"  # or "uniform-pressure" (p = q on every panel), "rigid"
+    prestrain: float = 0.0       # artificial prestrain of the first iteration (Sec. III.A); 0 = sized to the load
+    pretension: float = 0.0      # persistent isotropic prestrain eps0 (Pi2 = eps0 E d / (q b), Eq. 11)
+    moment_point: tuple | None = None   # m; None: the lattice's default (the root leading edge)
     notes: str = ""
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
         check_material(self.E, self.nu)
@@ -52,8 +58,17 @@ class Case:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
         if not math.isfinite(self.alpha) or abs(self.alpha) >= math.pi / 2:
             raise ValueError(f"alpha must be finite and below 90 degrees, got {math.degrees(self.alpha)!r} deg")
-        if self.prestrain < 0 or not math.isfinite(self.prestrain):
-            raise ValueError(f"prestrain must be finite and >= 0, got {self.prestrain!r}")
+        for name in ("prestrain", "pretension"):
+            value = getattr(self, name)
+            if value < 0 or not math.isfinite(value):
+                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        if self.analysis not in ANALYSES:
+            raise ValueError(f"analysis must be one of {ANALYSES}, got {self.analysis!r}")
+        if self.moment_point is not None:
+            point = tuple(float(v) for v in self.moment_point)
+            if len(point) != 3 or not all(map(math.isfinite, point)):
+                raise ValueError(f"moment_point must be three finite coordinates, got {self.moment_point!r}")
+            object.__setattr__(self, "moment_point", point)
         if not (math.isfinite(self.V_final) and self.V_final > 0):   # q is checked on the way
             raise ValueError(f"Pi1 = {self.Pi1!r} gives a free-stream speed of {self.V_final!r} m/s")
 
@@ -71,72 +86,71 @@ class Case:
     def alpha_deg(self) -> float:
         return math.degrees(self.alpha)
 
+    @property
+    def Pi2(self) -> float:
+        """Prestrain parameter of the pretension (Eq. 11)."""
+        return pi2(self.pretension, self.E, self.thickness, self.q, self.span)
+
+    @property
+    def aero(self) -> str:
+        """The aerodynamic FMU of this analysis."""
+        return "UniformPressure" if self.analysis == "uniform-pressure" else "VortexLattice"
+
+    def to_dict(self) -> dict:
+        """Every field as JSON-ready data, exactly (floats round-trip through repr)."""
+        data = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "mesh"}
+        data.update(nodes=self.mesh.nodes.tolist(), nc=self.mesh.nc, ns=self.mesh.ns,
+                    node_sets={k: np.asarray(v).tolist() for k, v in self.mesh.node_sets.items()},
+                    moment_point=None if self.moment_point is None else list(self.moment_point))
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Case":
+        data = dict(data)
+        m = meshes.Mesh(np.array(data.pop("nodes"), dtype=float), data.pop("nc"), data.pop("ns"),
+                        {k: np.array(v, dtype=int) for k, v in data.pop("node_sets").items()})
+        return cls(mesh=m, **data)
+
+    def geometry(self) -> dict:
+        """The part of :meth:`to_dict` an FMU is built from (see GEOMETRY)."""
+        data = self.to_dict()
+        return {k: data[k] for k in GEOMETRY}
+
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""
+        options.setdefault("pretension", self.pretension)
         return Membrane(self.mesh, self.E, self.nu, self.thickness, self.constraints,
                         span=self.span, **options)
 
 
-def square(nc=16, ns=16, Pi1=10.0, nu=0.3, alpha_deg=0.0, chordwise="uniform") -> Case:
-    """Fig. 4a: clamped square of side 1 m under uniform pressure p = q."""
-    return Case("square", meshes.rectangle(1.0, 1.0, nc, ns, chordwise, "uniform", y0=0.0),
-                {"perimeter": "xyz"}, span=1.0, S_ref=1.0, c_ref=1.0, Pi1=Pi1,
-                alpha=math.radians(alpha_deg), nu=nu, aero="UniformPressure",
-                notes="all perimeter displacements fixed; pressure p = E d / (c Pi1^3)")
+def load(source, overrides: dict | None = None) -> tuple[Case, dict]:
+    """The case of a case file (a path, or the name of one of the paper's cases) with
+    dotted-key ``overrides`` applied, and its ``[solver]`` table."""
+    path = Path(source)
+    if path.suffix != ".toml" and not path.exists():
+        if str(source) not in PAPER_CASES_NAMES:
+            raise ValueError(f"unknown case {str(source)!r}: give a case file (FILE.toml) or one of "
+                             f"{', '.join(PAPER_CASES_NAMES)}")
+        path = PAPER_CASES / f"{source}.toml"
+    arguments, solver = case_file.case_arguments(case_file.with_overrides(case_file.read(path), overrides))
+    return Case(**arguments), solver
 
 
-def elliptic(nc=8, ns=40, aspect_ratio=6.0, alpha_deg=1.0, nu=0.3, Pi1=10.0,
-             chordwise="uniform") -> Case:
-    """Fig. 4b: rigid flat elliptic plate, root chord 1 m, b = pi A c0 / 4."""
-    if not aspect_ratio > 0:
-        raise ValueError(f"aspect_ratio must be positive, got {aspect_ratio!r}")
-    span = math.pi * aspect_ratio / 4.0
-    return Case("elliptic", meshes.ellipse(1.0, span, nc, ns, chordwise, "cosine"),
-                {"perimeter": "xyz"}, span=span, S_ref=math.pi * span / 4.0, c_ref=1.0, Pi1=Pi1,
-                alpha=math.radians(alpha_deg), nu=nu,
-                notes=f"rigid flat plate, aspect ratio {aspect_ratio:g}",
-                extra={"aspect_ratio": aspect_ratio})
-
-
-def rectangular(nc=16, ns=16, Pi1=15.0, alpha_deg=15.0, nu=0.5, chordwise="uniform") -> Case:
-    """Figs. 5-6: flat rectangular wing of aspect ratio 2 (chord 1 m, span 2 m); leading
-    edge and both side edges fixed, trailing edge free."""
-    return Case("rectangular", meshes.rectangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
-                {"leading_edge": "xyz", "side_edges": "xyz"}, span=2.0, S_ref=2.0, c_ref=1.0,
-                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu,
-                notes="leading edge and side edges fixed (u = 0), trailing edge free")
-
-
-def sail(nc=24, ns=24, Pi1=17.0, alpha_deg=20.0, nu=0.5, chordwise="uniform") -> Case:
-    """Figs. 7-8, Table 1: right-triangle Marconi sail, foot 1 m, luff 2 m (b^2/S = 4).
-
-    Luff pinned (u1 = u3 = 0) and free to slide along the mast (u2 free) except at the
-    head, which the halyard holds (u = 0); clew pinned (u = 0); foot and leech free.
-    With every luff node free in u2 there is no static equilibrium (DESIGN.md sec. 3).
-    """
-    return Case("sail", meshes.triangle(1.0, 2.0, nc, ns, chordwise, "uniform"),
-                {"luff": "xz", "head": "xyz", "clew": "xyz"}, span=2.0, S_ref=1.0, c_ref=1.0,
-                Pi1=Pi1, alpha=math.radians(alpha_deg), nu=nu,
-                notes="luff pinned, sliding along the mast (u2 free); head held by the halyard "
-                      "(u2 = 0); clew pinned; foot and leech free; no image sail")
-
-
-CASES = {"square": square, "elliptic": elliptic, "rectangular": rectangular, "sail": sail}
+PAPER_CASES_NAMES = ("square", "elliptic", "rectangular", "sail")
+# keyword of get() -> dotted key of the case file
+SHORT_KEYS = {"nc": "mesh.nc", "ns": "mesh.ns", "chordwise": "mesh.chordwise",
+              "spanwise": "mesh.spanwise", "Pi1": "flow.Pi1", "V_inf": "flow.V_inf",
+              "alpha_deg": "flow.alpha_deg", "rho": "flow.rho", "nu": "material.nu",
+              "E": "material.E", "thickness": "material.thickness",
+              "prestrain": "material.prestrain", "pretension": "material.pretension",
+              "Pi2": "material.Pi2", "aspect_ratio": "planform.aspect_ratio"}
 
 
 def get(name: str, **parameters) -> Case:
-    """The case ``name`` with parameters overridden: the factory's own (nc, ns, Pi1,
-    alpha_deg, nu, chordwise, ...) and any :class:`Case` field (E, thickness, rho,
-    prestrain). ``None`` values keep the default."""
-    try:
-        factory = CASES[name]
-    except KeyError:
-        raise ValueError(f"unknown case {name!r}; choose one of {sorted(CASES)}") from None
-    given = {k: v for k, v in parameters.items() if v is not None}
-    own = set(inspect.signature(factory).parameters)
-    fields = {f.name for f in dataclasses.fields(Case)} - {"name", "mesh", "constraints"}
-    unknown = set(given) - own - fields
+    """The case ``name`` (a paper case or a case file) with parameters overridden by their
+    short names (SHORT_KEYS: nc, ns, Pi1, alpha_deg, nu, E, thickness, Pi2, aspect_ratio,
+    ...). ``None`` values keep the file's value."""
+    unknown = sorted(set(parameters) - set(SHORT_KEYS))
     if unknown:
-        raise ValueError(f"case {name!r} has no parameter(s) {sorted(unknown)}")
-    case = factory(**{k: v for k, v in given.items() if k in own})
-    return replace(case, **{k: v for k, v in given.items() if k not in own})
+        raise ValueError(f"case {name!r} has no parameter(s) {unknown}; known: {sorted(SHORT_KEYS)}")
+    return load(name, {SHORT_KEYS[k]: v for k, v in parameters.items()})[0]

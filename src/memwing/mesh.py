@@ -229,3 +229,28 @@ def triangle(foot: float, luff: float, nc: int, ns: int, chordwise="uniform",
                "head": "tip", "tack": "le_root", "clew": "te_root"}
     return _lattice(nc, ns, lambda Y: 0.0 * Y, lambda Y: foot * (1.0 - Y / luff), y,
                     chordwise, camber, aliases)
+
+
+def quadrilateral(corners, nc: int, ns: int, chordwise="uniform", spanwise="uniform") -> Mesh:
+    """A tapered, swept planform: the bilinear map of four corners (x, y) in the order
+    leading-edge root, trailing-edge root, trailing-edge tip, leading-edge tip. The root
+    is the j = 0 edge; chords run from the leading edge (i = 0) toward +x."""
+    c = np.asarray(corners, dtype=float)
+    if c.shape != (4, 2) or not np.all(np.isfinite(c)):
+        raise ValueError(f"corners must be four finite [x, y] pairs, got {np.asarray(corners).tolist()!r}")
+    edges = np.roll(c, -1, axis=0) - c
+    turns = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+    area = 0.5 * np.sum(c[:, 0] * np.roll(c[:, 1], -1) - np.roll(c[:, 0], -1) * c[:, 1])
+    scale = np.ptp(c, axis=0).max() ** 2
+    if not area > 1e-12 * scale or np.any(turns < -1e-12 * scale):
+        raise ValueError("corners must make a convex quadrilateral of positive area, in the order "
+                         "leading-edge root, trailing-edge root, trailing-edge tip, leading-edge tip "
+                         "(counter-clockwise seen from +z, the tip at larger y)")
+    if not (c[1, 0] - c[0, 0] > 0 and c[2, 0] - c[3, 0] >= 0):
+        raise ValueError("the chords (leading edge to trailing edge, at the root and the tip) must "
+                         "point toward +x, and the root chord must not vanish")
+    T, S = np.meshgrid(spacing(nc, chordwise), spacing(ns, spanwise))     # (ns+1, nc+1)
+    xy = ((1 - S)[..., None] * ((1 - T)[..., None] * c[0] + T[..., None] * c[1])
+          + S[..., None] * ((1 - T)[..., None] * c[3] + T[..., None] * c[2]))
+    nodes = np.concatenate([xy, np.zeros(T.shape + (1,))], axis=-1).reshape(-1, 3)
+    return Mesh(nodes, nc, ns, _edge_sets(nc, ns, {}))

@@ -1,0 +1,290 @@
+"""memwing's Python API: run a case through the FMUs and get its result as arrays.
+
+    import memwing
+    result = memwing.run("examples/cases/sail.toml", mesh=(16, 16), alpha_deg=15)
+    result.CL, result.positions, result.dp, result.history
+    result.write("results/my-sail")          # the files `memwing run` writes
+
+Every option is resolved once, here: the case (a :class:`memwing.cases.Case`, a case file
+or a paper case's name, with its overrides), then the master's settings (the file's
+``[solver]`` table, then keyword options), then the FMU parameters, derived from the case
+by :func:`fmu_parameters` for whichever FMUs are loaded.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from memwing import cases, loads
+from memwing.membrane import check_tangent_reuse
+
+from . import report
+from .fmu import LoadedFMU, build_or_reuse
+from .velocity_stepping import Settings, run as velocity_stepping
+
+# options that set the structure FMU's parameters, not the master's Settings
+STRUCTURE_OPTIONS = {"newton_relaxation": "relaxation", "tangent_reuse": "tangent_reuse"}
+COEFFICIENTS = ("CL", "CDi", "CM_le")
+
+
+def resolve_case(case_or_file, mesh=None, overrides=None) -> tuple[cases.Case, dict]:
+    """The case and its file's ``[solver]`` table. ``case_or_file``: a Case (used as it is),
+    a case file, or a paper case's name; ``mesh``: (nc, ns); ``overrides``: dotted case-file
+    keys or short names (memwing.cases.SHORT_KEYS)."""
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    if isinstance(case_or_file, cases.Case):
+        if given or (mesh and tuple(mesh) != (case_or_file.mesh.nc, case_or_file.mesh.ns)):
+            raise ValueError("a Case carries its own mesh and parameters: change it with "
+                             "dataclasses.replace, or give a case file to override")
+        return case_or_file, {}
+    dotted = {cases.SHORT_KEYS.get(k, k): v for k, v in given.items()}
+    if mesh:
+        nc, ns = mesh
+        dotted.update({"mesh.nc": nc, "mesh.ns": ns})
+    return cases.load(case_or_file, dotted)
+
+
+@dataclass(frozen=True)
+class Options:
+    """The master's settings and the structure FMU parameters that options set."""
+
+    settings: Settings
+    structure: dict
+
+
+def resolve_options(solver: dict | None = None, **given) -> Options:
+    """The file's ``[solver]`` table, overridden by ``given`` (``None`` keeps a value), checked.
+    Keys: the fields of :class:`Settings` and ``newton_relaxation`` (the structure's Newton
+    factor in the explicit phase, Eq. 2c, and its ``relaxation``), ``tangent_reuse``."""
+    merged = {**{k: v for k, v in (solver or {}).items() if v is not None},
+              **{k: v for k, v in given.items() if v is not None}}
+    known = {f.name for f in fields(Settings)} | set(STRUCTURE_OPTIONS)
+    unknown = sorted(set(merged) - known)
+    if unknown:
+        raise ValueError(f"unknown option {unknown[0]!r}; known: {', '.join(sorted(known))}")
+    w = merged.pop("newton_relaxation", None)
+    if w is not None:
+        if not (isinstance(w, (int, float)) and math.isfinite(w) and 0.0 < w <= 1.0):
+            raise ValueError(f"newton_relaxation must lie in (0, 1], got {w!r}")
+        merged["explicit_newton_relaxation"] = w
+    reuse = merged.pop("tangent_reuse", None)
+    if reuse is not None:
+        check_tangent_reuse(reuse)
+    settings = Settings(**merged)
+    settings.check()
+    structure = {"relaxation": w, "tangent_reuse": reuse}
+    return Options(settings, {k: v for k, v in structure.items() if v is not None})
+
+
+def fmu_parameters(case: cases.Case, model: str) -> dict:
+    """The parameters that make an FMU of ``model`` compute ``case``: the structure's
+    material, and for an aero model the flow and reference values of the contract (a
+    third-party aero model is treated as VortexLattice is)."""
+    if model == "MembraneStructure":
+        return {"E": case.E, "nu": case.nu, "thickness": case.thickness,
+                "prestrain": case.prestrain, "pretension": case.pretension}
+    if model == "UniformPressure":
+        return {"p": case.q, "V_ref": case.V_final}
+    return {"alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref}
+
+
+def open_fmu(path, case, model=None, extra=None, notes=None) -> LoadedFMU:
+    """Load and initialize the FMU at ``path`` with the parameters of ``case`` it has;
+    the ones it lacks are named in ``notes``."""
+    fmu = LoadedFMU(path)
+    wanted = {**fmu_parameters(case, model or fmu.model_name), **(extra or {})}
+    lacking = [k for k in wanted if k not in fmu.variables]
+    if lacking and notes is not None:
+        notes.append(f"the {fmu.model_name} FMU has no parameter {', '.join(lacking)}: "
+                     "its own value(s) were used")
+    try:
+        return fmu.initialize(parameters={k: v for k, v in wanted.items() if k in fmu.variables})
+    except BaseException:
+        fmu.close()
+        raise
+
+
+@dataclass
+class Result:
+    """A run's outcome: the converged (or last) shape and the aero model's own pressures
+    and coefficients, with the convergence path."""
+
+    case: cases.Case
+    converged: bool
+    positions: np.ndarray               # (Nn, 3) m, node positions
+    dp: np.ndarray                      # (Np,) Pa, the aero FMU's panel pressure jumps
+    coefficients: dict                  # the aero FMU's CL, CDi, CM_le (those it has)
+    aero_model: str                     # model name of the aero FMU
+    history: list = field(default_factory=list)
+    n_explicit_steps: int = 0
+    n_implicit_iterations: int = 0
+    rollbacks: int = 0
+    time_split_s: dict = field(default_factory=dict)   # build_and_load, solve, reports (s)
+    solve_split_s: dict = field(default_factory=dict)  # aerodynamics, structure, exchange (s)
+    notes: list = field(default_factory=list)
+    options: Options | None = None
+
+    CL = property(lambda self: self.coefficients.get("CL"))
+    CDi = property(lambda self: self.coefficients.get("CDi"))
+    CM_le = property(lambda self: self.coefficients.get("CM_le"))
+
+    @property
+    def displacement(self) -> np.ndarray:
+        return self.positions - self.case.mesh.nodes
+
+    @cached_property
+    def gauss(self):
+        """Stresses and wrinkle states at the Gauss points (membrane analyses only)."""
+        if self.case.analysis == "rigid":
+            return None
+        membrane = self.case.membrane()
+        membrane.u = self.displacement
+        return membrane.gauss_state()
+
+    def spanwise(self) -> dict:
+        """The spanwise load distribution from the aero model's pressures (memwing.loads)."""
+        c = self.case
+        return loads.spanwise(self.positions, c.mesh.nc, c.mesh.ns, self.dp, c.alpha, c.q, c.c_ref)
+
+    def summary(self) -> dict:
+        """What results.json holds (docs/usage.md lists every key)."""
+        c, last = self.case, (self.history[-1] if self.history else {})
+        data = {
+            "case": c.name, "analysis": c.analysis, "mesh": f"{c.mesh.nc}x{c.mesh.ns}",
+            "aero_model": self.aero_model, "Pi1": c.Pi1, "Pi2": c.Pi2, "alpha_deg": c.alpha_deg, "nu": c.nu,
+            **{k: self.coefficients.get(k) for k in COEFFICIENTS},
+            "converged": self.converged, "n_explicit_steps": self.n_explicit_steps,
+            "n_implicit_iterations": self.n_implicit_iterations,
+            "residual_history": [row["R_U"] for row in self.history if not row["event"]],
+            **{k: last.get(k) for k in ("n_taut", "n_wrinkled", "n_slack")},
+            "wall_time_s": sum(self.time_split_s.values()), "time_split_s": self.time_split_s,
+            "solve_split_s": self.solve_split_s,
+            "V_final": c.V_final, "q": c.q, "S_ref": c.S_ref, "c_ref": c.c_ref, "span": c.span,
+            "E": c.E, "thickness": c.thickness, "rho": c.rho, "pretension": c.pretension,
+            "boundary_conditions": c.notes, "supports": c.constraints, "rollbacks": self.rollbacks,
+            "notes": self.notes, "max_camber_z_over_c": float(np.abs(self.displacement[:, 2]).max() / c.c_ref),
+        }
+        if self.options is not None:
+            s = self.options.settings
+            data["acceleration"] = {"method": s.acceleration, "omega": s.omega}
+            data["structure_options"] = self.options.structure
+        if c.analysis == "uniform-pressure":
+            centre = int(c.mesh.node(c.mesh.nc // 2, c.mesh.ns // 2))
+            data["w_centre_over_c"] = float(self.displacement[centre, 2] / c.c_ref)
+            data["k"] = data["w_centre_over_c"] * c.Pi1       # w/c = k / Pi1 (Fig. 4a)
+        return data
+
+    def write(self, out) -> Path:
+        """Write the result files into the folder ``out`` as one set (report.ResultSet)."""
+        results = report.ResultSet(out)
+        try:
+            self.write_files(results.path)
+            results.publish()
+        except BaseException:
+            results.discard()
+            raise
+        return Path(out)
+
+    def write_files(self, folder: Path) -> None:
+        """The files of docs/usage.md into ``folder``: results.json, loads.csv, shape.vtu and,
+        as the analysis has them, history.csv, spanwise.csv and the figures."""
+        t0 = time.perf_counter()
+        c, folder = self.case, Path(folder)
+        title = (f"{c.name}, {c.mesh.nc}x{c.mesh.ns}, Pi1 = {c.Pi1:g}, alpha = {c.alpha_deg:g} deg, "
+                 f"nu = {c.nu:g}" + (f", {self.aero_model}" if self.aero_model not in ("VortexLattice", "UniformPressure") else ""))
+        report.write_loads(folder / "loads.csv", c, self.positions, self.dp)
+        if self.gauss is not None:
+            report.write_vtu(folder / "shape.vtu", c, self.positions, self.gauss, self.dp)
+        if self.history:
+            report.write_history(folder / "history.csv", self.history)
+            report.figure_convergence(folder / "convergence.png", self.history, "convergence path: " + title)
+        if c.analysis != "uniform-pressure":
+            span = self.spanwise()
+            report.write_csv(folder / "spanwise.csv", list(span), np.column_stack(list(span.values())).tolist())
+            stations = (0.1, 0.3, 0.5, 0.7, 0.9)
+            report.figure_chordwise(folder / "chordwise_loading.png", c, self.positions, self.dp, stations,
+                                    "chordwise loading: " + title)
+        if self.gauss is not None:
+            report.figure_stresses(folder / "stresses.png", c, self.gauss, "principal stresses: " + title)
+            report.figure_shape(folder / "shape.png", c, self.positions, "equilibrium shape: " + title)
+            if c.analysis == "aeroelastic":
+                report.figure_sections(folder / "sections.png", c, self.positions, (0.1, 0.3, 0.5, 0.7, 0.9),
+                                       "cross sections: " + title)
+        self.time_split_s["reports"] = time.perf_counter() - t0
+        report.write_json(folder / "results.json", self.summary())
+
+
+def run(case_or_file, mesh=None, aero=None, *, overrides=None, fmu_dir=None, progress=None,
+        **options) -> Result:
+    """Run a case through the FMUs: velocity stepping of the MembraneStructure FMU coupled
+    with the aero FMU (memwing's VortexLattice, UniformPressure for the pressure-loaded
+    membrane, or the FMU file ``aero``), or the aero FMU alone for a rigid analysis.
+
+    ``case_or_file``, ``mesh``, ``overrides``: as :func:`resolve_case`; ``options``: the
+    master's settings (:func:`resolve_options`); ``fmu_dir``: the FMU cache (default
+    ``~/.cache/memwing/fmus``); ``progress(row)``: called after every exchange.
+    Raises ValueError for bad input, CouplingError when the coupled solve fails.
+    """
+    case, solver = resolve_case(case_or_file, mesh, overrides)
+    return run_case(case, resolve_options(solver, **options), aero, fmu_dir, progress)
+
+
+def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progress=None) -> Result:
+    """:func:`run` with the case and options resolved."""
+    t0 = time.perf_counter()
+    if aero is not None and case.analysis == "uniform-pressure":
+        raise ValueError("a uniform-pressure analysis has no aero model to swap")
+    paths = build_or_reuse(case, fmu_dir)
+    aero_path = Path(aero) if aero is not None else paths[case.aero]
+    if not aero_path.is_file():
+        raise ValueError(f"no aero FMU at {aero_path}")
+    notes, split = [], {}
+    if case.analysis == "rigid":
+        fmu = open_fmu(aero_path, case, "VortexLattice", notes=notes)
+        split["build_and_load"] = time.perf_counter() - t0
+        try:
+            for axis, values in zip("xyz", case.mesh.nodes.T):
+                fmu.set(axis, values)
+            fmu.set("V_inf", case.V_final)
+            fmu.step(0.0, 1.0)
+            dp = fmu.get("dp")
+            coefficients = {k: fmu.get(k) for k in COEFFICIENTS if k in fmu.variables}
+            name = fmu.model_name
+        finally:
+            fmu.close()
+        split["solve"] = time.perf_counter() - t0 - split["build_and_load"]
+        result = Result(case, True, case.mesh.nodes.copy(), dp, coefficients, name,
+                        time_split_s=split, notes=notes, options=options)
+    else:
+        structure = open_fmu(paths["MembraneStructure"], case, extra=options.structure)
+        try:
+            fmu = open_fmu(aero_path, case, None if aero is not None else case.aero, notes=notes)
+        except BaseException:
+            structure.close()
+            raise
+        split["build_and_load"] = time.perf_counter() - t0
+        try:
+            coupled = velocity_stepping(structure, fmu, case.V_final, options.settings, progress)
+            name = fmu.model_name
+        finally:
+            structure.close()
+            fmu.close()
+        t = coupled.timings
+        split["solve"] = time.perf_counter() - t0 - split["build_and_load"]
+        coefficients = {k: v for k, v in coupled.coefficients.items() if k in COEFFICIENTS}
+        result = Result(case, coupled.converged, coupled.positions, coupled.dp, coefficients, name,
+                        coupled.history, coupled.n_explicit_steps, coupled.n_implicit_iterations,
+                        coupled.rollbacks, split, {"aerodynamics": t.aerodynamics, "structure": t.structure,
+                                                   "exchange": t.exchange}, notes + coupled.notes, options)
+    lacking = [k for k in COEFFICIENTS if k not in result.coefficients and case.analysis != "uniform-pressure"]
+    if lacking:
+        result.notes.append(f"the {result.aero_model} FMU has no output {', '.join(lacking)}: "
+                            "left out of the results (loads, spanwise and chordwise profiles come from its dp)")
+    return result
+
