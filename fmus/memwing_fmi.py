@@ -13,6 +13,8 @@ package under ``memwing_lib/`` and the build's ``memwing_case.json``. It provide
   fmi2Fatal in pythonfmu's C wrapper);
 * :class:`AeroSlave`, the interface every memwing aerodynamic FMU shares (node
   positions and ``V_inf`` in, panel pressures out, the ``ramp_time`` velocity ramp).
+* :func:`release_guard_at_exit`, which lets a non-Python host exit cleanly despite
+  pythonfmu 0.7's interpreter guard.
 
 All memwing FMUs of one build carry identical copies of this module; when several are
 loaded into one interpreter the first copy imported serves them all.
@@ -60,22 +62,19 @@ def started_by_fmu_binary() -> bool:
 
 
 def release_guard_at_exit(resources) -> List[str]:
-    """In a non-Python host on Linux, make exit release the interpreter guard of the FMU
-    binaries under ``resources/..`` before the C++ runtime destroys it; returns the binaries
-    newly registered.
+    """In a non-Python host on Linux, release the interpreter guard of the FMU binaries
+    under ``resources/..`` at exit, before the C++ runtime destroys it; returns the binaries
+    newly registered. Never raises.
 
-    pythonfmu 0.7's binary holds its interpreter guard (``PyState``, whose thread started
-    Python and finalizes it) in a static ``std::shared_ptr``. At exit the C++ runtime
-    destroys that pointer, then the library's ELF destructor calls
-    ``finalizePythonInterpreter``, which assigns ``nullptr`` to the destroyed pointer and
-    releases its control block a second time: a write into freed memory, or, with an
-    instance still alive, ``Py_Finalize`` after libpython's and numpy's own destructors
-    (glibc then aborts the exit). Registering the binary's own ``finalizePythonInterpreter``
-    with libc's ``__cxa_atexit`` (what ``atexit`` does; a raw C function pointer, no Python
-    callback: it must run without the GIL) makes it run before that static destructor,
-    which was registered when the binary was loaded: the pointer is then null for both
-    later paths. The binary is pinned (``RTLD_NODELETE``) so the handler stays mapped even
-    if the host unloads it. Never raises."""
+    pythonfmu 0.7's binary holds its guard in a static ``std::shared_ptr``; at exit the
+    runtime destroys it and the binary's ELF destructor then calls
+    ``finalizePythonInterpreter``, which releases the destroyed pointer's control block a
+    second time (docs/fmus.md, "Exiting a process that loaded them"). The binary's own
+    ``finalizePythonInterpreter``, registered here with libc's ``__cxa_atexit`` (a raw C
+    function pointer: a Python callback would hold the GIL that ``Py_Finalize`` needs), runs
+    before that destructor, which was registered when the binary was loaded, and leaves it
+    a null pointer. The binary is pinned (``RTLD_NODELETE``) so that the handler stays
+    mapped whatever the host unloads."""
     if not sys.platform.startswith("linux") or not resources or not started_by_fmu_binary():
         return []
     import ctypes
