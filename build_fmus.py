@@ -165,8 +165,6 @@ def system_structure(nc: int, ns: int, aero: str = "VortexLattice", structure_pa
                      structure_source="resources/MembraneStructure.fmu", aero_source=None) -> str:
     """SystemStructure.ssd text coupling the structure (instance ``structure``) with an
     aerodynamic FMU (instance ``aero``): positions structure -> aero, dp aero -> structure."""
-    if aero not in AERO_MODELS:
-        raise ValueError(f"aero must be one of {AERO_MODELS}, got {aero!r}")
     aero_source = aero_source or f"resources/{aero}.fmu"
     n_nodes, n_panels = (nc + 1) * (ns + 1), nc * ns
     xyz = [f"{a}[{k}]" for a in "xyz" for k in range(1, n_nodes + 1)]
@@ -196,7 +194,9 @@ def system_structure(nc: int, ns: int, aero: str = "VortexLattice", structure_pa
 
 def write_ssp(fmus: dict, nc: int, ns: int, aero: str = "VortexLattice", path=None,
               structure_parameters=None, aero_parameters=None, stop_time=None) -> Path:
-    """Write ``<aero>.ssp`` (a zip of SystemStructure.ssd and the two FMUs) next to the FMUs."""
+    """Write ``<aero>.ssp`` (a zip of SystemStructure.ssd and the two FMUs) next to the FMUs.
+    ``fmus`` maps model names to FMU files: MembraneStructure and the aero model ``aero``
+    (memwing's own, or any FMU that honours the aero contract, docs/fmus.md)."""
     path = Path(path) if path is not None else Path(fmus[aero]).parent / f"{aero}.ssp"
     ssd = system_structure(nc, ns, aero, structure_parameters, aero_parameters, stop_time)
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
@@ -226,12 +226,18 @@ def main(argv=None) -> int:
                         help="factor on the structure's Newton increments in the SSP files "
                              "(--relaxation is its deprecated name)")
     parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment")
+    parser.add_argument("--aero-fmu", type=Path, default=None, metavar="PATH",
+                        help="with --ssp: couple MembraneStructure with this aero FMU (any FMU "
+                             "that honours the contract of docs/fmus.md) in MODEL.ssp")
     parser.add_argument("--aero-script", type=Path, default=None, metavar="PATH",
                         help="build only this aerodynamic slave script (an AeroSlave subclass, "
                              "docs/aero_models.md) with memwing's plumbing, instead of memwing's FMUs")
     args = parser.parse_args(argv)
     if args.aero_script and args.ssp:
-        parser.error("--ssp writes the systems of memwing's own FMUs; it does not take --aero-script")
+        parser.error("--ssp writes the systems of memwing's own FMUs; it does not take --aero-script "
+                     "(build the script first, then give its FMU with --ssp --aero-fmu)")
+    if args.aero_fmu and not args.ssp:
+        parser.error("--aero-fmu is the aero model of the SSP file: give --ssp too")
     from memwing import cases
 
     overrides = dict(args.overrides)
@@ -253,14 +259,47 @@ def main(argv=None) -> int:
     for name, path in fmus.items():
         print(f"{name}: {path}")
     if args.ssp:
-        for aero in AERO_MODELS:
-            aero_parameters = {"ramp_time": args.ramp_steps}
-            if aero == "UniformPressure":
-                aero_parameters["V_ref"] = case.V_final
-            ssp = write_ssp(fmus, nc, ns, aero, structure_parameters={"relaxation": args.newton_relaxation},
+        aeros = {name: {"ramp_time": args.ramp_steps, **({"V_ref": case.V_final} if name == "UniformPressure" else {})}
+                 for name in AERO_MODELS}
+        if args.aero_fmu:
+            try:
+                name, parameters = _foreign_aero(args.aero_fmu, case, nc, ns, args.ramp_steps)
+            except ValueError as exc:
+                print(f"build_fmus: {exc}", file=sys.stderr)
+                return 2
+            if "ramp_time" not in parameters:
+                print(f"build_fmus: {name} has no ramp_time: a master that knows nothing of velocity "
+                      "stepping will apply the full speed at once", file=sys.stderr)
+            fmus[name] = args.aero_fmu
+            aeros = {name: parameters}
+        for aero, aero_parameters in aeros.items():
+            ssp = write_ssp(fmus, nc, ns, aero, path=Path(fmus["MembraneStructure"]).parent / f"{aero}.ssp",
+                            structure_parameters={"relaxation": args.newton_relaxation},
                             aero_parameters=aero_parameters, stop_time=args.stop_time)
             print(f"SSP {aero}: {ssp}")
     return 0
+
+
+def _foreign_aero(path: Path, case, nc: int, ns: int, ramp_steps: float) -> tuple[str, dict]:
+    """The model name of the aero FMU at ``path`` and the case's parameters it has (and
+    ramp_time = ramp_steps if it has one); ValueError if it is no FMU or is built for
+    another lattice."""
+    from fmpy import read_model_description
+
+    from memwing.cases import fmu_parameters
+
+    try:
+        description = read_model_description(str(path))
+    except Exception as exc:
+        raise ValueError(f"--aero-fmu {path}: not a readable FMU ({type(exc).__name__}: {exc})") from None
+    variables = {v.name: v for v in description.modelVariables}
+    lattice = tuple(int(variables[k].start) if k in variables else None for k in ("nc", "ns"))
+    if lattice != (nc, ns):
+        raise ValueError(f"--aero-fmu {path}: built for the lattice nc, ns = {lattice}, not {nc}x{ns}")
+    parameters = {k: v for k, v in fmu_parameters(case, description.modelName).items() if k in variables}
+    if "ramp_time" in variables:
+        parameters["ramp_time"] = ramp_steps
+    return description.modelName, parameters
 
 
 if __name__ == "__main__":

@@ -497,7 +497,7 @@ class BufferedSlave(Fmi2Slave):
 
 
 class AeroSlave(BufferedSlave):
-    """The interface of every memwing aerodynamic FMU (DESIGN.md section 2).
+    """The interface of every memwing aerodynamic FMU (docs/fmus.md, "A third-party aerodynamic FMU").
 
     Inputs x, y, z (node positions) and V_inf; output dp (panel pressure jumps);
     parameter ramp_time: when > 0 the speed used in a step ending at pseudo-time t is

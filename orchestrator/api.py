@@ -8,7 +8,7 @@
 Every option is resolved once, here: the case (a :class:`memwing.cases.Case`, a case file
 or a paper case's name, with its overrides), then the master's settings (the file's
 ``[solver]`` table, then keyword options), then the FMU parameters, derived from the case
-by :func:`fmu_parameters` for whichever FMUs are loaded.
+by :func:`memwing.cases.fmu_parameters` for whichever FMUs are loaded.
 """
 
 from __future__ import annotations
@@ -82,23 +82,15 @@ def resolve_options(solver: dict | None = None, **given) -> Options:
     return Options(settings, {k: v for k, v in structure.items() if v is not None})
 
 
-def fmu_parameters(case: cases.Case, model: str) -> dict:
-    """The parameters that make an FMU of ``model`` compute ``case``: the structure's
-    material, and for an aero model the flow and reference values of the contract (a
-    third-party aero model is treated as VortexLattice is)."""
-    if model == "MembraneStructure":
-        return {"E": case.E, "nu": case.nu, "thickness": case.thickness,
-                "prestrain": case.prestrain, "pretension": case.pretension}
-    if model == "UniformPressure":
-        return {"p": case.q, "V_ref": case.V_final}
-    return {"alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref}
-
-
 def open_fmu(path, case, model=None, extra=None, notes=None) -> LoadedFMU:
     """Load and initialize the FMU at ``path`` with the parameters of ``case`` it has;
     the ones it lacks are named in ``notes``."""
     fmu = LoadedFMU(path)
-    wanted = {**fmu_parameters(case, model or fmu.model_name), **(extra or {})}
+    unknown = sorted(set(extra or {}) - set(fmu.variables))
+    if unknown:
+        fmu.close()
+        raise ValueError(f"the {fmu.model_name} FMU at {path} has no variable {', '.join(unknown)}")
+    wanted = {**cases.fmu_parameters(case, model or fmu.model_name), **(extra or {})}
     lacking = [k for k in wanted if k not in fmu.variables]
     if lacking and notes is not None:
         notes.append(f"the {fmu.model_name} FMU has no parameter {', '.join(lacking)}: "
@@ -220,22 +212,24 @@ class Result:
         report.write_json(folder / "results.json", self.summary())
 
 
-def run(case_or_file, mesh=None, aero=None, *, overrides=None, fmu_dir=None, progress=None,
-        **options) -> Result:
+def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=None, fmu_dir=None,
+        progress=None, **options) -> Result:
     """Run a case through the FMUs: velocity stepping of the MembraneStructure FMU coupled
     with the aero FMU (memwing's VortexLattice, UniformPressure for the pressure-loaded
     membrane, or the FMU file ``aero``), or the aero FMU alone for a rigid analysis.
 
     ``case_or_file``, ``mesh``, ``overrides``: as :func:`resolve_case`; ``options``: the
-    master's settings (:func:`resolve_options`); ``fmu_dir``: the FMU cache (default
-    ``~/.cache/memwing/fmus``); ``progress(row)``: called after every exchange.
+    master's settings (:func:`resolve_options`); ``aero_parameters``: more parameters of
+    the aero FMU by name (e.g. a model option of its own); ``fmu_dir``: the FMU cache
+    (default ``~/.cache/memwing/fmus``); ``progress(row)``: called after every exchange.
     Raises ValueError for bad input, CouplingError when the coupled solve fails.
     """
     case, solver = resolve_case(case_or_file, mesh, overrides)
-    return run_case(case, resolve_options(solver, **options), aero, fmu_dir, progress)
+    return run_case(case, resolve_options(solver, **options), aero, fmu_dir, progress, aero_parameters)
 
 
-def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progress=None) -> Result:
+def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progress=None,
+             aero_parameters=None) -> Result:
     """:func:`run` with the case and options resolved."""
     t0 = time.perf_counter()
     if aero is not None and case.analysis == "uniform-pressure":
@@ -246,7 +240,7 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
         raise ValueError(f"no aero FMU at {aero_path}")
     notes, split = [], {}
     if case.analysis == "rigid":
-        fmu = open_fmu(aero_path, case, "VortexLattice", notes=notes)
+        fmu = open_fmu(aero_path, case, "VortexLattice", aero_parameters, notes)
         split["build_and_load"] = time.perf_counter() - t0
         try:
             for axis, values in zip("xyz", case.mesh.nodes.T):
@@ -264,7 +258,7 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
     else:
         structure = open_fmu(paths["MembraneStructure"], case, extra=options.structure)
         try:
-            fmu = open_fmu(aero_path, case, None if aero is not None else case.aero, notes=notes)
+            fmu = open_fmu(aero_path, case, None if aero is not None else case.aero, aero_parameters, notes)
         except BaseException:
             structure.close()
             raise

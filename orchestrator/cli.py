@@ -64,6 +64,17 @@ class Progress:
             self.stream.write("\n")
 
 
+def parse_parameter(text: str) -> tuple[str, float]:
+    """NAME=NUMBER of --aero-set."""
+    name, sep, value = text.partition("=")
+    try:
+        if sep and name.strip():
+            return name.strip(), float(value)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"an FMU parameter must look like NAME=NUMBER, got {text!r}")
+
+
 def solver_options(args) -> dict:
     """The master's options given on the command line (None: the file's or the default)."""
     return dict(n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
@@ -82,14 +93,15 @@ def coupled(case, options, args, label):
     """One run of ``case`` through the FMUs with a progress line: an api.Result."""
     progress = Progress(label, case.V_final)
     try:
-        return api.run_case(case, options, args.aero, args.fmu_dir, progress)
+        return api.run_case(case, options, args.aero, args.fmu_dir, progress, dict(args.aero_set))
     finally:
         progress.close()
 
 
 def run_single(case, options, args, out: Path) -> dict:
     """One case: its result files and results.json."""
-    result = (api.run_case(case, options, args.aero, args.fmu_dir) if case.analysis == "rigid"
+    result = (api.run_case(case, options, args.aero, args.fmu_dir, None, dict(args.aero_set))
+              if case.analysis == "rigid"
               else coupled(case, options, args, case.name))
     result.write_files(out)
     return result.summary()
@@ -125,7 +137,7 @@ def run_elliptic(case, options, args, out: Path) -> dict:
     for A in ELLIPTIC_ASPECT_RATIOS:
         c = api.resolve_case("elliptic", (case.mesh.nc, case.mesh.ns),
                              {**case_overrides(args), "planform.aspect_ratio": A})[0]
-        result = api.run_case(c, options, args.aero, args.fmu_dir)
+        result = api.run_case(c, options, args.aero, args.fmu_dir, None, dict(args.aero_set))
         helmbold = float(vortex_lattice.helmbold_lift_slope(A))
         sweep.append({"aspect_ratio": A, "CL": result.CL, "CDi": result.CDi, "CM_le": result.CM_le,
                       "CL_alpha": result.CL / c.alpha, "CL_alpha_helmbold": helmbold,
@@ -187,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
     r.add_argument("--aero", type=Path, help="an aero FMU to couple instead of memwing's VortexLattice "
                    "(docs/aero_models.md); every report then comes from its outputs")
+    r.add_argument("--aero-set", type=parse_parameter, action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter of the aero FMU by name (a number), e.g. a model option "
+                        "of its own; repeatable")
     r.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                    metavar="KEY=VALUE", help="set a case-file key, e.g. flow.alpha_deg=10, "
                    "material.E=2e9, or a short name (alpha_deg=10); repeatable")

@@ -7,7 +7,7 @@ from memwing import mesh, nondim, wrinkle
 from memwing import membrane as mb
 
 E, D = 1.0e6, 1.0e-3
-K_REF = 0.287  # w/c * Pi1 at nu = 0.3, shared/reference/README.md
+K_REF = 0.287  # w/c * Pi1 at nu = 0.3: the reference value of the clamped square (docs/usage.md)
 
 
 def clamped_square(n, nu=0.3, **options):

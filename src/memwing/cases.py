@@ -136,6 +136,18 @@ def load(source, overrides: dict | None = None) -> tuple[Case, dict]:
     return Case(**arguments), solver
 
 
+def fmu_parameters(case: Case, model: str) -> dict:
+    """The parameters that make an FMU of ``model`` compute ``case``: the structure's
+    material, and for an aero model the flow and reference values of the contract (a
+    third-party aero model is treated as VortexLattice is)."""
+    if model == "MembraneStructure":
+        return {"E": case.E, "nu": case.nu, "thickness": case.thickness,
+                "prestrain": case.prestrain, "pretension": case.pretension}
+    if model == "UniformPressure":
+        return {"p": case.q, "V_ref": case.V_final}
+    return {"alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref}
+
+
 PAPER_CASES_NAMES = ("square", "elliptic", "rectangular", "sail")
 # keyword of get() -> dotted key of the case file
 SHORT_KEYS = {"nc": "mesh.nc", "ns": "mesh.ns", "chordwise": "mesh.chordwise",

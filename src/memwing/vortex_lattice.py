@@ -15,7 +15,7 @@ Panel (i, j) carries one horseshoe of circulation gamma[p]:
   the trailing panel edge, normal n = (x(i+1,j+1) - x(i,j)) x (x(i,j+1) - x(i+1,j)),
   normalized (+z for a flat wing in the x-y plane).
 
-Sign conventions (DESIGN.md Sec. 2): free stream V_inf (cos alpha, 0, sin alpha); gamma > 0
+Sign conventions (docs/fmus.md, "Variables"): free stream V_inf (cos alpha, 0, sin alpha); gamma > 0
 and dp = p_lower - p_upper > 0 push along +n; lift is the force along (-sin alpha, 0, cos alpha),
 drag along the free stream; CM_le is the moment about the +y axis through ``moment_point``,
 positive nose-up (lift aft of that point gives CM_le < 0; a flat plate has CM_le = -CL/4).
