@@ -406,3 +406,36 @@ def test_fmu_bad_pretension_fails_initialization(structure_fmu):
             S.step(0.0, 1.0)
     finally:
         S.close()
+
+
+@pytest.mark.slow
+def test_wing_lift_tends_to_the_flat_plates_as_pi2_grows(tmp_path):
+    """The rectangular wing with its perimeter held (so the supports carry the prestress),
+    through the FMUs at fixed Pi1: the membrane's camber, and with it the excess of CL over
+    the rigid flat plate's, falls monotonically as Pi2 grows, as 1/Pi2 once the pretension
+    dominates (the camber of a tensioned membrane is w ~ p / T). Measured on 6 x 6:
+    CL - CL_flat = 0.0557, 0.0396, 0.00602, 0.000591 at Pi2 = 0, 1, 10, 100."""
+    from dataclasses import replace
+
+    import memwing
+    from orchestrator import cli
+
+    held = {"supports.perimeter": "xyz"}
+    flat = memwing.run(replace(cases.get("rectangular", nc=6, ns=6), analysis="rigid"), fmu_dir=tmp_path).CL
+    excess = []
+    for Pi2 in (0.0, 1.0, 10.0, 100.0):
+        r = memwing.run("rectangular", mesh=(6, 6), overrides={**held, "material.Pi2": Pi2}, fmu_dir=tmp_path)
+        assert r.converged and r.case.Pi2 == pytest.approx(Pi2, rel=1e-12, abs=1e-15)
+        excess.append(r.CL - flat)
+    assert all(a > b > 0 for a, b in zip(excess, excess[1:])), excess
+    assert excess[2] * 10 == pytest.approx(excess[3] * 100, rel=0.05)
+    assert excess[3] < 1e-3 * flat
+    # the command's --Pi2 is the same parameter
+    out = tmp_path / "cli"
+    assert cli.main(["run", "rectangular", "--mesh", "6x6", "--Pi2", "10", "--set", "supports.perimeter=xyz",
+                     "--out", str(out), "--fmu-dir", str(tmp_path)]) == 0
+    import json
+
+    data = json.loads((out / "results.json").read_text())
+    assert data["Pi2"] == pytest.approx(10.0, rel=1e-12)
+    assert data["CL"] - flat == pytest.approx(excess[2], rel=1e-10)
