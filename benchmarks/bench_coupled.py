@@ -18,7 +18,8 @@ from threadpoolctl import threadpool_limits
 
 from memwing import cases
 from orchestrator.cli import parse_mesh
-from orchestrator.fmu import build_or_reuse, load
+from orchestrator.api import open_fmu
+from orchestrator.fmu import build_or_reuse
 from orchestrator.velocity_stepping import Settings, run
 
 
@@ -52,9 +53,8 @@ def main():
     t0 = time.perf_counter()
     paths = build_or_reuse(case, root)
     t_build = time.perf_counter() - t0
-    structure = load(paths["MembraneStructure"])
-    aero = load(paths[case.aero], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref}
-                if case.aero == "VortexLattice" else {})
+    structure = open_fmu(paths["MembraneStructure"], case)
+    aero = open_fmu(paths[case.aero], case)
     changes = dict(n_steps=args.steps, max_iterations=args.max_iterations,
                    explicit_refactor_interval=args.explicit_refactor_interval)
     settings = Settings(**{k: v for k, v in changes.items() if v is not None})

@@ -28,14 +28,15 @@ from memwing import cases, wrinkle
 from memwing.membrane import deformation_gradient, green_strain, pressure_stiffness, tangent_stiffness
 from memwing.vortex_lattice import VortexLattice
 from orchestrator.cli import parse_mesh
-from orchestrator.fmu import build_or_reuse, load
+from orchestrator.api import open_fmu
+from orchestrator.fmu import build_or_reuse
 from orchestrator.velocity_stepping import run
 
 
 def converged_state(case, fmu_dir):
     paths = build_or_reuse(case, fmu_dir)
-    structure = load(paths["MembraneStructure"], {"nu": case.nu})
-    aero = load(paths["VortexLattice"], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref})
+    structure = open_fmu(paths["MembraneStructure"], case)
+    aero = open_fmu(paths["VortexLattice"], case)
     try:
         result = run(structure, aero, case.V_final)
     finally:

@@ -8,6 +8,7 @@ import pytest
 
 from memwing import cases, membrane, vortex_lattice
 from orchestrator import cli
+from orchestrator.api import open_fmu
 from orchestrator.fmu import build_or_reuse, load
 from orchestrator.velocity_stepping import CouplingError, Settings, check_grids, newton_error, run
 
@@ -20,8 +21,8 @@ def fmu_root(tmp_path_factory):
 def coupled_run(root, name, n, settings, structure_parameters=None, **case_parameters):
     case = cases.get(name, nc=n, ns=n, **case_parameters)
     paths = build_or_reuse(case, root)
-    structure = load(paths["MembraneStructure"], {"nu": case.nu, **(structure_parameters or {})})
-    aero = load(paths["VortexLattice"], {"alpha": case.alpha, "S_ref": case.S_ref, "c_ref": case.c_ref})
+    structure = open_fmu(paths["MembraneStructure"], case, extra=structure_parameters)
+    aero = open_fmu(paths["VortexLattice"], case)
     try:
         return case, run(structure, aero, case.V_final, settings)
     finally:
