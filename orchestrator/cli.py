@@ -325,6 +325,10 @@ def main(argv=None) -> int:
         results.discard()
         raise
     print_summary(data)
+    t, solve = data.get("time_split_s") or {}, data.get("solve_split_s") or {}
+    if t:
+        print("time: " + ", ".join(f"{k.replace('_', ' ')} {v:.2f} s" for k, v in t.items())
+              + (" (solve: " + ", ".join(f"{k} {v:.2f} s" for k, v in solve.items()) + ")" if solve else ""))
     for note in data.get("notes") or ():
         print(f"note: {note}")
     print(f"results in {out}/")

@@ -1,0 +1,109 @@
+"""Whole runs at growing meshes: wall time as a whole process, its split, peak memory.
+
+    python benchmarks/bench_scale.py [--case sail] [--meshes 24x24,50x50] [--repeats 3]
+        [--lattice-panels 10000] [--fmu-dir DIR]
+
+For each mesh it runs ``memwing run CASE --mesh M`` as a separate process (once first to
+build the FMUs, then ``--repeats`` times) and prints: elements, the whole-process wall time
+(median and range), the coupled solve's time and its split (build/load, solve with its
+aerodynamics / structure / exchange, reports), the peak resident memory of the process,
+implicit iterations, CL, CDi, CM_le, and a machine yardstick (a dense 1000 x 1000 LU in this
+process, best of 5), so figures from a drifting machine can be compared by their ratio.
+``--lattice-panels N`` also times one full lattice solve on a flat N-panel rectangle
+against a bare LU + solve of a dense matrix of the same size, in the same process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+
+def yardstick() -> float:
+    a = np.random.default_rng(0).normal(size=(1000, 1000))
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        scipy.linalg.lu_factor(a)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def whole_run(case, mesh, out, fmu_dir):
+    """Wall time (s), peak RSS (bytes) and results.json of one `memwing run` process."""
+    cmd = [sys.executable, "-c", "import sys; from orchestrator.interrupt import main; sys.exit(main())",
+           "run", case, "--mesh", mesh, "--out", str(out), "--fmu-dir", str(fmu_dir)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    err = proc.stderr.read().decode()
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode not in (0, 3):
+        raise SystemExit(f"memwing run {case} --mesh {mesh} failed ({proc.returncode}): {err[-500:]}")
+    return wall, usage.ru_maxrss * 1024, json.loads((out / "results.json").read_text())
+
+
+def lattice_against_lu(n_panels: int) -> tuple[float, float]:
+    from memwing import mesh
+    from memwing.vortex_lattice import VortexLattice
+
+    n = int(round(np.sqrt(n_panels)))
+    m = mesh.rectangle(1.0, 2.0, n, n)
+    t0 = time.perf_counter()
+    VortexLattice(n, n).solve(m.nodes, 10.0, np.radians(5.0))
+    full = time.perf_counter() - t0
+    a = np.random.default_rng(1).normal(size=(n * n, n * n)) + n * n * np.eye(n * n)
+    t0 = time.perf_counter()
+    scipy.linalg.lu_solve(scipy.linalg.lu_factor(a, overwrite_a=True, check_finite=False), np.ones(n * n))
+    return full, time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--case", default="sail")
+    ap.add_argument("--meshes", default="24x24,50x50")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--lattice-panels", type=int, default=0)
+    ap.add_argument("--fmu-dir", type=Path, default=None)
+    args = ap.parse_args(argv)
+    fmu_dir = args.fmu_dir or Path(tempfile.mkdtemp(prefix="memwing-scale-"))
+    print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")
+    header = ("mesh", "elements", "wall median [s]", "range", "build+load", "solve", "aero", "structure",
+              "exchange", "reports", "peak RSS [MB]", "implicit", "CL", "CDi", "CM_le")
+    print(" | ".join(header))
+    with tempfile.TemporaryDirectory(prefix="memwing-scale-out-") as tmp:
+        for mesh in args.meshes.split(","):
+            out = Path(tmp) / mesh
+            whole_run(args.case, mesh, out, fmu_dir)            # builds the FMUs
+            runs = [whole_run(args.case, mesh, out, fmu_dir) for _ in range(args.repeats)]
+            walls = [r[0] for r in runs]
+            wall, rss, data = sorted(runs, key=lambda r: r[0])[len(runs) // 2]
+            t, s = data["time_split_s"], data["solve_split_s"]
+            nc, ns = (int(v) for v in mesh.lower().split("x"))
+            print(" | ".join([mesh, str(nc * ns), f"{statistics.median(walls):.2f}",
+                              f"{min(walls):.2f}-{max(walls):.2f}", f"{t['build_and_load']:.2f}",
+                              f"{t['solve']:.2f}", f"{s['aerodynamics']:.2f}", f"{s['structure']:.2f}",
+                              f"{s['exchange']:.2f}", f"{t['reports']:.2f}", f"{rss / 2**20:.0f}",
+                              str(data["n_implicit_iterations"]), f"{data['CL']:.6f}", f"{data['CDi']:.6f}",
+                              f"{data['CM_le']:.6f}"]))
+    if args.lattice_panels:
+        full, bare = lattice_against_lu(args.lattice_panels)
+        print(f"lattice at {args.lattice_panels} panels: full solve {full:.2f} s, bare LU + solve {bare:.2f} s, "
+              f"ratio {full / bare:.2f}")
+    print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
