@@ -25,7 +25,7 @@ import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
 from memwing import cases, wrinkle
-from memwing.membrane import deformation_gradient, green_strain, pressure_stiffness, tangent_stiffness
+from memwing.element import deformation_gradient, green_strain, pressure_stiffness, tangent_stiffness
 from memwing.vortex_lattice import VortexLattice
 from orchestrator.cli import parse_mesh
 from orchestrator.api import open_fmu

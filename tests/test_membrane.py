@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from memwing import mesh, nondim, wrinkle
+from memwing import element, mesh, nondim, wrinkle
 from memwing import membrane as mb
 
 E, D = 1.0e6, 1.0e-3
@@ -121,22 +121,22 @@ def test_pressure_stiffness_matches_finite_difference_of_load():
     M = state_with("taut", 3)
     dp = np.linspace(0.5, 2.0, M.mesh.n_panels)
     x = M._element_positions()
-    Kp = mb.pressure_stiffness(x, dp).transpose(0, 1, 3, 2, 4).reshape(-1, 12, 12)  # rows (k, i)
+    Kp = element.pressure_stiffness(x, dp).transpose(0, 1, 3, 2, 4).reshape(-1, 12, 12)  # rows (k, i)
     h = 1e-6
     for e in (0, 4):
         fd = np.zeros((12, 12))
         for c in range(12):
             dx = np.zeros((len(x), 12))
             dx[e, c] = h
-            fd[:, c] = (mb.pressure_load(x + dx.reshape(x.shape), dp)[e]
-                        - mb.pressure_load(x - dx.reshape(x.shape), dp)[e]) / (2 * h)
+            fd[:, c] = (element.pressure_load(x + dx.reshape(x.shape), dp)[e]
+                        - element.pressure_load(x - dx.reshape(x.shape), dp)[e]) / (2 * h)
         assert np.linalg.norm(Kp[e] - fd) / np.linalg.norm(fd) < 1e-8
 
 
 def test_pressure_load_sums_to_pressure_times_current_area():
     M = state_with("taut", 4)
     x = M._element_positions()
-    R = mb.pressure_load(x, np.full(len(x), 3.0)).reshape(-1, 4, 3).sum(axis=1)
+    R = element.pressure_load(x, np.full(len(x), 3.0)).reshape(-1, 4, 3).sum(axis=1)
     # a bilinear patch's vector area is (d1 x d2)/2 for its diagonals d1, d2
     area_vec = 0.5 * np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 1])
     np.testing.assert_allclose(R, 3.0 * area_vec, rtol=1e-12, atol=1e-15)
