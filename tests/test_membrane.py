@@ -68,6 +68,15 @@ def irregular_patch(n=3, seed=0):
     return m.with_nodes(nodes)
 
 
+def finite_difference_tangent(M, h=1e-6):
+    """Central differences of the internal force over every free equation: (n_eq, n_eq)."""
+    u0, Kfd = M.u.copy(), np.zeros((M.n_eq, M.n_eq))
+    for q in range(M.n_eq):
+        du = M.expand(np.eye(M.n_eq)[q]) * h
+        Kfd[:, q] = (M.internal_force(u0 + du) - M.internal_force(u0 - du)) / (2 * h)
+    return Kfd
+
+
 def state_with(regime, seed):
     """A membrane displaced so every Gauss point lies well inside one wrinkle regime."""
     m = irregular_patch(seed=seed)
@@ -95,14 +104,8 @@ def test_tangent_matches_finite_difference_of_internal_force(regime, seed):
     e1, e2, _ = wrinkle.principal(g.strain)
     margin = {"taut": e2 + 0.3 * e1, "wrinkled": -(e2 + 0.3 * e1), "slack": -e1}[regime]
     assert margin.min() > 1e-3  # far from the switching surfaces
-    K, _ = M.system(0.0)
-    K = K.toarray()
-    h = 1e-6
-    Kfd = np.zeros_like(K)
-    u0 = M.u.copy()
-    for q in range(M.n_eq):
-        du = M.expand(np.eye(M.n_eq)[q]) * h
-        Kfd[:, q] = (M.internal_force(u0 + du) - M.internal_force(u0 - du)) / (2 * h)
+    K = M.system(0.0)[0].toarray()
+    Kfd = finite_difference_tangent(M)
     if regime == "slack":
         assert np.abs(K).max() == 0.0 and np.abs(Kfd).max() < 1e-12 * E * D
     else:

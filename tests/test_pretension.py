@@ -13,6 +13,7 @@ import pytest
 
 from memwing import cases, mesh, nondim, wrinkle
 from memwing import membrane as mb
+from test_membrane import finite_difference_tangent
 
 E, D, NU = 1.0e6, 1.0e-3, 0.3
 EPS0 = 1.0e-3                        # T = E d eps0 / (1 - nu) = 1.43 N/m
@@ -112,12 +113,7 @@ def test_tangent_with_pretension_matches_finite_difference_of_internal_force(reg
     margin = {"wrinkled": -(e2 + NU * e1), "slack": -e1}.get(regime, e2 + NU * e1)
     assert margin.min() > 1e-3                          # far from the switching surfaces
     K = M.system(0.0)[0].toarray()
-    h = 1e-6
-    Kfd = np.zeros_like(K)
-    u0 = M.u.copy()
-    for q in range(M.n_eq):
-        du = M.expand(np.eye(M.n_eq)[q]) * h
-        Kfd[:, q] = (M.internal_force(u0 + du) - M.internal_force(u0 - du)) / (2 * h)
+    Kfd = finite_difference_tangent(M)
     if regime == "slack":
         assert np.abs(K).max() == 0.0 and np.abs(Kfd).max() < 1e-12 * E * D
     else:
