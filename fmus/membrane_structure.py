@@ -8,6 +8,7 @@ that device unnecessary. Outputs are the current node positions, the residual R_
 iteration and the Gauss-point counts of the wrinkle states.
 """
 
+import numpy as np
 from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
 from memwing.membrane import check_tangent_reuse
 
@@ -44,6 +45,11 @@ class MembraneStructure(BufferedSlave):
                       "within this of its (sum |u - u_f| / b, Eq. 8) and the pressures within "
                       "this relative; 0 = a new tangent every iteration",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        for axis in "xyz":
+            self.add_real(f"u_start_{axis}", self.n_nodes, 0.0, "m",
+                          f"{axis} displacement node k starts from (0: the undeformed lattice; a "
+                          "converged shape to start near equilibrium, e.g. from a coarser lattice)",
+                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed)
         self.add_real("dp", self.n_panels, 0.0, "Pa",
                       "pressure jump p_lower - p_upper on panel p = j*nc + i + 1",
                       causality=Fmi2Causality.input)
@@ -71,6 +77,11 @@ class MembraneStructure(BufferedSlave):
                                thickness=self.value("thickness"),
                                prestrain=self.value("prestrain")).membrane(
             pretension=self.value("pretension"))
+        start = np.stack([self.value(f"u_start_{axis}") for axis in "xyz"], axis=1)
+        if start.any():
+            self.model.start_from(start)
+            for c, axis in enumerate("xyz"):
+                self.put(axis, self.model.positions[:, c])
 
     def step(self, current_time, step_size):
         dp = self.value("dp")

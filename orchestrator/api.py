@@ -15,18 +15,19 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from memwing import cases, loads
+from memwing.mesh import transfer
 from memwing.membrane import check_tangent_reuse
 
 from . import report
 from .fmu import LoadedFMU, build_or_reuse
-from .velocity_stepping import Settings, run as velocity_stepping
+from .velocity_stepping import CouplingError, Settings, run as velocity_stepping
 
 # options that set the structure FMU's parameters, not the master's Settings
 STRUCTURE_OPTIONS = {"newton_relaxation": "relaxation", "tangent_reuse": "tangent_reuse"}
@@ -86,17 +87,17 @@ def open_fmu(path, case, model=None, extra=None, notes=None) -> LoadedFMU:
     """Load and initialize the FMU at ``path`` with the parameters of ``case`` it has;
     the ones it lacks are named in ``notes``."""
     fmu = LoadedFMU(path)
-    unknown = sorted(set(extra or {}) - set(fmu.variables))
+    unknown = sorted(k for k in extra or {} if not fmu.has(k))
     if unknown:
         fmu.close()
         raise ValueError(f"the {fmu.model_name} FMU at {path} has no variable {', '.join(unknown)}")
     wanted = {**cases.fmu_parameters(case, model or fmu.model_name), **(extra or {})}
-    lacking = [k for k in wanted if k not in fmu.variables]
+    lacking = [k for k in wanted if not fmu.has(k)]
     if lacking and notes is not None:
         notes.append(f"the {fmu.model_name} FMU has no parameter {', '.join(lacking)}: "
                      "its own value(s) were used")
     try:
-        return fmu.initialize(parameters={k: v for k, v in wanted.items() if k in fmu.variables})
+        return fmu.initialize(parameters={k: v for k, v in wanted.items() if fmu.has(k)})
     except BaseException:
         fmu.close()
         raise
@@ -213,7 +214,7 @@ class Result:
 
 
 def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=None, fmu_dir=None,
-        progress=None, **options) -> Result:
+        progress=None, sequence=(), start=None, **options) -> Result:
     """Run a case through the FMUs: velocity stepping of the MembraneStructure FMU coupled
     with the aero FMU (memwing's VortexLattice, UniformPressure for the pressure-loaded
     membrane, or the FMU file ``aero``), or the aero FMU alone for a rigid analysis.
@@ -222,15 +223,52 @@ def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=N
     master's settings (:func:`resolve_options`); ``aero_parameters``: more parameters of
     the aero FMU by name (e.g. a model option of its own); ``fmu_dir``: the FMU cache
     (default ``~/.cache/memwing/fmus``); ``progress(row)``: called after every exchange.
+    ``start``: a Result (of any lattice of the same planform) or displacements to start
+    from (:func:`run_case`); ``sequence``: coarser meshes (nc, ns) solved first, each
+    starting from the one before, the last giving the start of this one (mesh sequencing).
     Raises ValueError for bad input, CouplingError when the coupled solve fails.
     """
     case, solver = resolve_case(case_or_file, mesh, overrides)
-    return run_case(case, resolve_options(solver, **options), aero, fmu_dir, progress, aero_parameters)
+    options = resolve_options(solver, **options)
+    sequence = [tuple(m) for m in sequence]
+    if sequence and (aero is not None or isinstance(case_or_file, cases.Case)):
+        raise ValueError("mesh sequencing needs a case file or name (to make the coarser lattices) and "
+                         "memwing's own aero FMUs (an aero FMU file is built for one lattice)")
+    t0, levels = time.perf_counter(), []
+    for coarse in sequence:
+        start = run_case(resolve_case(case_or_file, coarse, overrides)[0], options, None, fmu_dir,
+                         progress, aero_parameters, start=start)
+        if not start.converged:
+            raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge")
+        levels.append(f"{coarse[0]}x{coarse[1]}")
+    t_levels = time.perf_counter() - t0
+    result = run_case(case, options, aero, fmu_dir, progress, aero_parameters, start=start)
+    if levels:
+        result.time_split_s = {"sequence": t_levels, **result.time_split_s}
+        result.notes.insert(0, f"mesh sequencing: solved {', '.join(levels)} first, each from the one before")
+    return result
+
+
+def start_displacement(start, case: cases.Case) -> np.ndarray:
+    """Displacements (Nn, 3) on ``case``'s lattice from ``start``: a Result (carried over
+    from its lattice by memwing.mesh.transfer when that differs) or an array."""
+    if isinstance(start, Result):
+        if start.case.mesh.nodes.shape == case.mesh.nodes.shape and np.array_equal(start.case.mesh.nodes, case.mesh.nodes):
+            return start.displacement
+        return transfer(start.case.mesh, start.displacement, case.mesh)
+    u = np.asarray(start, dtype=float)
+    if u.shape != (case.mesh.n_nodes, 3) or not np.all(np.isfinite(u)):
+        raise ValueError(f"a start shape must be finite displacements of shape ({case.mesh.n_nodes}, 3), "
+                         f"got {u.shape}")
+    return u
 
 
 def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progress=None,
-             aero_parameters=None) -> Result:
-    """:func:`run` with the case and options resolved."""
+             aero_parameters=None, start=None) -> Result:
+    """:func:`run` with the case and options resolved. With ``start`` (a Result or
+    displacements, :func:`start_displacement`) the structure starts from that shape and
+    only the implicit phase runs; if that fails, the run ramps from the undeformed lattice
+    instead and says so in ``notes``."""
     t0 = time.perf_counter()
     if aero is not None and case.analysis == "uniform-pressure":
         raise ValueError("a uniform-pressure analysis has no aero model to swap")
@@ -256,26 +294,42 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
         result = Result(case, True, case.mesh.nodes.copy(), dp, coefficients, name,
                         time_split_s=split, notes=notes, options=options)
     else:
-        structure = open_fmu(paths["MembraneStructure"], case, extra=options.structure)
-        try:
-            fmu = open_fmu(aero_path, case, None if aero is not None else case.aero, aero_parameters, notes)
-        except BaseException:
-            structure.close()
-            raise
-        split["build_and_load"] = time.perf_counter() - t0
-        try:
-            coupled = velocity_stepping(structure, fmu, case.V_final, options.settings, progress)
-            name = fmu.model_name
-        finally:
-            structure.close()
-            fmu.close()
-        t = coupled.timings
+        def coupled(u_start, settings):
+            extra = dict(options.structure)
+            if u_start is not None:
+                extra.update({f"u_start_{axis}": u_start[:, c] for c, axis in enumerate("xyz")})
+            t_load = time.perf_counter()
+            structure = open_fmu(paths["MembraneStructure"], case, extra=extra)
+            try:
+                fmu = open_fmu(aero_path, case, None if aero is not None else case.aero, aero_parameters, notes)
+            except BaseException:
+                structure.close()
+                raise
+            split["build_and_load"] = split.get("build_and_load", t_load - t0) + time.perf_counter() - t_load
+            try:
+                return velocity_stepping(structure, fmu, case.V_final, settings, progress,
+                                         undeformed=case.mesh.nodes), fmu.model_name
+            finally:
+                structure.close()
+                fmu.close()
+
+        if start is None:
+            run_result, name = coupled(None, options.settings)
+        else:
+            try:
+                run_result, name = coupled(start_displacement(start, case), replace(options.settings, ramp=False))
+                notes.append("started from a given shape: the implicit phase only")
+            except CouplingError as exc:
+                notes.append(f"the start shape led to no equilibrium ({exc}); ramped from the undeformed "
+                             "lattice instead")
+                run_result, name = coupled(None, options.settings)
+        t = run_result.timings
         split["solve"] = time.perf_counter() - t0 - split["build_and_load"]
-        coefficients = {k: v for k, v in coupled.coefficients.items() if k in COEFFICIENTS}
-        result = Result(case, coupled.converged, coupled.positions, coupled.dp, coefficients, name,
-                        coupled.history, coupled.n_explicit_steps, coupled.n_implicit_iterations,
-                        coupled.rollbacks, split, {"aerodynamics": t.aerodynamics, "structure": t.structure,
-                                                   "exchange": t.exchange}, notes + coupled.notes, options)
+        coefficients = {k: v for k, v in run_result.coefficients.items() if k in COEFFICIENTS}
+        result = Result(case, run_result.converged, run_result.positions, run_result.dp, coefficients, name,
+                        run_result.history, run_result.n_explicit_steps, run_result.n_implicit_iterations,
+                        run_result.rollbacks, split, {"aerodynamics": t.aerodynamics, "structure": t.structure,
+                                                      "exchange": t.exchange}, notes + run_result.notes, options)
     lacking = [k for k in COEFFICIENTS if k not in result.coefficients and case.analysis != "uniform-pressure"]
     if lacking:
         result.notes.append(f"the {result.aero_model} FMU has no output {', '.join(lacking)}: "

@@ -95,12 +95,17 @@ class LoadedFMU:
             return self._refs[name]
         return self._np.array([self.variables[name].valueReference], dtype=self._np.uint32)
 
+    def has(self, name) -> bool:
+        """Whether the FMU has a variable, or an array x[1..n], called ``name``."""
+        return name in self.variables or name in self._refs
+
     def initialize(self, start_time=0.0, parameters=None):
-        """setupExperiment, enterInitializationMode, set ``parameters``, exitInitializationMode."""
+        """setupExperiment, enterInitializationMode, set ``parameters`` (scalars or whole
+        arrays by name), exitInitializationMode."""
         self.fmu.setupExperiment(startTime=start_time)
         self.fmu.enterInitializationMode()
         for name, value in (parameters or {}).items():
-            if self.variables[name].type == "Integer":
+            if name in self.variables and self.variables[name].type == "Integer":
                 self.fmu.setInteger([self.variables[name].valueReference], [int(value)])
             else:
                 self.set(name, value)

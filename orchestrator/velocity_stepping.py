@@ -89,6 +89,7 @@ class Settings:
     structure_tol: float | None = None  # their estimated error bound (default tol / 10)
     explicit_refactor_interval: int = 20  # aero FMU's refactor_interval in the explicit phase, if it has one
     explicit_newton_relaxation: float | None = 0.3  # structure's relaxation (Eq. 2c) in the explicit phase, then back
+    ramp: bool = True                  # take the explicit phase; False: the structure starts near equilibrium at V_final
 
     def check(self):
         for name in ("n_steps", "max_iterations", "steps_to_grow", "structure_iterations",
@@ -417,10 +418,14 @@ def _no_equilibrium(result: StructureStep) -> str:
             "material carry pressure but have no stiffness)")
 
 
-def run(structure, aero, V_final: float, settings: Settings | None = None, progress=None) -> CouplingResult:
+def run(structure, aero, V_final: float, settings: Settings | None = None, progress=None,
+        undeformed=None) -> CouplingResult:
     """Velocity stepping of an initialized structure FMU and aero FMU to V_final.
 
     ``progress(row)`` is called after every exchange with the history row (a dict).
+    ``undeformed``: the lattice's initial node positions (default: the structure's positions
+    now), against which the answer is checked; with ``settings.ramp`` False the structure
+    starts from a shape near its equilibrium at V_final and only the implicit phase runs.
     Raises CouplingError with the history when the run fails beyond recovery.
     """
     settings = settings or Settings()
@@ -429,7 +434,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         raise ValueError(f"V_final must be positive and finite, got {V_final!r}")
     nc, ns = check_grids(structure, aero)
     exchange, recorder = Exchange(structure, aero), Recorder(progress)
-    initial = exchange.x.reshape(ns + 1, nc + 1, 3).copy()
+    initial = (exchange.x if undeformed is None else np.asarray(undeformed, dtype=float)).reshape(ns + 1, nc + 1, 3).copy()
     # The interface data are weighted by the square roots of the initial panel areas: the
     # accelerator's least squares and the interface residual then measure pressure fields
     # in the L2 norm of the surface (int dp^2 dA), i.e. by the forces they make, instead of
@@ -449,7 +454,10 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             if ramp == 0:
                 start = exchange.checkpoint()   # holds the explicit-phase parameters too
             try:
-                steps = loop.explicit(n_steps)
+                if settings.ramp:
+                    steps = loop.explicit(n_steps)
+                else:      # started near equilibrium: the pressures on that shape, at full speed
+                    steps, (exchange.dp, loop.coefficients) = 0, exchange.solve_aero(V_final)
                 if reuses:
                     aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
                 if w is not None:
@@ -457,7 +465,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
                 converged, iterations, dp = loop.implicit(steps)
                 break
             except ImplicitFailed as exc:
-                if start is None or ramp == settings.max_ramps:
+                if start is None or ramp == settings.max_ramps or not settings.ramp:
                     raise
                 # the explicit phase left the shape too far behind its load: ramp again from
                 # the start with steps half as large

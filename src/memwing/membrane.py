@@ -165,6 +165,17 @@ class Membrane:
                              f"got shape {value.shape}")
         self._u = value
 
+    def start_from(self, u) -> None:
+        """Start from the displacements ``u`` (n_nodes, 3), e.g. a converged shape carried
+        over from another lattice: the supports' components are set to 0 and coincident
+        nodes take their representative's value, so the state is one the iteration can reach."""
+        u = np.asarray(u, dtype=float)
+        self.u = u                                   # checks shape and finiteness
+        own = (self.dof_eq >= 0) & (self.mesh.representative == np.arange(self.mesh.n_nodes))[:, None]
+        free = np.zeros(self.n_eq)
+        free[self.dof_eq[own]] = u[own]
+        self.u = self.expand(free)
+
     # -- DOF numbering and sparse pattern ---------------------------------------------
     def _number_equations(self, quads):
         fixed = np.zeros((self.mesh.n_nodes, 3), dtype=bool)
@@ -484,12 +495,13 @@ class Membrane:
         """The artificial prestrain for the next iteration with pressures dp: ``prestrain``,
         or :meth:`scaled_prestrain` if it is 0, on the first iteration; 0 after it.
 
-        Always 0 for a membrane with ``pretension`` > 0: its real prestress already gives
+        Always 0 for a membrane that starts deformed (:meth:`start_from`) and for one with
+        ``pretension`` > 0: its real prestress already gives
         the flat membrane its transverse stiffness (the first tangent is the prestressed
         membrane's own, the linear membrane of tension E d eps0 / (1 - nu)), so no
         artificial device is needed and ``prestrain`` is ignored.
         """
-        if self.iteration or self.pretension > 0:
+        if self.iteration or self.pretension > 0 or self.u.any():
             return 0.0
         return prestrain or self.scaled_prestrain(dp)
 

@@ -254,3 +254,25 @@ def quadrilateral(corners, nc: int, ns: int, chordwise="uniform", spanwise="unif
           + S[..., None] * ((1 - T)[..., None] * c[3] + T[..., None] * c[2]))
     nodes = np.concatenate([xy, np.zeros(T.shape + (1,))], axis=-1).reshape(-1, 3)
     return Mesh(nodes, nc, ns, _edge_sets(nc, ns, {}))
+
+
+def transfer(source: Mesh, values: np.ndarray, target: Mesh) -> np.ndarray:
+    """Nodal ``values`` (source.n_nodes, k) of a lattice carried to the nodes of another
+    lattice of the same planform: piecewise-linear interpolation over a triangulation of
+    the source's initial nodes in the x-y plane (coincident nodes counted once), nearest
+    node outside it. Mesh sequencing starts a fine lattice from a coarse one's shape."""
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+    values = np.asarray(values, dtype=float)
+    if values.shape[0] != source.n_nodes:
+        raise ValueError(f"values must have one row per source node ({source.n_nodes}), got {values.shape}")
+    own = np.unique(source.representative)
+    points, known = source.nodes[own, :2], values[own]
+    if np.ptp(source.nodes[:, 2]) > 1e-9 * np.ptp(source.nodes[:, :2]) or \
+            np.ptp(target.nodes[:, 2]) > 1e-9 * np.ptp(target.nodes[:, :2]):
+        raise ValueError("transfer needs flat lattices (in the x-y plane)")
+    out = LinearNDInterpolator(points, known)(target.nodes[:, :2])
+    outside = np.isnan(out).any(axis=-1) if out.ndim > 1 else np.isnan(out)
+    if outside.any():
+        out[outside] = NearestNDInterpolator(points, known)(target.nodes[outside, :2])
+    return out

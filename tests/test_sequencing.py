@@ -1,0 +1,76 @@
+"""Starting from a given shape (the MembraneStructure FMU's u_start, Membrane.start_from),
+carrying a shape between lattices (memwing.mesh.transfer) and mesh sequencing
+(memwing.run(..., sequence=...)): the same equilibrium as a run from rest."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import memwing
+from memwing import cases, mesh
+from orchestrator.fmu import build_or_reuse, load
+
+
+def test_transfer_reproduces_a_linear_field_and_handles_coincident_nodes():
+    coarse, fine = mesh.triangle(1.0, 2.0, 4, 5), mesh.triangle(1.0, 2.0, 9, 7)
+    field = lambda m: np.stack([1 + 2 * m.nodes[:, 0] - m.nodes[:, 1], 3 * m.nodes[:, 1],  # noqa: E731
+                                0.5 * m.nodes[:, 0] * 0 + 0.25], axis=1)
+    np.testing.assert_allclose(mesh.transfer(coarse, field(coarse), fine), field(fine), atol=1e-12)
+    # a lattice onto itself is the identity
+    np.testing.assert_allclose(mesh.transfer(coarse, field(coarse), coarse), field(coarse), atol=1e-12)
+    with pytest.raises(ValueError, match="one row per source node"):
+        mesh.transfer(coarse, np.zeros((3, 3)), fine)
+
+
+def test_start_from_zeroes_the_supports_and_ties_coincident_nodes():
+    case = cases.get("sail", nc=4, ns=4)
+    m = case.membrane()
+    u = np.random.default_rng(0).normal(scale=1e-3, size=(m.mesh.n_nodes, 3))
+    m.start_from(u)
+    head, luff = case.mesh.node_sets["head"], case.mesh.node_sets["luff"]
+    assert np.all(m.u[head] == 0) and np.all(m.u[luff][:, [0, 2]] == 0)
+    rep = case.mesh.representative
+    np.testing.assert_array_equal(m.u, m.u[rep])
+    free = (m.dof_eq >= 0) & (rep == np.arange(len(rep)))[:, None]
+    np.testing.assert_array_equal(m.u[free], u[free])
+    assert m.first_prestrain(np.ones(case.mesh.n_panels)) == 0.0     # deformed: no artificial prestrain
+
+
+def test_structure_fmu_starts_from_u_start(tmp_path):
+    case = cases.get("sail", nc=4, ns=4)
+    u = np.zeros((case.mesh.n_nodes, 3))
+    u[:, 2] = 0.01 * np.sin(np.pi * case.mesh.nodes[:, 0])
+    expected = case.membrane()
+    expected.start_from(u)
+    fmu = load(build_or_reuse(case, tmp_path)["MembraneStructure"],
+               {f"u_start_{a}": u[:, c] for c, a in enumerate("xyz")})
+    try:
+        np.testing.assert_allclose(fmu.positions(), expected.positions, rtol=0, atol=1e-15)
+        dp = np.full(case.mesh.n_panels, 2.0)
+        fmu.set("dp", dp)
+        fmu.step(0.0, 1.0)
+        r = expected.newton_iteration(dp)
+        assert fmu.get("residual") == pytest.approx(r, rel=1e-12)
+        np.testing.assert_allclose(fmu.positions(), expected.positions, rtol=0, atol=1e-12)
+    finally:
+        fmu.close()
+
+
+@pytest.mark.slow
+def test_mesh_sequencing_finds_the_same_equilibrium(tmp_path):
+    cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    warm = memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    assert cold.converged and warm.converged
+    assert warm.n_explicit_steps == 0 and "mesh sequencing" in warm.notes[0]
+    assert "sequence" in warm.time_split_s
+    for key in ("CL", "CDi", "CM_le"):
+        assert warm.coefficients[key] == pytest.approx(cold.coefficients[key], rel=1e-8)
+    np.testing.assert_allclose(warm.positions, cold.positions, rtol=0, atol=1e-7)
+    # a start shape far from any equilibrium falls back to the ramp from rest, and says so
+    wild = np.random.default_rng(1).normal(scale=0.3, size=(cold.case.mesh.n_nodes, 3))
+    again = memwing.run("sail", mesh=(8, 8), start=wild, fmu_dir=tmp_path)
+    assert again.converged and again.CL == pytest.approx(cold.CL, rel=1e-8)
+    assert any("ramped from the undeformed lattice" in note for note in again.notes)
+    with pytest.raises(ValueError, match="needs a case file or name"):
+        memwing.run(cold.case, sequence=[(4, 4)], fmu_dir=tmp_path)
