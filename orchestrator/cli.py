@@ -6,6 +6,8 @@
     memwing run square            # Pi1 sweep 5, 10, 20, 40 (Fig. 4a)
     memwing run elliptic          # aspect ratios 4, 6, 8 (Fig. 4b)
     memwing check-aero my_aero.fmu
+    memwing sweep rectangular --alpha 0:20:2 --Pi1 8,17 --out results/polar   # on Dask
+    memwing study mesh sail --meshes 12x12,24x24,48x48
 """
 
 from __future__ import annotations
@@ -76,7 +78,13 @@ def parse_parameter(text: str) -> tuple[str, float]:
 
 
 def solver_options(args) -> dict:
-    """The master's options given on the command line (None: the file's or the default)."""
+    """The master's options given on the command line (None: the file's or the default);
+    the deprecated --relaxation names the accelerator."""
+    if getattr(args, "old_relaxation", None) is not None:
+        print("memwing: --relaxation is deprecated; it names the accelerator, now --acceleration "
+              "(--newton-relaxation is the factor on the Newton increments)", file=sys.stderr)
+        args.acceleration = args.acceleration or args.old_relaxation
+        args.old_relaxation = None
     return dict(n_steps=args.steps, tol=args.tol, interface_tol=args.interface_tol,
                 max_iterations=args.max_iterations, acceleration=args.acceleration, omega=args.omega,
                 structure_iterations=args.structure_iterations, newton_relaxation=args.newton_relaxation,
@@ -188,62 +196,128 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
         return action.help if action.default is None else super()._get_help_string(action)
 
 
+def add_model_options(p) -> None:
+    """--aero, --aero-set, --fmu-dir: which FMUs a run couples and where they are built."""
+    p.add_argument("--aero", type=Path, help="an aero FMU to couple instead of memwing's VortexLattice "
+                   "(docs/aero_models.md); every report then comes from its outputs")
+    p.add_argument("--aero-set", type=parse_parameter, action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter of the aero FMU by name (a number), e.g. a model option "
+                        "of its own; repeatable")
+    p.add_argument("--fmu-dir", type=Path,
+                   help="where the FMUs are built and reused from (default: $MEMWING_FMU_CACHE, else "
+                        "~/.cache/memwing/fmus; safe to share between concurrent runs)")
+
+
+def add_master_options(p) -> None:
+    """The master's options (the [solver] table of a case file): --steps to --max-iterations."""
+    p.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size: the step "
+                   "halves after a failed step and grows back after good ones (default: 200)")
+    p.add_argument("--acceleration", choices=sorted(acceleration.METHODS),
+                   help="accelerator of the implicit phase on the exchanged pressures (default: iqn-ils)")
+    p.add_argument("--relaxation", choices=sorted(acceleration.METHODS), dest="old_relaxation",
+                   help="deprecated name of --acceleration")
+    p.add_argument("--omega", type=float, help="constant relaxation factor, or the first Aitken / IQN-ILS factor "
+                   "(defaults: 1 for constant, 0.5 otherwise)")
+    p.add_argument("--newton-relaxation", type=float,
+                   help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
+                        "(default: 0.3 in the explicit phase, 1 in the implicit one)")
+    p.add_argument("--tangent-reuse", type=float,
+                   help="structure: solve with the last factorized tangent (modified Newton) while the "
+                        "shape lies within this of its, as sum |u - u_f| / b (Eq. 8, dimensionless), and the "
+                        "pressures within this relative; 0 = a new tangent every iteration "
+                        "(default: 1e-5)")
+    p.add_argument("--structure-iterations", type=int,
+                   help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
+                        "estimated error < tol/10 (default: 50)")
+    p.add_argument("--tol", type=float, help="tolerance on R_U (Eq. 8), dimensionless (default: 1e-10)")
+    p.add_argument("--interface-tol", type=float,
+                   help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless (default: 1e-8)")
+    p.add_argument("--max-iterations", type=int, help="implicit iterations at the final speed (default: 300)")
+
+
+def add_case_options(p, square_note: bool = True) -> None:
+    """--set KEY=VALUE and the one-value shortcuts --Pi1, --Pi2, --alpha, --nu, --aspect-ratio."""
+    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="set a case-file key, e.g. flow.alpha_deg=10, "
+                   "material.E=2e9, or a short name (alpha_deg=10); repeatable")
+    p.add_argument("--Pi1", type=float, help="aeroelastic parameter (E d / (q b))^(1/3), dimensionless"
+                   + (" (square: one value instead of the sweep 5, 10, 20, 40)" if square_note else ""))
+    p.add_argument("--Pi2", type=float, help="pretension parameter eps0 E d / (q b) (Eq. 11), dimensionless")
+    p.add_argument("--alpha", type=float, help="angle of attack, degrees")
+    p.add_argument("--nu", type=float, help="Poisson's ratio, dimensionless")
+    p.add_argument("--aspect-ratio", type=float, help="a rectangle's or an ellipse's aspect ratio"
+                   + (" (elliptic: one value instead of 4, 6, 8)" if square_note else ""))
+
+
+def add_cluster_options(p) -> None:
+    """--workers, --scheduler: where the points of a study run (orchestrator/sweep.py)."""
+    p.add_argument("--workers", type=int, help="worker processes of the local Dask cluster, one thread and "
+                   "one BLAS thread each (default: the usable CPUs, here %d)" % len(os.sched_getaffinity(0)))
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the points on an existing Dask cluster, "
+                   "e.g. tcp://head:8786, instead of a local one (docs/studies.md)")
+
+
+def case_argument(p) -> None:
+    p.add_argument("case", help="a case file FILE.toml (docs/case_files.md), or one of the paper's cases: "
+                   + ", ".join(cases.PAPER_CASES_NAMES) + " (examples/cases/NAME.toml)")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import sweep
+
     parser = argparse.ArgumentParser(prog="memwing", description=__doc__, epilog=EXIT_CODES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a case (a case file or one of the paper's) through the FMUs",
                        formatter_class=_Help, epilog=EXIT_CODES)
-    r.add_argument("case", help="a case file FILE.toml (docs/case_files.md), or one of the paper's cases: "
-                   + ", ".join(cases.PAPER_CASES_NAMES) + " (examples/cases/NAME.toml)")
+    case_argument(r)
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
-    r.add_argument("--aero", type=Path, help="an aero FMU to couple instead of memwing's VortexLattice "
-                   "(docs/aero_models.md); every report then comes from its outputs")
-    r.add_argument("--aero-set", type=parse_parameter, action="append", default=[], metavar="NAME=VALUE",
-                   help="set a parameter of the aero FMU by name (a number), e.g. a model option "
-                        "of its own; repeatable")
-    r.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
-                   metavar="KEY=VALUE", help="set a case-file key, e.g. flow.alpha_deg=10, "
-                   "material.E=2e9, or a short name (alpha_deg=10); repeatable")
-    r.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size: the step "
-                   "halves after a failed step and grows back after good ones (default: 200)")
-    r.add_argument("--acceleration", choices=sorted(acceleration.METHODS),
-                   help="accelerator of the implicit phase on the exchanged pressures (default: iqn-ils)")
-    r.add_argument("--relaxation", choices=sorted(acceleration.METHODS), dest="old_relaxation",
-                   help="deprecated name of --acceleration")
-    r.add_argument("--omega", type=float, help="constant relaxation factor, or the first Aitken / IQN-ILS factor "
-                   "(defaults: 1 for constant, 0.5 otherwise)")
-    r.add_argument("--newton-relaxation", type=float,
-                   help="under-relaxation of every Newton increment of the structure (Eq. 2c), in (0, 1] "
-                        "(default: 0.3 in the explicit phase, 1 in the implicit one)")
-    r.add_argument("--tangent-reuse", type=float,
-                   help="structure: solve with the last factorized tangent (modified Newton) while the "
-                        "shape lies within this of its, as sum |u - u_f| / b (Eq. 8, dimensionless), and the "
-                        "pressures within this relative; 0 = a new tangent every iteration "
-                        "(default: 1e-5)")
-    r.add_argument("--structure-iterations", type=int,
-                   help="implicit phase: structure Newton iterations per lattice solve, stopping once its "
-                        "estimated error < tol/10 (default: 50)")
-    r.add_argument("--tol", type=float, help="tolerance on R_U (Eq. 8), dimensionless (default: 1e-10)")
-    r.add_argument("--interface-tol", type=float,
-                   help="tolerance on |dp_aero - dp_sent| / |dp_aero|, dimensionless (default: 1e-8)")
-    r.add_argument("--max-iterations", type=int, help="implicit iterations at the final speed (default: 300)")
-    r.add_argument("--Pi1", type=float, help="aeroelastic parameter (E d / (q b))^(1/3), dimensionless "
-                   "(square: one value instead of the sweep 5, 10, 20, 40)")
-    r.add_argument("--Pi2", type=float, help="pretension parameter eps0 E d / (q b) (Eq. 11), dimensionless")
-    r.add_argument("--alpha", type=float, help="angle of attack, degrees")
-    r.add_argument("--nu", type=float, help="Poisson's ratio, dimensionless")
-    r.add_argument("--aspect-ratio", type=float, help="a rectangle's or an ellipse's aspect ratio (elliptic: "
-                   "one value instead of 4, 6, 8)")
+    add_model_options(r)
+    add_master_options(r)
+    add_case_options(r)
     r.add_argument("--out", type=Path, help="output folder (default results/NAME-NCxNS)")
     r.add_argument("--blas-threads", type=int, default=1,
                    help="BLAS threads for the lattice's LU; one is fastest for the paper's lattice "
                         "sizes, and a second thread on a busy 2-core machine slowed a 576-panel LU 20-fold")
-    r.add_argument("--fmu-dir", type=Path,
-                   help="where the FMUs are built and reused from (default: $MEMWING_FMU_CACHE, else "
-                        "~/.cache/memwing/fmus; safe to share between concurrent runs)")
     c = sub.add_parser("check-aero", help="check that an aero FMU honours memwing's contract")
     c.add_argument("fmu", help="the FMU file")
+
+    s = sub.add_parser("sweep", help="a parameter sweep (polar) on Dask: the Cartesian product of the "
+                       "values given, resumable (docs/studies.md)", formatter_class=_Help,
+                       epilog=sweep.SWEEP_EPILOG, description=sweep.SWEEP_DESCRIPTION)
+    case_argument(s)
+    s.add_argument("--alpha", type=sweep.numbers("--alpha"), metavar="VALUES",
+                   help="angles of attack, degrees: A0:A1:DA (A1 included when it lies on the grid), "
+                        "a comma list, or both (0:10:2,15); --alpha=-4:4:2 for a negative start")
+    s.add_argument("--Pi1", type=sweep.numbers("--Pi1"), metavar="VALUES", help="values of Pi1, as --alpha")
+    s.add_argument("--nu", type=sweep.numbers("--nu"), metavar="VALUES", help="values of nu, as --alpha")
+    s.add_argument("--set", dest="sweep_sets", type=sweep.parse_set, action="append", default=[],
+                   metavar="KEY=V1,V2", help="a case-file key (flow.V_inf) or short name (E, Pi2, ...) "
+                   "with its values (a list, a range A0:A1:DA; each value read as JSON, else text); "
+                   "one value sets the key for every point; repeatable")
+    s.add_argument("--mesh", type=parse_mesh, help="panels NCxNS of every point (default: the case's)")
+    s.add_argument("--out", type=Path, required=True,
+                   help="the sweep's folder: polar.csv, polar.json, figures, points/; give the same "
+                        "folder again to compute only what is missing or failed")
+    add_cluster_options(s)
+    add_model_options(s)
+    add_master_options(s)
+
+    st = sub.add_parser("study", help="studies: mesh convergence (memwing study mesh)")
+    studies = st.add_subparsers(dest="study", required=True)
+    m = studies.add_parser("mesh", help="CL, CDi, CM_le on a sequence of meshes, the observed order, "
+                           "Richardson extrapolation and the GCI (docs/studies.md)", formatter_class=_Help,
+                           epilog=sweep.STUDY_EPILOG)
+    case_argument(m)
+    m.add_argument("--meshes", type=sweep.meshes, required=True, metavar="NCxNS,...",
+                   help="three or more meshes, e.g. 12x12,24x24,48x48 (similar refinements: the same "
+                        "NS/NC)")
+    m.add_argument("--out", type=Path, help="the study's folder (default results/NAME-mesh-study); "
+                   "resumable as a sweep's")
+    add_cluster_options(m)
+    add_case_options(m, square_note=False)
+    add_model_options(m)
+    add_master_options(m)
     return parser
 
 
@@ -281,10 +355,11 @@ def main(argv=None) -> int:
         from . import check_aero
 
         return check_aero.main([args.fmu])
-    if args.old_relaxation is not None:
-        print("memwing: --relaxation is deprecated; it names the accelerator, now --acceleration "
-              "(--newton-relaxation is the factor on the Newton increments)", file=sys.stderr)
-        args.acceleration = args.acceleration or args.old_relaxation
+    if args.command in ("sweep", "study"):
+        from . import sweep
+
+        return sweep.main(args)
+    options_given = solver_options(args)
     try:
         if args.blas_threads < 1:
             raise ValueError(f"--blas-threads must be a positive integer, got {args.blas_threads!r}")
@@ -294,7 +369,7 @@ def main(argv=None) -> int:
                 raise ValueError(f"a {args.mesh[0]}x{args.mesh[1]} lattice needs about {need / 2**30:.3g} GiB "
                                  f"of memory; {have / 2**30:.3g} GiB are available")
         case, solver = api.resolve_case(args.case, args.mesh, case_overrides(args))
-        options = api.resolve_options(solver, **solver_options(args))
+        options = api.resolve_options(solver, **options_given)
         if case.analysis != "rigid":
             case.membrane()             # the supports and the lattice, checked before any build
         if args.aero is not None and not args.aero.is_file():
