@@ -214,7 +214,7 @@ class Result:
 
 
 def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=None, fmu_dir=None,
-        progress=None, sequence=(), start=None, **options) -> Result:
+        progress=None, sequence="auto", start=None, **options) -> Result:
     """Run a case through the FMUs: velocity stepping of the MembraneStructure FMU coupled
     with the aero FMU (memwing's VortexLattice, UniformPressure for the pressure-loaded
     membrane, or the FMU file ``aero``), or the aero FMU alone for a rigid analysis.
@@ -225,11 +225,16 @@ def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=N
     (default ``~/.cache/memwing/fmus``); ``progress(row)``: called after every exchange.
     ``start``: a Result (of any lattice of the same planform) or displacements to start
     from (:func:`run_case`); ``sequence``: coarser meshes (nc, ns) solved first, each
-    starting from the one before, the last giving the start of this one (mesh sequencing).
+    starting from the one before, the last giving the start of this one (mesh sequencing);
+    "auto" (default): :func:`auto_sequence` for a case file or name with memwing's own aero
+    FMUs, none otherwise.
     Raises ValueError for bad input, CouplingError when the coupled solve fails.
     """
     case, solver = resolve_case(case_or_file, mesh, overrides)
     options = resolve_options(solver, **options)
+    if sequence == "auto":
+        automatic = aero is None and not isinstance(case_or_file, cases.Case) and start is None
+        sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if automatic else []
     sequence = [tuple(m) for m in sequence]
     if sequence and (aero is not None or isinstance(case_or_file, cases.Case)):
         raise ValueError("mesh sequencing needs a case file or name (to make the coarser lattices) and "
@@ -247,6 +252,25 @@ def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=N
         result.time_split_s = {"sequence": t_levels, **result.time_split_s}
         result.notes.insert(0, f"mesh sequencing: solved {', '.join(levels)} first, each from the one before")
     return result
+
+
+SEQUENCE_ABOVE = 1024     # panels: finer lattices are sequenced by default (measured: the 32x32
+                          # sail 50 s with 8x8, 16x16 first against 69 s from rest; 48x48 231 s
+                          # against 481 s, which needed a second ramp)
+SEQUENCE_COARSEST = 256   # panels: the coarsest level of an automatic sequence has at most this many
+
+
+def auto_sequence(nc: int, ns: int) -> list[tuple[int, int]]:
+    """The coarser lattices solved first for an nc x ns one: none up to SEQUENCE_ABOVE
+    panels, else successive halvings (rounded up) down to the first of at most
+    SEQUENCE_COARSEST panels, coarsest first (48x48: 12x12, 24x24)."""
+    if nc * ns <= SEQUENCE_ABOVE:
+        return []
+    levels = [(nc, ns)]
+    while levels[-1][0] * levels[-1][1] > SEQUENCE_COARSEST:
+        a, b = levels[-1]
+        levels.append((-(-a // 2), -(-b // 2)))
+    return levels[:0:-1]
 
 
 def start_displacement(start, case: cases.Case) -> np.ndarray:

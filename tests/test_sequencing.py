@@ -74,3 +74,13 @@ def test_mesh_sequencing_finds_the_same_equilibrium(tmp_path):
     assert any("ramped from the undeformed lattice" in note for note in again.notes)
     with pytest.raises(ValueError, match="needs a case file or name"):
         memwing.run(cold.case, sequence=[(4, 4)], fmu_dir=tmp_path)
+
+
+def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
+    from orchestrator.api import auto_sequence
+
+    assert auto_sequence(24, 24) == [] and auto_sequence(32, 32) == []      # the paper's meshes: from rest
+    assert auto_sequence(48, 48) == [(12, 12), (24, 24)]
+    assert auto_sequence(64, 64) == [(16, 16), (32, 32)]
+    assert auto_sequence(100, 100) == [(13, 13), (25, 25), (50, 50)]
+    assert auto_sequence(48, 24) == [(12, 6), (24, 12)]
