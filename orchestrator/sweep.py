@@ -513,6 +513,11 @@ class Study:
 
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"{self.out} exists and is not a folder")
+        if self.out.is_dir() and not (self.out / STATE_FILE).exists():
+            foreign = sorted(p.name for p in self.out.iterdir() if p.name not in ("points", LOCK_FILE, TOKEN_FILE))
+            if foreign:
+                raise ValueError(f"{self.out} holds other files ({', '.join(foreign[:3])}"
+                                 f"{', ...' if len(foreign) > 3 else ''}) and no {STATE_FILE}: give another --out")
         (self.out / "points").mkdir(parents=True, exist_ok=True)
         self._lock = open(self.out / LOCK_FILE, "w")
         try:
@@ -787,6 +792,13 @@ def figure_polars(study: Study) -> list[Path]:
     groups: dict = {}
     for r in rows:
         groups.setdefault(tuple(json.dumps(r.get(n)) for n in others), []).append(r)
+
+    def order(item):     # the curves in the order of their values, numbers as numbers
+        return [(0, v, "") if isinstance(v, (int, float)) and not isinstance(v, bool) else (1, 0, str(v))
+                for v in (item[1][0].get(n) for n in others)]
+
+    def shown(v):
+        return f"{v:g}" if isinstance(v, float) else str(v)
     label_x = "alpha [deg]" if x == "alpha_deg" else x
     short_x = "alpha" if x == "alpha_deg" else re.sub(r"[^A-Za-z0-9_.-]", "_", x)
     c = study.base
@@ -797,10 +809,10 @@ def figure_polars(study: Study) -> list[Path]:
                             ("CM_le", x, f"CM_le_{short_x}.png")):
         fig, ax = plt.subplots(figsize=(6, 4.5))
         hidden = 0
-        for k, (key, members) in enumerate(sorted(groups.items())):
+        for k, (key, members) in enumerate(sorted(groups.items(), key=order)):
             members = sorted(members, key=lambda r: r[x])
             colour = f"C{k % 10}"
-            label = ", ".join(f"{n}={members[0].get(n)}" for n in others) or c.name
+            label = ", ".join(f"{n}={shown(members[0].get(n))}" for n in others) or c.name
             good = [r for r in members if r["converged"] and r.get(y) is not None and r.get(xname) is not None]
             ax.plot([r[xname] for r in good], [r[y] for r in good], "o-", color=colour, ms=4, label=label)
             unconverged = [r for r in members if not r["converged"] and r.get(y) is not None and r.get(xname) is not None]
@@ -843,6 +855,9 @@ def main(args) -> int:
 
             study = studies.mesh_study(args, options_given)
         workers = args.workers or usable_cpus()
+        if args.scheduler and args.workers:
+            print(f"memwing: --workers {args.workers} is ignored with --scheduler: the cluster's workers "
+                  "run the points", file=sys.stderr)
         if not args.scheduler:
             workers = fit_workers(study, workers, cli)
         try:

@@ -112,6 +112,11 @@ def test_a_second_run_computes_only_what_is_missing_or_failed(cluster, fmu_root,
     err = capsys.readouterr().err
     assert "holds a sweep of another case or other options" in err and "n_steps: 60 there, 70 here" in err
     assert status([*common, "--alpha", "4:12:4", "--set", "E=2e9"]) == 2
+    # nor into a folder of other files
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "results.json").write_text("{}")
+    assert status([*common[:-6], "--out", tmp_path / "other", *common[-4:], "--alpha", "4"]) == 2
+    assert "holds other files (results.json) and no sweep.json" in capsys.readouterr().err
 
 
 def _crash_at_alpha_8(task):
