@@ -231,7 +231,14 @@ def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=N
     Raises ValueError for bad input, CouplingError when the coupled solve fails.
     """
     case, solver = resolve_case(case_or_file, mesh, overrides)
-    options = resolve_options(solver, **options)
+    return run_levels(case_or_file, overrides, case, resolve_options(solver, **options), sequence, aero,
+                      fmu_dir, progress, aero_parameters, start)
+
+
+def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequence="auto", aero=None,
+               fmu_dir=None, progress=None, aero_parameters=None, start=None) -> Result:
+    """:func:`run` with ``case`` (resolved from ``case_or_file`` and ``overrides``) and the
+    options resolved: the coarser levels of ``sequence``, then ``case`` from the last."""
     if sequence == "auto":
         automatic = aero is None and not isinstance(case_or_file, cases.Case) and start is None
         sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if automatic else []

@@ -107,12 +107,28 @@ def coupled(case, options, args, label):
 
 
 def run_single(case, options, args, out: Path) -> dict:
-    """One case: its result files and results.json."""
-    result = (api.run_case(case, options, args.aero, args.fmu_dir, None, dict(args.aero_set))
-              if case.analysis == "rigid"
-              else coupled(case, options, args, case.name))
+    """One case (after the coarser lattices of --sequence): its result files and results.json."""
+    if case.analysis == "rigid":
+        result = api.run_case(case, options, args.aero, args.fmu_dir, None, dict(args.aero_set))
+    else:
+        progress = Progress(case.name, case.V_final)
+        try:
+            result = api.run_levels(args.case, case_overrides(args), case, options, args.sequence, args.aero,
+                                    args.fmu_dir, progress, dict(args.aero_set))
+        finally:
+            progress.close()
     result.write_files(out)
     return result.summary()
+
+
+def parse_sequence(text: str):
+    """--sequence: auto, none, or coarser meshes NCxNS,NCxNS,... (coarsest first)."""
+    if text in ("auto", "none"):
+        return "auto" if text == "auto" else []
+    try:
+        return [parse_mesh(m) for m in text.split(",")]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"--sequence takes auto, none or meshes NCxNS,NCxNS,..., got {text!r}") from None
 
 
 def run_square(case, options, args, out: Path) -> dict:
@@ -272,6 +288,11 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=_Help, epilog=EXIT_CODES)
     case_argument(r)
     r.add_argument("--mesh", type=parse_mesh, help="panels NCxNS, chordwise x spanwise (default: the case's)")
+    r.add_argument("--sequence", type=parse_sequence, default="auto", metavar="auto|none|MESHES",
+                   help="mesh sequencing: solve these coarser lattices first (NCxNS,NCxNS,..., coarsest "
+                        "first), each from the one before, and start this one from the last with the implicit "
+                        f"phase only; auto: above {api.SEQUENCE_ABOVE} panels, halvings down to at most "
+                        f"{api.SEQUENCE_COARSEST} (48x48: 12x12,24x24), none without --aero")
     add_model_options(r)
     add_master_options(r)
     add_case_options(r)
@@ -372,6 +393,8 @@ def main(argv=None) -> int:
         options = api.resolve_options(solver, **options_given)
         if case.analysis != "rigid":
             case.membrane()             # the supports and the lattice, checked before any build
+        if args.aero is not None and isinstance(args.sequence, list) and args.sequence:
+            raise ValueError("--sequence needs memwing's own aero FMUs: an --aero FMU is built for one lattice")
         if args.aero is not None and not args.aero.is_file():
             raise ValueError(f"--aero {args.aero}: no such FMU file")
         out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"

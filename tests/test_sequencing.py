@@ -84,3 +84,23 @@ def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
     assert auto_sequence(64, 64) == [(16, 16), (32, 32)]
     assert auto_sequence(100, 100) == [(13, 13), (25, 25), (50, 50)]
     assert auto_sequence(48, 24) == [(12, 6), (24, 12)]
+
+
+@pytest.mark.slow
+def test_command_sequence_option(tmp_path, capsys):
+    import json
+
+    from orchestrator import cli
+
+    out = tmp_path / "seq"
+    assert cli.main(["run", "sail", "--mesh", "8x8", "--sequence", "4x4", "--out", str(out),
+                     "--fmu-dir", str(tmp_path)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert data["n_explicit_steps"] == 0 and "sequence" in data["time_split_s"]
+    cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    assert data["CL"] == pytest.approx(cold.CL, rel=1e-8)
+    with pytest.raises(SystemExit):
+        cli.main(["run", "sail", "--sequence", "4y4"])
+    assert cli.main(["run", "rectangular", "--mesh", "8x8", "--sequence", "4x4", "--aero", str(tmp_path / "a.fmu"),
+                     "--fmu-dir", str(tmp_path)]) == 2
+    assert "--sequence needs memwing's own aero FMUs" in capsys.readouterr().err
