@@ -3,9 +3,19 @@
 One ``do_step`` = one lattice solve at the node positions and the speed it holds
 (``V_inf``, ramped over ``ramp_time`` when that is > 0). Outputs are the panel pressure
 jumps and the coefficients CL, CDi and CM_le.
+
+``wake_sweeps`` > 0 relaxes the trailing legs into a force-free wake in every solve that
+factorizes (memwing.vortex_lattice, "Force-free wake"; docs/wake.md), with the parameters
+``wake_panels``, ``wake_length``, ``wake_tolerance`` and ``wake_core``; 0 (the default) is
+the fixed free-stream wake, exactly as without these parameters. The reuse solves of
+``refactor_interval`` > 1 keep the wake of their factorization (moved with the trailing
+edge), which is part of the FMU state with the LU.
 """
 
+import warnings
+
 from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
+from pythonfmu.enums import Fmi2Status
 
 # With refactor_interval > 1 each factorization also stores the force-point velocity matrix
 # (3 Np^2 doubles) for the reuse solves, up to this size (Np <= 6688 panels); larger lattices
@@ -36,19 +46,52 @@ class VortexLattice(AeroSlave):
                          "assemble and factorize the influence matrix every this many solves and "
                          "reuse the last LU in between (1 = every solve, exact)",
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        # the force-free wake (memwing.vortex_lattice.WAKE_DEFAULTS but wake_sweeps: 0 keeps
+        # the fixed free-stream wake of earlier builds)
+        from memwing.vortex_lattice import WAKE_DEFAULTS
+
+        fixed = dict(causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed)
+        self.wake_sweeps = 0
+        self.add_integer("wake_sweeps", "force-free wake: at most this many relaxation sweeps per "
+                         "factorizing solve (0 = the fixed free-stream wake)", **fixed)
+        self.wake_panels = WAKE_DEFAULTS["wake_panels"]
+        self.add_integer("wake_panels", "force-free wake: straight segments per wake line, the "
+                         "first as long as the trailing-edge panels, then growing", **fixed)
+        self.add_real("wake_length", None, WAKE_DEFAULTS["wake_length"], "1",
+                      "force-free wake: length of the relaxed wake lines behind the trailing edge "
+                      "in reference chords c_ref (then semi-infinite along the free stream)", **fixed)
+        self.add_real("wake_tolerance", None, WAKE_DEFAULTS["wake_tolerance"], "rad",
+                      "force-free wake: the sweeps stop when no wake segment is further than this "
+                      "from the local velocity", display_unit="deg", **fixed)
+        self.add_real("wake_core", None, WAKE_DEFAULTS["wake_core"], "1",
+                      "force-free wake: vortex core radius of the velocity at the wake nodes, in "
+                      "mean spacings of the trailing-edge nodes", **fixed)
+        self.add_real("wake_residual", None, 0.0, "rad",
+                      "force-free wake: largest angle between a wake segment and the local velocity "
+                      "in the last solve's wake (0 for the fixed wake)", display_unit="deg", **out)
 
     def initialize_model(self):
         from memwing.vortex_lattice import VortexLattice as Lattice, check_angle
 
         check_angle(self.value("alpha"))
         case = self.case()
-        self.model = Lattice(self.nc, self.ns)
+        if self.wake_sweeps < 0:
+            raise ValueError(f"wake_sweeps must be >= 0, got {self.wake_sweeps}")
+        if self.wake_sweeps == 0:   # exactly the lattice of earlier builds
+            self.model = Lattice(self.nc, self.ns)
+        else:
+            self.model = Lattice(self.nc, self.ns, wake="relaxed", wake_sweeps=self.wake_sweeps,
+                                 wake_panels=self.wake_panels, wake_length=self.value("wake_length"),
+                                 wake_tolerance=self.value("wake_tolerance"),
+                                 wake_core=self.value("wake_core"))
         # moments about the case's point (default the undeformed root leading edge),
         # whatever the deformation
         self.moment_point = (self.model.reference(self.model.grid(case.mesh.nodes))["moment_point"]
                              if case.moment_point is None else case.moment_point)
 
     def step(self, current_time, step_size):
+        from memwing.vortex_lattice import WakeNotConverged
+
         if self.refactor_interval < 1:
             raise ValueError(f"refactor_interval must be >= 1, got {self.refactor_interval}")
         prepare = self.refactor_interval > 1 and 24 * self.n_panels**2 <= VELOCITY_MATRIX_BYTES
@@ -56,15 +99,26 @@ class VortexLattice(AeroSlave):
         # cost a Biot-Savart evaluation per solve until the next factorization
         reuse = (0 < self.solves_on_factorization < self.refactor_interval
                  and (self.model.prepared or not prepare))
-        result = self.model.solve(self.positions(), self.speed(current_time, step_size),
-                                  alpha=self.value("alpha"), rho=self.value("rho"),
-                                  S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
-                                  moment_point=self.moment_point, reuse_factorization=reuse,
-                                  prepare_reuse=prepare)
+        # reuse with a relaxed wake: the stored LU's wake (moved with the trailing edge) is
+        # reused with it, so the approximation stays of first order in the change of shape
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", WakeNotConverged)
+            result = self.model.solve(self.positions(), self.speed(current_time, step_size),
+                                      alpha=self.value("alpha"), rho=self.value("rho"),
+                                      S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
+                                      moment_point=self.moment_point, reuse_factorization=reuse,
+                                      prepare_reuse=prepare)
+        for w in caught:   # a wake that did not converge goes to the FMU log; others as before
+            if issubclass(w.category, WakeNotConverged):
+                self.log(f"{self.modelName} '{self.instance_name}' at t = {current_time:g}: {w.message}",
+                         Fmi2Status.warning)
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
         self.solves_on_factorization = self.solves_on_factorization + 1 if reuse else 1
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):
             self.put(name, getattr(result, name))
+        self.put("wake_residual", result.wake_residual or 0.0)
 
     def model_state(self):
         return {"lattice": self.model.get_state(), "solves": self.solves_on_factorization}

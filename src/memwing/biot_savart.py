@@ -14,8 +14,10 @@ with them the velocity at a small distance d from a filament is d / (2 pi (d^2 +
 instead of 1 / (2 pi d), so points on a filament line get a finite (zero) velocity.
 
 The filaments join the points of a grid x (A x B points): segments *along* the first index
-x[a, b] -> x[a+1, b], segments *across* from x[a, b] to x[a, b+1] at every ``step``-th a, and
-a semi-infinite *leg* from each last point x[A-1, b]. The distances |p - x| are computed once
+x[a, b] -> x[a+1, b], segments *across* from x[a, b] to x[a, b+1] at every ``step``-th a
+(the first ``across_rows`` of those only, if given: a lattice's lines continue into its
+wake, which has no across segments), and a semi-infinite *leg* from each last point
+x[A-1, b]. The distances |p - x| are computed once
 per grid point and shared by all segments ending there; with the points flattened a-major,
 every along segment joins point f to point f + B, so all along arrays are contiguous.
 Every product is expanded in p,
@@ -59,7 +61,10 @@ class _Segments:
         ones = np.ones(len(a))
         self.dot5 = _columns(-(a + b), np.einsum("ij,ij->i", a, b), ones)  # r1.r2
         self.cross6 = _columns(a - b, np.cross(a, b)) / FOUR_PI           # (r1 x r2) / 4 pi
-        self.core = 0.5 * core**2 * np.einsum("ij,ij->i", a - b, a - b)
+        length2 = np.einsum("ij,ij->i", a - b, a - b)
+        # a zero-length segment (a degenerate tip's side line) induces exactly nothing
+        # (r1 x r2 = a x a = 0); a core term > 0 keeps its 0 / 0 finite at its own point
+        self.core = 0.5 * core**2 * np.where(length2 > 0, length2, 1.0)
         self.size = len(a)
 
 
@@ -67,17 +72,22 @@ class Filaments:
     """Unit-strength filaments on a grid of points (A, B, 3); see the module docstring."""
 
     def __init__(self, points, u, core: float, step: int = 1, chunk_bytes: int = 2**21,
-                 workers: int | None = None):
+                 workers: int | None = None, across_rows: int | None = None):
         x = np.asarray(points, dtype=float)
         self.shape = x.shape[:2]
         self.step = step
+        # the rows a of the across segments: a = 0, step, ..., step (across_rows - 1)
+        n_across = -(-self.shape[0] // step) if across_rows is None else int(across_rows)
+        if not 1 <= n_across <= -(-self.shape[0] // step):
+            raise ValueError(f"across_rows must lie in [1, {-(-self.shape[0] // step)}], got {across_rows!r}")
+        self._across_rows = slice(0, step * (n_across - 1) + 1, step)
         self.origin = x.reshape(-1, 3).mean(axis=0)
         x = x - self.origin
         self.u = np.asarray(u, dtype=float) / np.linalg.norm(u)
         self._x5 = _columns(-2.0 * x.reshape(-1, 3), np.einsum("ijk,ijk->ij", x, x).ravel(),
                             np.ones(x.shape[0] * x.shape[1]))                # |p - x|^2
         self._along = _Segments(x[:-1], x[1:], core)
-        self._across = _Segments(x[::step, :-1], x[::step, 1:], core)
+        self._across = _Segments(x[self._across_rows, :-1], x[self._across_rows, 1:], core)
         self._legs = x[-1]
         self._leg_core = 0.5 * core**2
         self.rows = max(1, int(chunk_bytes) // (8 * self._x5.shape[1]))
@@ -117,7 +127,7 @@ class Filaments:
 
     def _kernels(self, p, work):
         """Scalar factors: v = K (r1 x r2) for the along (m, (A-1) B) and across segments
-        (m, A/step (B-1)), v = K_leg (u x r) for the legs (m, B). Returns them and the
+        (m, across rows (B-1)), v = K_leg (u x r) for the legs (m, B). Returns them and the
         free work arrays."""
         m, (n_a, n_b) = len(p), self.shape
         dist, *spare = work
@@ -126,7 +136,7 @@ class Filaments:
         np.sqrt(np.maximum(dist, 0.0, out=dist), out=dist)
         r = dist.reshape(m, n_a, n_b)
         pairs = ((self._along, dist[:, :-n_b], dist[:, n_b:], spare[:3]),
-                 (self._across, r[:, ::self.step, :-1], r[:, ::self.step, 1:], spare[3:]))
+                 (self._across, r[:, self._across_rows, :-1], r[:, self._across_rows, 1:], spare[3:]))
         kernels, free = [], []
         for seg, ra, rb, (k, rab, den) in pairs:
             shape = ra.shape
@@ -154,7 +164,7 @@ class Filaments:
 
         For each row block and direction d, ``combine(rows, d, along, across, legs)``
         receives the velocities along n[d] of every along (m, A-1, B) and across segment
-        (m, A/step, B-1) and every leg (m, B); the arrays are reused after it returns."""
+        (m, across rows, B-1) and every leg (m, B); the arrays are reused after it returns."""
         p = np.asarray(p, dtype=float) - self.origin
         n = np.asarray(n, dtype=float)
         n = n[None] if n.ndim == 2 else n
@@ -176,7 +186,7 @@ class Filaments:
 
     def velocity(self, p, along, across, legs, on_across=None) -> np.ndarray:
         """Velocity (M, 3) at points p from filaments of strengths ``along`` (A-1, B),
-        ``across`` (A/step, B-1) and ``legs`` (B,).
+        ``across`` (across rows, B-1) and ``legs`` (B,).
 
         ``on_across[m]``: the flat index of an across segment that p[m] lies on (a
         bound-vortex mid-point), left out: its velocity there is zero, which the core would

@@ -25,21 +25,88 @@ practice: it recovers the leading-edge suction, so the near-field drag approache
 Trefftz-plane induced drag); ``velocity_at="control_point"`` is the paper's choice, which on a
 flat plate gives forces normal to it. CL and CDi come from the Trefftz plane (far field), as
 in the paper; CL_near, CD_near, lift and drag from the summed panel forces.
+
+Force-free wake (``wake="relaxed"``; the paper: "a wake alignment procedure could easily be
+incorporated"; docs/wake.md). Behind the trailing edge each trailing leg continues as a
+polyline of ``wake_panels`` straight segments, ``wake_length`` reference chords c_ref long
+(arc length; the c_ref of the solve), the first segment as long as the trailing-edge panels
+(their mean chord) and the next ones growing by a constant ratio, and from its last node a
+semi-infinite leg along the free stream. Every solve that factorizes starts from the
+straight free-stream wake and makes at most ``wake_sweeps`` sweeps of:
+
+1. assemble and factor Eq. 10a with the current wake and solve gamma (at unit speed: the
+   wake's shape does not depend on V_inf);
+2. the velocity v at the wake nodes: free stream plus that of the whole lattice (bound,
+   wing and wake segments, legs) with a vortex core of radius ``wake_core`` mean spacings of
+   the trailing-edge nodes, so that lines rolling up around each other stay finite (a line
+   induces nothing at its own nodes). The residual is the largest angle between a wake
+   segment and v at its first node, i.e. the largest relative Kutta–Joukowski force on a
+   wake segment, |v x dl| / (|v| |dl|); when it is at most ``wake_tolerance`` (rad) the
+   wake is force-free and the sweeps stop;
+3. otherwise march every line from its trailing-edge node, x_{k+1} = x_k + v(x_k)/|v(x_k)| ds_k
+   (ds_k the segment lengths, unchanged): a loop over the segments k, vectorized across the
+   lines, Gauss–Seidel in k: v(x_k) is evaluated with segments 0..k-1 already marched and
+   the rest of each line translated with x_k, so that a line's own remaining segments start
+   at x_k and induce nothing there. Then back to 1 with the new wake.
+
+The solve's results are those of the last wake (gamma solved with it), which the result
+carries (``result.wake``, (ns+1, wake_panels+1, 3) points from the trailing-edge nodes),
+with its residual (``wake_residual``), the sweeps made (``wake_sweeps``) and
+``wake_converged``; a residual still above the tolerance after ``wake_sweeps`` sweeps warns
+:class:`WakeNotConverged` and keeps those results. ``wake_sweeps=0`` is exactly the fixed
+free-stream wake.
+
+Defaults (:data:`WAKE_DEFAULTS`): 16 panels over 5 c_ref, at most 10 sweeps, 0.01 rad, core
+0.25. From the straight wake the residual falls by a factor 10-200 a sweep on a rectangle
+of aspect ratio 2 at 2-15 deg (a sweep or two to 0.01 rad), by about 2 a sweep on the sail
+at 20 deg, where many lines roll up round the head and the foot (about 4 sweeps to 0.01
+rad at 24 x 24, 7 at 48 x 48): there node k's velocity owes about half to the wake
+downstream of it, which keeps the previous sweep's shape. The loads settle long before the
+far wake: at 0.01 rad CL is within 3e-5, CM_le within 1e-4 and dp within 1e-4 (of its
+largest value) of those of the wake converged to 1e-6 rad, against changes of 1e-3 to 2e-2
+from the fixed wake. Halving or doubling wake_length, wake_panels or wake_core changes the
+wake's effect on CL, CDi and CM_le by up to a quarter of itself (12 x 24 rectangle at 15
+deg, triangle at 20 deg; ``benchmarks/wake_study.py --no-coupled``).
+
+CL and CDi of a relaxed wake come from the Trefftz plane through the trailing edge: the
+wake's lines projected, normal to the free stream, from where they leave the wing (the same
+formula as for the fixed free-stream wake, with the relaxed wake's gamma). For a force-free
+wake the far-field lift (the vortex impulse rho V_inf sum gamma y) and induced drag (the
+kinetic energy of the cross flow) are invariants of its evolution downstream, so any plane
+across the wake gives them, and in this one the sheet is still the lattice's trailing edge,
+where the discrete sheet formula is accurate. At the end of the relaxed wake it is not: the
+sheet has rolled up round a few lines, and on a 12 x 24 rectangle at 15 deg CDi computed
+there changed by -38 % to +133 % (from the fixed wake's) with wake_length and wake_panels,
+against -0.14 % to -0.20 % in this plane and -0.15 % to -0.19 % in the near-field drag.
+The fixed and the relaxed CL and CDi are thus the same far-field quantity and their
+difference is the wake's effect on the loading; the near-field values (CL_near, CD_near)
+are, as always, from the panel forces. A reuse solve (``reuse_factorization``) keeps the
+stored LU's wake, moved with the trailing edge.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cached_property, partial
+import warnings
+from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 
 from .biot_savart import Filaments
 from .mesh import fold_defect, panel_normals
 
-WAKES = ("freestream", "x")
+WAKES = ("freestream", "x", "relaxed")
 VELOCITY_POINTS = ("midpoint", "control_point")
+# the force-free wake's defaults (module docstring, "Force-free wake"; docs/wake.md)
+WAKE_DEFAULTS = {"wake_panels": 16, "wake_length": 5.0, "wake_sweeps": 10, "wake_tolerance": 1e-2,
+                 "wake_core": 0.25}
+
+
+class WakeNotConverged(RuntimeWarning):
+    """A relaxed wake still off its streamlines by more than ``wake_tolerance`` after
+    ``wake_sweeps`` sweeps: the solve's results are those of its last wake."""
 
 
 def freestream_direction(alpha: float) -> np.ndarray:
@@ -93,6 +160,17 @@ class VortexLatticeResult:
     S_ref: float
     c_ref: float
     moment_point: np.ndarray
+    # (ns+1, n_wake+1, 3) m: the wake lines from the trailing-edge nodes (wake[:, 0]) to the
+    # start of their semi-infinite legs (wake[:, -1]); for the fixed wakes the straight legs
+    # sampled at the same stations (relaxed: as solved for)
+    wake: np.ndarray | None = None
+    # relaxed wake: largest angle (rad) between a wake segment and the velocity at its first
+    # node with this gamma (the force-free residual), the sweeps (wake updates) made and
+    # whether the residual is within wake_tolerance (a reuse solve: those of the solve that
+    # factorized); None for the fixed wakes
+    wake_residual: float | None = None
+    wake_sweeps: int = 0
+    wake_converged: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -103,18 +181,42 @@ class _Geometry:
     control_points: np.ndarray  # (Np, 3)
     normals: np.ndarray         # (Np, 3)
     areas: np.ndarray           # (Np,)
-    build_filaments: object     # () -> Filaments: built on first use (a reuse solve needs none)
+    line: np.ndarray            # (ns+1, 2nc, 3) the side lines Q_0, x_1, ..., Q_{nc-1}, x_nc
+    u: np.ndarray               # direction of the semi-infinite legs
+    core: float                 # m, the lattice's core radius
+    options: dict               # chunk_bytes, workers of the Biot–Savart kernel
+    wake: np.ndarray | None = None  # (ns+1, n_wake+1, 3) relaxed wake lines, None: fixed legs from the TE
+
+    @property
+    def n_wake(self) -> int:
+        return 0 if self.wake is None else self.wake.shape[1] - 1
+
+    def filaments_with(self, core: float, wake=None) -> Filaments:
+        """The filaments of this lattice with the core radius ``core`` (m) and the wake lines
+        ``wake`` (default this geometry's): side lines, then wake lines (no across segments),
+        then the legs."""
+        wake = self.wake if wake is None else wake
+        points = self.line if wake is None else np.concatenate([self.line, wake[:, 1:]], axis=1)
+        nc = self.line.shape[1] // 2
+        return Filaments(points.transpose(1, 0, 2), self.u, core, step=2, across_rows=nc, **self.options)
 
     @cached_property
     def filaments(self) -> Filaments:
-        """Side-line pieces, bound segments and legs of this geometry."""
-        return self.build_filaments()
+        """Side-line pieces, bound segments, wake segments and legs of this geometry, built
+        on first use (a reuse solve needs none)."""
+        return self.filaments_with(self.core)
 
 
 class VortexLattice:
     """Horseshoe lattice for an ``nc`` x ``ns`` panel grid.
 
-    ``wake``: direction of the semi-infinite legs, "freestream" (default) or "x".
+    ``wake``: "freestream" (default) or "x": the direction of the semi-infinite legs from the
+    trailing edge; "relaxed": the force-free wake of the module docstring, with
+    ``wake_panels`` segments per line over ``wake_length`` reference chords c_ref, at most
+    ``wake_sweeps`` relaxation sweeps per factorizing solve (0: exactly the fixed "freestream"
+    wake), stopped when every wake segment is within ``wake_tolerance`` (rad) of the local
+    velocity, the velocity at the wake nodes with a vortex core of ``wake_core`` mean
+    spacings of the trailing-edge nodes (defaults :data:`WAKE_DEFAULTS`).
     ``core``: vortex core radius as a fraction of the lattice extent (largest coordinate
     range), keeping near-singular cases (points on filament lines) finite.
     ``velocity_at``: where the total velocity of Eq. 10b is evaluated: "midpoint" of the
@@ -124,7 +226,12 @@ class VortexLattice:
     """
 
     def __init__(self, nc: int, ns: int, wake: str = "freestream", core: float = 1e-6,
-                 velocity_at: str = "midpoint", chunk_bytes: int = 2**21, workers: int | None = None):
+                 velocity_at: str = "midpoint", chunk_bytes: int = 2**21, workers: int | None = None,
+                 wake_panels: int = WAKE_DEFAULTS["wake_panels"],
+                 wake_length: float = WAKE_DEFAULTS["wake_length"],
+                 wake_sweeps: int = WAKE_DEFAULTS["wake_sweeps"],
+                 wake_tolerance: float = WAKE_DEFAULTS["wake_tolerance"],
+                 wake_core: float = WAKE_DEFAULTS["wake_core"]):
         if int(nc) != nc or int(ns) != ns or nc < 1 or ns < 1:
             raise ValueError(f"nc and ns must be positive integers, got {nc!r}, {ns!r}")
         if wake not in WAKES:
@@ -133,12 +240,29 @@ class VortexLattice:
             raise ValueError(f"unknown velocity_at {velocity_at!r}; choose one of {VELOCITY_POINTS}")
         if not np.isfinite(core) or core < 0:
             raise ValueError(f"core must be finite and >= 0, got {core!r}")
+        for name, value, least in (("wake_panels", wake_panels, 1), ("wake_sweeps", wake_sweeps, 0)):
+            if int(value) != value or value < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+        _positive("wake_length", wake_length)
+        if not (np.isfinite(wake_tolerance) and wake_tolerance >= 0):
+            raise ValueError(f"wake_tolerance must be finite and >= 0 (rad), got {wake_tolerance!r}")
+        _positive("wake_core", wake_core)
         self.nc, self.ns = int(nc), int(ns)
         self.wake, self.core, self.velocity_at = wake, float(core), velocity_at
+        self.wake_panels, self.wake_sweeps = int(wake_panels), int(wake_sweeps)
+        self.wake_length = float(wake_length)
+        self.wake_tolerance, self.wake_core = float(wake_tolerance), float(wake_core)
         self.chunk_bytes = int(chunk_bytes)
         self.workers = workers
         self._lu = None
         self._velocity = None
+        self._wake_offsets = None   # relaxed wake of the stored LU, relative to the TE nodes
+        self._wake_info = None      # (residual, sweeps) of that wake
+
+    @property
+    def relaxed(self) -> bool:
+        """Whether solves relax the wake (``wake="relaxed"`` and ``wake_sweeps`` > 0)."""
+        return self.wake == "relaxed" and self.wake_sweeps > 0
 
     @property
     def n_panels(self) -> int:
@@ -156,7 +280,9 @@ class VortexLattice:
             raise ValueError("node positions contain NaN or infinite coordinates")
         return x.reshape(self.ns + 1, self.nc + 1, 3)
 
-    def _geometry(self, positions, alpha: float) -> _Geometry:
+    def _geometry(self, positions, alpha: float, wake_offsets=None) -> _Geometry:
+        """The lattice at these positions; ``wake_offsets`` (ns+1, n_wake+1, 3): wake lines
+        relative to the trailing-edge nodes, continuing the side lines (None: the fixed legs)."""
         g = self.grid(positions)
         extent = np.ptp(g.reshape(-1, 3), axis=0).max()
         lead, trail = g[:, :-1], g[:, 1:]                     # side edges on lines j = 0..ns
@@ -170,16 +296,42 @@ class VortexLattice:
         n = n / (2.0 * area[..., None])
         # Each side line j as a polyline Q_0, x_1, Q_1, x_2, ..., Q_{nc-1}, x_nc (Q: quarter
         # points), stored (2 nc, ns+1): its segments are the trailing pieces, and the bound
-        # segments join Q_i across neighbouring lines.
+        # segments join Q_i across neighbouring lines. A relaxed wake continues each line
+        # with its wake nodes W_1..W_n (no across segments there).
         line = np.stack([quarter, trail], axis=2).reshape(self.ns + 1, 2 * self.nc, 3)
-        filaments = partial(Filaments, line.transpose(1, 0, 2), self._wake_direction(alpha),
-                            self.core * extent, step=2, chunk_bytes=self.chunk_bytes,
-                            workers=self.workers)
+        wake = None if wake_offsets is None else g[:, -1:] + wake_offsets
         return _Geometry(g, quarter[:-1], quarter[1:], (le_mid + 0.75 * (te_mid - le_mid)).reshape(-1, 3),
-                         n.reshape(-1, 3), area.ravel(), filaments)
+                         n.reshape(-1, 3), area.ravel(), line, self._wake_direction(alpha),
+                         self.core * extent, {"chunk_bytes": self.chunk_bytes, "workers": self.workers}, wake)
 
     def _wake_direction(self, alpha: float) -> np.ndarray:
-        return freestream_direction(alpha) if self.wake == "freestream" else np.array([1.0, 0.0, 0.0])
+        return np.array([1.0, 0.0, 0.0]) if self.wake == "x" else freestream_direction(alpha)
+
+    def wake_stations(self, positions, c_ref: float) -> np.ndarray:
+        """(n_wake+1,) m: arc length from the trailing edge to each wake node, 0 to
+        wake_length c_ref. The first segment is as long as the trailing-edge panels (their
+        mean chord), the next ones grow by a constant ratio (1 if wake_panels of that
+        length reach wake_length c_ref already: equal segments)."""
+        g = self.grid(positions)
+        n, length = self.wake_panels, self.wake_length * c_ref
+        first = np.linalg.norm(g[:, -1] - g[:, -2], axis=-1).mean()
+        k = np.arange(n + 1)
+        if n * first >= length:
+            return length * k / n
+
+        def excess(log_r):   # reach of n segments first r^k, minus the length
+            return first * np.expm1(n * log_r) / np.expm1(log_r) - length
+
+        hi = 1.0
+        while excess(hi) < 0:
+            hi *= 2.0
+        log_r = scipy.optimize.brentq(excess, 1e-12, hi, xtol=1e-15, rtol=1e-15)
+        return length * np.expm1(k * log_r) / np.expm1(n * log_r)
+
+    def _wake_core(self, grid: np.ndarray) -> float:
+        """Core radius (m) of the wake's velocity evaluation: wake_core times the mean
+        distance between neighbouring trailing-edge nodes (the wake's line spacing)."""
+        return self.wake_core * np.linalg.norm(np.diff(grid[:, -1], axis=0), axis=-1).mean()
 
     # ------------------------------------------------------------------ Eq. 10a
     # The system is assembled and factored in its vortex-ring form: ring (i, j) is bound
@@ -197,17 +349,21 @@ class VortexLattice:
         """(D, M, Np): velocity along ``directions`` (D, M, 3) at ``points`` (M, 3) per unit
         ring circulation, columns in ring order q. ``own_bound[m]`` = (i, j) of a bound
         segment that point m lies on, left out (its velocity there is zero)."""
-        nc, ns = self.nc, self.ns
+        nc, ns, n_wake = self.nc, self.ns, geo.n_wake
         a = np.empty((len(directions), len(points), self.n_panels))
 
         def combine(r, d, side, bound, leg):
-            # side (m, 2nc-1, ns+1), bound (m, nc, ns), leg (m, ns+1): the pieces from Q_i to
-            # Q_{i+1} on each line, and from Q_{nc-1} to infinity
+            # side (m, 2nc-1+n_wake, ns+1), bound (m, nc, ns), leg (m, ns+1): the pieces from
+            # Q_i to Q_{i+1} on each line, and from Q_{nc-1} to infinity
             if own_bound is not None:
                 bound[np.arange(len(bound)), own_bound[r, 0], own_bound[r, 1]] = 0.0
             pieces = np.empty((len(bound), nc, ns + 1))
-            np.add(side[:, 0:-1:2], side[:, 1::2], out=pieces[:, :-1])
-            np.add(side[:, -1], leg, out=pieces[:, -1])
+            if n_wake == 0:
+                np.add(side[:, 0:-1:2], side[:, 1::2], out=pieces[:, :-1])
+                np.add(side[:, -1], leg, out=pieces[:, -1])
+            else:   # the last piece runs on through the wake segments
+                np.add(side[:, 0:2 * nc - 2:2], side[:, 1:2 * nc - 1:2], out=pieces[:, :-1])
+                np.add(side[:, 2 * nc - 2:].sum(axis=1), leg, out=pieces[:, -1])
             # ring (i, j): out along line j+1, bound i+1 reversed, back along line j, bound i
             out = a[d, r].reshape(-1, nc, ns)
             np.subtract(pieces[:, :, 1:], pieces[:, :, :-1], out=out)
@@ -235,63 +391,196 @@ class VortexLattice:
         axes = np.broadcast_to(np.eye(3)[:, None], (3,) + points.shape)
         return self._ring_wash(geo, points, axes, own).reshape(-1, self.n_panels)
 
-    def system_matrix(self, positions, alpha: float) -> np.ndarray:
-        """The matrix :meth:`solve` factors: Eq. 10a in vortex-ring form, order q = i*ns + j."""
+    def system_matrix(self, positions, alpha: float, wake=None) -> np.ndarray:
+        """The matrix :meth:`solve` factors: Eq. 10a in vortex-ring form, order q = i*ns + j.
+        ``wake``: wake lines (ns+1, n+1, 3) from the trailing-edge nodes (e.g. a relaxed
+        solve's ``result.wake``) instead of the fixed legs."""
         check_angle(alpha)
-        return self._ring_influence(self._geometry(positions, alpha))
+        g = self.grid(positions)
+        return self._ring_influence(self._geometry(g, alpha, self._offsets(g, wake)))
 
-    def influence_matrix(self, positions, alpha: float) -> np.ndarray:
+    def influence_matrix(self, positions, alpha: float, wake=None) -> np.ndarray:
         """A (Np, Np) of Eq. 10a in panel order: A[i, k] = normal velocity at control point i
-        per unit circulation of horseshoe k."""
+        per unit circulation of horseshoe k (``wake``: as :meth:`system_matrix`)."""
         nc, ns, n_p = self.nc, self.ns, self.n_panels
-        rings = self.system_matrix(positions, alpha).reshape(n_p, nc, ns)
+        rings = self.system_matrix(positions, alpha, wake).reshape(n_p, nc, ns)
         horseshoes = np.cumsum(rings[:, ::-1], axis=1)[:, ::-1].reshape(n_p, n_p)
         back = np.argsort(self._ring_order())
         return horseshoes[np.ix_(back, back)]
 
-    def factorize(self, positions, alpha: float, prepare_reuse: bool = False) -> None:
+    def _offsets(self, g, wake):
+        if wake is None:
+            return None
+        w = np.asarray(wake, dtype=float)
+        if w.ndim != 3 or w.shape[0] != self.ns + 1 or w.shape[1] < 2 or w.shape[2] != 3:
+            raise ValueError(f"a wake needs points of shape ({self.ns + 1}, n + 1, 3), got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("wake points contain NaN or infinite coordinates")
+        return w - g[:, -1:]
+
+    def factorize(self, positions, alpha: float, prepare_reuse: bool = False,
+                  c_ref: float | None = None) -> None:
         """Assemble the system at these positions and store its LU for
-        ``solve(..., reuse_factorization=True)`` (see :meth:`solve` for ``prepare_reuse``)."""
+        ``solve(..., reuse_factorization=True)`` (see :meth:`solve` for ``prepare_reuse``);
+        a relaxed lattice relaxes its wake first (``c_ref``: as in :meth:`solve`)."""
         check_angle(alpha)
-        self._factorize(self._geometry(positions, alpha), prepare_reuse)
+        g = self.grid(positions)
+        if self.relaxed:
+            c_ref = self.reference(g)["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
+            self._relax(g, alpha, c_ref, prepare_reuse)
+        else:
+            self._factorize(self._geometry(g, alpha), prepare_reuse)
 
     def get_state(self) -> dict:
-        """The stored factorization and force-velocity matrix (what a later reuse depends
-        on), for checkpoints. They are shared, not copied: a factorization replaces them and
-        nothing changes them in place."""
+        """The stored factorization, force-velocity matrix and (relaxed wake) the wake they
+        belong to (what a later reuse depends on), for checkpoints. They are shared, not
+        copied: a factorization replaces them and nothing changes them in place."""
         lu, piv = self._lu if self._lu is not None else (None, None)
-        return {"lu": lu, "piv": piv, "velocity": self._velocity}   # never changed in place: shared
+        residual, sweeps = self._wake_info if self._wake_info is not None else (None, None)
+        return {"lu": lu, "piv": piv, "velocity": self._velocity,   # never changed in place: shared
+                "wake": self._wake_offsets, "wake_residual": residual, "wake_sweeps": sweeps}
 
     def set_state(self, state: dict) -> None:
         no_lu = state["lu"] is None
         self._lu = None if no_lu else (np.asarray(state["lu"]), np.asarray(state["piv"]))
         v = state.get("velocity")
         self._velocity = None if no_lu or v is None else np.asarray(v)
+        w = state.get("wake")
+        self._wake_offsets = None if no_lu or w is None else np.asarray(w, dtype=float)
+        self._wake_info = (None if self._wake_offsets is None or state.get("wake_residual") is None
+                           else (float(state["wake_residual"]), int(state["wake_sweeps"])))
 
     @property
     def prepared(self) -> bool:
         """Whether the stored factorization has its force-velocity matrix (``prepare_reuse``)."""
         return self._velocity is not None
 
-    def _factorize(self, geo: _Geometry, prepare_reuse: bool):
+    def _factorize(self, geo: _Geometry, prepare_reuse: bool, wake_offsets=None):
         self._lu = self._velocity = None   # never a matrix of another geometry; free them first
+        self._wake_offsets, self._wake_info = wake_offsets, None
         # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
         self._lu = scipy.linalg.lu_factor(self._ring_influence(geo).T, overwrite_a=True, check_finite=False)
         self._velocity = self._velocity_matrix(geo) if prepare_reuse else None
+
+    # ------------------------------------------------------------------ force-free wake
+    def _relax(self, g: np.ndarray, alpha: float, c_ref: float, prepare_reuse: bool) -> _Geometry:
+        """Relax the wake at the grid g (module docstring, "Force-free wake"); leaves the LU
+        (and with ``prepare_reuse`` the force-velocity matrix) of the last wake stored and
+        returns that geometry. Runs at unit speed: the wake's shape does not depend on it.
+
+        Only the last ring of each strip runs into the wake, so a new wake changes ns columns
+        of the ring system: the sweeps solve it by Woodbury's identity with the LU of the
+        straight wake's system and the wash of the wake lines at the control points (ns LU
+        solves a sweep instead of an assembly and a factorization); the last wake's system
+        is then assembled and factored in full, for the results and a later reuse."""
+        nc, ns, n = self.nc, self.ns, self.wake_panels
+        u = freestream_direction(alpha)
+        stations = self.wake_stations(g, c_ref)
+        ds = np.diff(stations)
+        offsets = np.broadcast_to(stations[:, None] * u, (ns + 1, n + 1, 3))
+        core = self._wake_core(g)
+        geo = self._geometry(g, alpha, offsets)
+        self._factorize(geo, False, offsets)
+        lu0, order = self._lu, self._ring_order()
+        points, normals = geo.control_points[order], geo.normals[order]
+        rings0 = scipy.linalg.lu_solve(lu0, -normals @ u, trans=1, check_finite=False)
+        wash0 = self._wake_wash(geo, points, normals)
+        last = (nc - 1) * ns + np.arange(ns)          # ring index q of each strip's last ring
+        rings = rings0
+        for sweep in range(self.wake_sweeps + 1):
+            if sweep:
+                geo = replace(geo, wake=g[:, -1:] + offsets)
+                change = np.diff(self._wake_wash(geo, points, normals) - wash0, axis=1)
+                z = scipy.linalg.lu_solve(lu0, change, trans=1, check_finite=False)
+                capacitance = np.eye(ns) + z[last]
+                rings = rings0 - z @ np.linalg.solve(capacitance, rings0[last])
+            gamma = self._horseshoes(rings)
+            field = self._wake_field(geo, core, gamma)
+            w = geo.wake
+            v = u + field(w[:, :-1].reshape(-1, 3), w).reshape(ns + 1, n, 3)
+            residual = float(_angles(np.diff(w, axis=1), v).max())
+            if residual <= self.wake_tolerance or sweep == self.wake_sweeps:
+                break
+            new = self._march(w, u, field, v[:, 0], ds)
+            if not np.all(np.isfinite(new)):
+                raise ValueError("the wake relaxation gave non-finite wake points")
+            offsets = new - new[:, :1]
+        if sweep:
+            self._factorize(geo, False, offsets)
+        self._wake_info = (residual, sweep)
+        if prepare_reuse:
+            self._velocity = self._velocity_matrix(geo)
+        if residual > self.wake_tolerance:
+            warnings.warn(f"the relaxed wake did not converge in {self.wake_sweeps} sweeps: its segments "
+                          f"are up to {residual:.3g} rad off the local velocity (wake_tolerance "
+                          f"{self.wake_tolerance:g}); the results are those of this last wake",
+                          WakeNotConverged, stacklevel=3)
+        return geo
+
+    def _wake_wash(self, geo: _Geometry, points, normals) -> np.ndarray:
+        """(M, ns+1): velocity along ``normals`` at ``points`` of each wake line (its
+        segments from the trailing-edge node and its semi-infinite leg) per unit strength."""
+        lines = Filaments(geo.wake.transpose(1, 0, 2), geo.u, geo.core, across_rows=1, **geo.options)
+        out = np.empty((len(points), self.ns + 1))
+
+        def combine(r, d, along, across, leg):
+            np.add(along.sum(axis=1), leg, out=out[r])
+
+        lines.normal_wash(points, normals, combine)
+        return out
 
     def _circulation(self, normals: np.ndarray, v_inf: np.ndarray):
         """Ring strengths (ring order q) from the stored LU and the right-hand side of
         Eq. 10a, and the horseshoe circulations gamma (Np,) in panel order."""
         order = self._ring_order()
         rings = scipy.linalg.lu_solve(self._lu, -normals[order] @ v_inf, trans=1, check_finite=False)
+        return rings, self._horseshoes(rings)
+
+    def _horseshoes(self, rings: np.ndarray) -> np.ndarray:
+        """Horseshoe circulations gamma (Np,) in panel order from the ring strengths."""
         gamma = rings.reshape(self.nc, self.ns).copy()
         gamma[1:] -= rings.reshape(self.nc, self.ns)[:-1]
-        return rings, gamma.T.ravel()
+        return gamma.T.ravel()
+
+    def _wake_field(self, geo: _Geometry, core: float, gamma: np.ndarray):
+        """v(points, wake): the velocity induced at ``points`` by the lattice of ``geo`` with
+        circulations ``gamma`` and the wake lines ``wake`` (ns+1, n+1, 3), all filaments with
+        the core radius ``core``: the wing's filaments (built once) plus the wake lines'
+        (rebuilt for each wake; their legs run from the last wake nodes)."""
+        nc, ns = self.nc, self.ns
+        side, bound, legs = self._segment_strengths(gamma, self.wake_panels)
+        wing = Filaments(geo.line.transpose(1, 0, 2), geo.u, core, step=2, across_rows=nc, **geo.options)
+        no_legs, no_across = np.zeros(ns + 1), np.zeros((1, ns))
+
+        def velocity(points, wake):
+            lines = Filaments(wake.transpose(1, 0, 2), geo.u, core, across_rows=1, **geo.options)
+            return (wing.velocity(points, side[:2 * nc - 1], bound, no_legs)
+                    + lines.velocity(points, side[2 * nc - 1:], no_across, legs))
+
+        return velocity
+
+    def _march(self, wake: np.ndarray, u, field, v_te, ds) -> np.ndarray:
+        """One sweep's new wake (ns+1, n+1, 3): every line marched from its trailing-edge
+        node, x_{k+1} = x_k + v(x_k)/|v(x_k)| ds_k, all lines at once (Gauss–Seidel in k).
+
+        v(x_k) is the velocity of the lattice with this sweep's gamma (``field``) and the wake
+        as marched so far: segments 0..k-1 new, the rest of each line translated with its
+        node x_k, so that the line's own remaining segments start at x_k and induce nothing
+        there (evaluated through the old, untranslated line, x_k would see its old copy at the
+        distance it moved: a spurious gamma / (2 pi distance) that kept the sweeps from
+        converging). ``v_te``: the velocity at the trailing-edge nodes (k = 0).
+        """
+        new = wake.copy()
+        for k in range(self.wake_panels):
+            v = v_te if k == 0 else u + field(new[:, k], new)
+            shift = new[:, k] + _unit(v, u) * ds[k] - new[:, k + 1]
+            new[:, k + 1:] += shift[:, None]
+        return new
 
     # ------------------------------------------------------------------ Eq. 10b
-    def _segment_strengths(self, gamma: np.ndarray):
-        """Net circulation of the side pieces (2nc-1, ns+1), bound segments (nc, ns) and
-        legs (ns+1,), in the layout of the filament grid."""
+    def _segment_strengths(self, gamma: np.ndarray, n_wake: int = 0):
+        """Net circulation of the side pieces and wake segments (2nc-1+n_wake, ns+1), bound
+        segments (nc, ns) and legs (ns+1,), in the layout of the filament grid."""
         g = gamma.reshape(self.ns, self.nc).T
         padded = np.zeros((self.nc, self.ns + 2))
         padded[:, 1:-1] = g
@@ -299,6 +588,8 @@ class VortexLattice:
         along = np.cumsum(padded[:, :-1] - padded[:, 1:], axis=0)
         side = np.empty((2 * self.nc - 1, self.ns + 1))
         side[0::2], side[1::2] = along, along[:-1]
+        if n_wake:
+            side = np.concatenate([side, np.broadcast_to(along[-1], (n_wake, self.ns + 1))])
         return side, g, along[-1]
 
     def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
@@ -316,17 +607,26 @@ class VortexLattice:
         the cost of the system matrix); reuse solves then take the velocity of Eq. 10b from
         it instead of evaluating Biot–Savart again: an error of the same (first) order in the
         change of geometry, a few times larger than Biot–Savart's at the new geometry.
+
+        A relaxed lattice (``wake="relaxed"``, ``wake_sweeps`` > 0) relaxes its wake in every
+        solve that factorizes (module docstring, "Force-free wake"; c_ref sets the wake's
+        length); a reuse solve keeps the stored LU's wake, moved with the trailing edge (its
+        shape relative to the trailing-edge nodes is part of what is reused).
         """
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         check_angle(alpha)
-        geo = self._geometry(positions, alpha)
+        reuse = reuse_factorization and self._lu is not None
+        g = self.grid(positions)
+        geo = self._geometry(g, alpha, self._wake_offsets if reuse else None)
         ref = self.reference(geo.grid) if any(v is None for v in (S_ref, c_ref, moment_point)) else {}
         S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
         c_ref = ref["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
         moment_point = ref["moment_point"] if moment_point is None else np.asarray(moment_point, float)
-        reuse = reuse_factorization and self._lu is not None
         if not reuse:
-            self._factorize(geo, prepare_reuse)
+            if self.relaxed:
+                geo = self._relax(g, alpha, c_ref, prepare_reuse)
+            else:
+                self._factorize(geo, prepare_reuse)
         v_inf = V_inf * freestream_direction(alpha)
         rings, gamma = self._circulation(geo.normals, v_inf)
 
@@ -337,7 +637,8 @@ class VortexLattice:
         else:
             points, own = self._force_points(geo)
             on_across = None if own is None else own[:, 0] * self.ns + own[:, 1]
-            v = v_inf + geo.filaments.velocity(points, *self._segment_strengths(gamma), on_across=on_across)
+            v = v_inf + geo.filaments.velocity(points, *self._segment_strengths(gamma, geo.n_wake),
+                                               on_across=on_across)
         forces = rho * gamma[:, None] * np.cross(v, bound)                  # Eq. 10b
         dp = np.einsum("ij,ij->i", forces, geo.normals) / geo.areas
 
@@ -346,6 +647,11 @@ class VortexLattice:
         lift, drag = total @ lift_direction(alpha), total @ freestream_direction(alpha)
         moment = np.cross(mid - moment_point, forces).sum(axis=0)[1]
         lift_far, drag_far = self._trefftz(geo, gamma, v_inf, rho, alpha)
+        if geo.wake is not None:
+            wake = geo.wake
+        else:
+            wake = geo.grid[:, -1:] + self.wake_stations(geo.grid, c_ref)[:, None] * self._wake_direction(alpha)
+        info = self._wake_info if self.relaxed and self._wake_info is not None else None
         return VortexLatticeResult(
             gamma=gamma, dp=dp, forces=forces, force_points=mid, velocity=v,
             control_points=geo.control_points, normals=geo.normals, areas=geo.areas,
@@ -354,7 +660,9 @@ class VortexLattice:
             CL_near=lift / (q * S_ref), CD_near=drag / (q * S_ref),
             CM_le=moment / (q * S_ref * c_ref), lift=lift, drag=drag,
             V_inf=V_inf, alpha=float(alpha), rho=rho, q=q,
-            S_ref=float(S_ref), c_ref=float(c_ref), moment_point=moment_point)
+            S_ref=float(S_ref), c_ref=float(c_ref), moment_point=moment_point, wake=wake,
+            wake_residual=None if info is None else info[0], wake_sweeps=0 if info is None else info[1],
+            wake_converged=None if info is None else info[0] <= self.wake_tolerance)
 
     # ------------------------------------------------------------------ far field
     def _trefftz(self, geo: _Geometry, gamma, v_inf, rho, alpha):
@@ -368,7 +676,7 @@ class VortexLattice:
         """
         u = self._wake_direction(alpha)
         e1, e2 = np.array([0.0, 1.0, 0.0]), np.cross(u, [0.0, 1.0, 0.0])
-        te = geo.grid[:, -1]
+        te = geo.grid[:, -1]   # a relaxed wake too: where its lines leave the wing (module docstring)
         pts = np.column_stack([te @ e1, te @ e2])                           # (ns+1, 2)
         strip = gamma.reshape(self.ns, self.nc).sum(axis=1)
         vortex = np.diff(np.concatenate([[0.0], strip, [0.0]])) * -1.0       # along +u
@@ -399,6 +707,20 @@ class VortexLattice:
         root = longest[offset == offset.min()]
         return {"S_ref": 0.5 * np.abs(n[..., 2]).sum(), "c_ref": chords.max(),
                 "moment_point": g[root, 0].mean(axis=0)}
+
+
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles (rad) between the vectors a and b (..., 3)."""
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.einsum("...k,...k->...", a, b))
+
+
+def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """v (m, 3) normalized; ``fallback`` where |v| vanishes (a stagnation point)."""
+    size = np.linalg.norm(v, axis=-1, keepdims=True)
+    tiny = size[:, 0] <= 1e-9 * np.linalg.norm(fallback)
+    out = v / np.where(tiny[:, None], 1.0, size)
+    out[tiny] = fallback
+    return out
 
 
 def _positive(name, value):
