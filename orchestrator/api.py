@@ -122,6 +122,7 @@ class Result:
     solve_split_s: dict = field(default_factory=dict)  # aerodynamics, structure, exchange (s)
     notes: list = field(default_factory=list)
     options: Options | None = None
+    aero_parameters: dict = field(default_factory=dict)   # the aero FMU's own options set by name
 
     CL = property(lambda self: self.coefficients.get("CL"))
     CDi = property(lambda self: self.coefficients.get("CDi"))
@@ -144,6 +145,20 @@ class Result:
         """The spanwise load distribution from the aero model's pressures (memwing.loads)."""
         c = self.case
         return loads.spanwise(self.positions, c.mesh.nc, c.mesh.ns, self.dp, c.alpha, c.q, c.c_ref)
+
+    def relaxed_wake(self):
+        """The force-free wake lines (ns+1, n+1, 3) of memwing's VortexLattice at the final
+        shape, when the run relaxed its wake (the ``wake_sweeps`` option); else None. The
+        FMU does not output its wake: the library's lattice recomputes it with the same
+        options (its dp agrees with the FMU's to the interface tolerance)."""
+        from memwing.vortex_lattice import WAKE_DEFAULTS, VortexLattice
+
+        if self.aero_model != "VortexLattice" or not self.aero_parameters.get("wake_sweeps"):
+            return None
+        c = self.case
+        options = {k: type(v)(self.aero_parameters.get(k, v)) for k, v in WAKE_DEFAULTS.items()}
+        lattice = VortexLattice(c.mesh.nc, c.mesh.ns, wake="relaxed", **options)
+        return lattice.solve(self.positions, c.V_final, c.alpha, c.rho, S_ref=c.S_ref, c_ref=c.c_ref).wake
 
     def summary(self) -> dict:
         """What results.json holds (docs/usage.md lists every key)."""
@@ -203,6 +218,9 @@ class Result:
             stations = (0.1, 0.3, 0.5, 0.7, 0.9)
             report.figure_chordwise(folder / "chordwise_loading.png", c, self.positions, self.dp, stations,
                                     "chordwise loading: " + title)
+        wake = self.relaxed_wake()
+        if wake is not None:
+            report.write_wake_vtu(folder / "wake.vtu", wake)
         if self.gauss is not None:
             report.figure_stresses(folder / "stresses.png", c, self.gauss, "principal stresses: " + title)
             report.figure_shape(folder / "shape.png", c, self.positions, "equilibrium shape: " + title)
@@ -323,7 +341,8 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
             fmu.close()
         split["solve"] = time.perf_counter() - t0 - split["build_and_load"]
         result = Result(case, True, case.mesh.nodes.copy(), dp, coefficients, name,
-                        time_split_s=split, notes=notes, options=options)
+                        time_split_s=split, notes=notes, options=options,
+                        aero_parameters=dict(aero_parameters or {}))
     else:
         def coupled(u_start, settings):
             extra = dict(options.structure)
@@ -360,7 +379,8 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
         result = Result(case, run_result.converged, run_result.positions, run_result.dp, coefficients, name,
                         run_result.history, run_result.n_explicit_steps, run_result.n_implicit_iterations,
                         run_result.rollbacks, split, {"aerodynamics": t.aerodynamics, "structure": t.structure,
-                                                      "exchange": t.exchange}, notes + run_result.notes, options)
+                                                      "exchange": t.exchange}, notes + run_result.notes, options,
+                        dict(aero_parameters or {}))
     lacking = [k for k in COEFFICIENTS if k not in result.coefficients and case.analysis != "uniform-pressure"]
     if lacking:
         result.notes.append(f"the {result.aero_model} FMU has no output {', '.join(lacking)}: "

@@ -182,6 +182,26 @@ def write_vtu(path, case, positions, gauss, dp) -> None:
         f.write("\n".join(xml))
 
 
+def write_wake_vtu(path, wake) -> None:
+    """Wake lines (ns+1, n+1, 3), one VTK poly line each from the trailing edge downstream."""
+    lines, points = wake.shape[0], wake.shape[1]
+    text = lambda values: " ".join(repr(v) for v in np.ravel(values).tolist())  # noqa: E731
+    xml = [
+        '<?xml version="1.0"?>',
+        '<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian">',
+        "<UnstructuredGrid>", f'<Piece NumberOfPoints="{lines * points}" NumberOfCells="{lines}">',
+        '<Points><DataArray type="Float64" NumberOfComponents="3" format="ascii">'
+        f"{text(wake)}</DataArray></Points>",
+        "<Cells>",
+        f'<DataArray type="Int64" Name="connectivity" format="ascii">{" ".join(map(str, range(lines * points)))}</DataArray>',
+        f'<DataArray type="Int64" Name="offsets" format="ascii">{" ".join(str(points * (k + 1)) for k in range(lines))}</DataArray>',
+        f'<DataArray type="UInt8" Name="types" format="ascii">{" ".join(["4"] * lines)}</DataArray>',
+        "</Cells>", "</Piece>", "</UnstructuredGrid>", "</VTKFile>",
+    ]
+    with atomic(path) as f:
+        f.write("\n".join(xml))
+
+
 # -- figures --------------------------------------------------------------------------
 
 def figure_stresses(path, case, gauss, title):

@@ -349,3 +349,27 @@ def test_fmu_logs_a_wake_that_did_not_converge(lattice_fmu):
         fmu.close()
     assert np.all(np.isfinite(dp)) and np.isfinite(CL) and residual > 1e-12
     assert any("did not converge in 1 sweeps" in text for text in warned)
+
+
+def test_a_run_with_the_force_free_wake_writes_its_wake_for_paraview(tmp_path):
+    """memwing run ... --aero-set wake_sweeps=N: wake.vtu holds one poly line per wake line."""
+    import json
+    import xml.etree.ElementTree as ET
+
+    from orchestrator import cli
+
+    out = tmp_path / "run"
+    assert cli.main(["run", "rectangular", "--mesh", "6x6", "--aero-set", "wake_sweeps=4", "--out", str(out),
+                     "--fmu-dir", str(tmp_path / "fmus")]) == 0
+    piece = ET.parse(out / "wake.vtu").getroot().find("UnstructuredGrid/Piece")
+    assert int(piece.get("NumberOfCells")) == 7
+    points = np.array(piece.find("Points/DataArray").text.split(), dtype=float).reshape(7, -1, 3)
+    assert np.allclose(points[:, 0, 0], 1.0, atol=0.01)             # from the (free, deflected) trailing edge ...
+    assert np.all(np.diff(points[..., 0], axis=1) > 0)              # ... downstream
+    types = piece.find("Cells/DataArray[@Name='types']").text.split()
+    assert set(types) == {"4"}                                      # VTK_POLY_LINE
+    assert "wake.vtu" in json.loads((out / "manifest.json").read_text())["files"]
+    # without the option there is no wake file
+    plain = tmp_path / "plain"
+    assert cli.main(["run", "rectangular", "--mesh", "6x6", "--out", str(plain), "--fmu-dir", str(tmp_path / "fmus")]) == 0
+    assert not (plain / "wake.vtu").exists()
