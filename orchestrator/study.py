@@ -158,11 +158,15 @@ def figure(path, name, result) -> None:
 
 
 def run_mesh_study(study: Study, workers: int, scheduler: str | None) -> int:
+    from .sweep import import_pyplot_meanwhile, wait_closed
+
     t0 = time.perf_counter()
+    import_pyplot_meanwhile()
     counts = study.run(workers, scheduler, refresh=lambda s: write_tables(s, analyse(s.table())))
     result = analyse(study.table())
     write_tables(study, result)
     figure(study.out / "mesh_study.png", study.base.name, result)
+    wait_closed(study.closing)
     print(table(study.base.name, result))
     print(f"{len(result['meshes'])} meshes in {study.out}/: mesh_study.json, mesh_study.csv, mesh_study.png, "
           f"points/ ({counts['reused']} reused, {counts['computed']} computed, {time.perf_counter() - t0:.1f} s)")

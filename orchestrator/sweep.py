@@ -317,15 +317,17 @@ def solve_point(task: dict) -> dict:
 
 
 def pythonfmu_first() -> None:
-    """Import pythonfmu (and its builder) from its installation before this process loads an FMU.
+    """Import pythonfmu (and its builder) from its installation, before this process loads an
+    FMU: the preload of the workers (orchestrator.dask_worker) and the start of every solve.
 
     A pythonfmu FMU puts its own resources folder first on sys.path when it is loaded, and
     that folder holds a copy of pythonfmu without the binaries; a build afterwards (a worker
     that reused one geometry's FMUs, then builds another's) would take that copy and write
     FMUs without binaries into the cache. A worker process spawned by a process that has
-    loaded FMUs inherits such a sys.path too, so the installed package is imported by its
+    loaded FMUs inherits such a sys.path, so the installed package is imported by its
     location. Once imported, it is the one every later import (the FMUs' too) finds in
-    sys.modules. RuntimeError if this process already took pythonfmu from elsewhere."""
+    sys.modules. RuntimeError (the point fails, the cache stays sound) if this process
+    already took pythonfmu from elsewhere."""
     import importlib.metadata
     import importlib.util
 
@@ -342,8 +344,9 @@ def pythonfmu_first() -> None:
             sys.modules.pop("pythonfmu", None)
             raise
     if Path(module.__file__).resolve().parent != installed:
-        raise RuntimeError(f"this process imported pythonfmu from {Path(module.__file__).parent}, not from its "
-                           f"installation {installed}: an FMU built here would lack its binaries")
+        raise RuntimeError(f"this worker process imported pythonfmu from {Path(module.__file__).parent}, not from "
+                           f"its installation {installed}, so an FMU built here would lack its binaries: start "
+                           "the workers with --preload orchestrator.dask_worker")
     import pythonfmu.builder  # noqa: F401
 
 
@@ -393,10 +396,12 @@ def usable_cpus() -> int:
 
 
 @contextlib.contextmanager
-def dask_client(workers: int, scheduler: str | None):
+def dask_client(workers: int, scheduler: str | None, closing: list | None = None):
     """A distributed Client: on the cluster at ``scheduler``, or on a local cluster of
     ``workers`` worker processes with one thread and one BLAS thread each, which ignore the
-    terminal's Ctrl-C (the client stops them) and report a crash as the task's failure."""
+    terminal's Ctrl-C (the client stops them) and report a crash as the task's failure.
+    ``closing``: a list that gets a thread closing the local cluster, when the block ended
+    without an exception (the caller joins it, :func:`wait_closed`); else it is closed here."""
     import logging
 
     import dask
@@ -417,7 +422,7 @@ def dask_client(workers: int, scheduler: str | None):
     config = {"distributed.nanny.pre-spawn-environ": {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
                                                       **blas},
               "distributed.scheduler.allowed-failures": 0,      # a crashed point is not run again
-              "distributed.scheduler.worker-saturation": 1.0,    # one point per worker at a time
+              "distributed.scheduler.worker-saturation": 1.0,    # one task per worker (the client sends no more)
               "distributed.worker.daemon": True,
               "distributed.admin.tick.limit": "1h",              # a long FMU call is no stall
               "distributed.worker.memory.target": False, "distributed.worker.memory.spill": False}
@@ -425,17 +430,49 @@ def dask_client(workers: int, scheduler: str | None):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
                                silence_logs=logging.CRITICAL, preload=["orchestrator.dask_worker"])
-        processes = []
+        WORKER_EXITCODES.clear()
+
+        def close(client=None):
+            processes = worker_processes(cluster)
+            try:
+                if client is not None:
+                    client.close()
+            finally:
+                cluster.close(timeout=20)
+            WORKER_EXITCODES[:] = [p.exitcode for p in processes]
+
         try:
             client = Client(cluster)
-            try:
-                yield client
-            finally:
-                processes = worker_processes(cluster)
-                client.close()
-        finally:
-            cluster.close(timeout=20)
-        WORKER_EXITCODES[:] = [p.exitcode for p in processes]
+        except BaseException:
+            close()
+            raise
+        try:
+            yield client
+        except BaseException:
+            close(client)
+            raise
+        if closing is None:
+            close(client)
+        else:                   # the workers stop while the client draws its figures
+            import threading
+
+            thread = threading.Thread(target=close, args=(client,), name="memwing-close-cluster", daemon=True)
+            thread.start()
+            closing.append(thread)
+
+
+def wait_closed(closing: list, stream=None) -> None:
+    """Join the threads closing local clusters (dask_client) and say if a worker process
+    exited with another status than 0."""
+    if not closing:
+        return
+    for thread in closing:
+        thread.join(timeout=60)
+    closing.clear()
+    bad = [code for code in WORKER_EXITCODES if code not in (0, None)]
+    if bad:
+        (stream or sys.stderr).write(f"note: {len(bad)} worker process(es) exited with status "
+                                     f"{', '.join(map(str, bad))} at shutdown (the points they finished are whole)\n")
 
 
 WORKER_EXITCODES: list = []   # exit statuses of the last local cluster's worker processes
@@ -503,6 +540,7 @@ class Study:
         self.rows: dict[str, dict] = {}
         self.state = {"points": {}}
         self._lock = None
+        self.closing: list = []     # threads closing the local cluster while the tables are drawn
 
     # the folder
 
@@ -548,6 +586,8 @@ class Study:
         report.write_json(state_file, self.state)
 
     def close(self) -> None:
+        """Wait for the local cluster to stop, and unlock the folder."""
+        wait_closed(self.closing)
         if self._lock is not None:
             self._lock.close()
             self._lock = None
@@ -657,57 +697,83 @@ class Study:
         return {"reused": reused, "computed": len(todo), "failed": failed}
 
     def _compute(self, todo, workers, scheduler, refresh, stream, tasks, tqdm):
+        """Run the points' tasks (solve, then files) on Dask, at most one task per worker thread
+        at a time, chosen here: the larger lattices first, and a point's files after at most as
+        many later solves as there are threads, so that folders appear as the sweep goes and the
+        last files of the sweep spread over the workers. One task per thread also means that a
+        worker that dies takes only its own point with it."""
+        import heapq
+
+        solve, write = tasks
         done_queue: queue.Queue = queue.Queue()
         where = scheduler or f"a local Dask cluster of {workers} worker process{'es' if workers > 1 else ''}"
         stream.write(f"{self.kind}: computing {len(todo)} point{'s' if len(todo) > 1 else ''} on {where}\n")
         stream.flush()
         bar = tqdm(total=len(todo), unit="point", desc=self.kind, file=stream, disable=not stream.isatty(),
                    dynamic_ncols=True, leave=True)
-        pending = {}
+        order = sorted(todo, key=lambda p: -p.cost)
+        ready = [((i, 0), i, None) for i in range(len(order))]     # (priority, point, its solve's result)
+        running: dict = {}
+        finished = 0
+
+        def finish(p, data):
+            nonlocal finished
+            data = self.record(p, data)
+            self.rows[p.name] = row = self.row(p, data)
+            self.save(refresh)
+            finished += 1
+            bar.update(1)
+            bar.write(f"[{finished}/{len(todo)}] {point_line(p, row)}", file=stream)
+            stream.flush()
+
         try:
-            with dask_client(workers, scheduler) as client:
-                for p in sorted(todo, key=lambda p: -p.cost):
-                    spec = {"name": p.name, "case": p.case, "options": p.options, "aero": self.aero,
-                            "aero_parameters": self.aero_parameters, "fmu_dir": self.fmu_dir,
-                            "out": str(self.out), "token": self.token, "source": self.source}
-                    tag = uuid.uuid4().hex[:8]
-                    future = None
-                    for k, task in enumerate(tasks):   # later tasks first: a point done frees its data
-                        arguments = (spec,) if future is None else (future, spec)
-                        future = client.submit(task, *arguments, key=f"memwing-{k}-{p.name}-{tag}", pure=False,
-                                               priority=p.cost + k * 10**9, retries=0)
-                    pending[future.key] = (p, future)
-                    future.add_done_callback(done_queue.put)
-                finished = 0
-                while pending:
+            with dask_client(workers, scheduler, self.closing) as client:
+                tag = uuid.uuid4().hex[:8]
+                while ready or running:
                     interrupt.check()
+                    threads = max(1, sum(client.nthreads().values())) if scheduler else workers
+                    while ready and len(running) < threads:
+                        _, i, solved = heapq.heappop(ready)
+                        p = order[i]
+                        spec = {"name": p.name, "case": p.case, "options": p.options, "aero": self.aero,
+                                "aero_parameters": self.aero_parameters, "fmu_dir": self.fmu_dir,
+                                "out": str(self.out), "token": self.token, "source": self.source}
+                        if solved is None:
+                            future = client.submit(solve, spec, key=f"memwing-solve-{p.name}-{tag}", pure=False,
+                                                   retries=0)
+                        else:
+                            future = client.submit(write, solved, spec, key=f"memwing-files-{p.name}-{tag}",
+                                                   pure=False, retries=0)
+                        running[future.key] = (i, solved is None, future)
+                        future.add_done_callback(done_queue.put)
                     try:
                         future = done_queue.get(timeout=0.25)
                     except queue.Empty:
                         continue
-                    if future.key not in pending:
+                    if future.key not in running:
                         continue
-                    p, _ = pending.pop(future.key)
-                    data = self._outcome(future)
-                    data = self.record(p, data)
-                    self.rows[p.name] = row = self.row(p, data)
-                    self.save(refresh)
-                    finished += 1
-                    bar.update(1)
-                    bar.write(f"[{finished}/{len(todo)}] {point_line(p, row)}", file=stream)
-                    stream.flush()
+                    i, solving, _ = running.pop(future.key)
+                    if not solving:
+                        finish(order[i], self._outcome(future))
+                        continue
+                    try:
+                        solved = future.result()
+                    except Exception:
+                        finish(order[i], self._outcome(future))
+                        continue
+                    if solved.get("result") is None:            # it failed: its row says why
+                        finish(order[i], solved["row"])
+                    else:
+                        heapq.heappush(ready, ((i + threads, 1), i, solved))
+                    del future, solved
         except KeyboardInterrupt:
             bar.close()
-            stream.write(f"\n{self.kind}: {len(todo) - len(pending)} of {len(todo)} points computed before the interrupt, "
+            stream.write(f"\n{self.kind}: {finished} of {len(todo)} points computed before the interrupt, "
                          f"their folders and {self.kind}'s tables kept: run the same command again to compute "
                          "the rest\n")
             self.save(refresh)
             raise
         bar.close()
-        bad = [code for code in WORKER_EXITCODES if code not in (0, None)] if not scheduler else []
-        if bad:
-            stream.write(f"{self.kind}: note: {len(bad)} worker process(es) exited with status "
-                         f"{', '.join(map(str, bad))} at shutdown (the points they finished are whole)\n")
 
     @staticmethod
     def _outcome(future) -> dict:
@@ -917,10 +983,19 @@ def sweep_study(args, options_given) -> Study:
                  args.fmu_dir, kind="sweep")
 
 
+def import_pyplot_meanwhile() -> None:
+    """Import matplotlib in the background while the points run: the figures come last."""
+    import threading
+
+    threading.Thread(target=report.pyplot, name="memwing-import-pyplot", daemon=True).start()
+
+
 def run_sweep(study: Study, workers: int, scheduler: str | None) -> int:
     t0 = time.perf_counter()
+    import_pyplot_meanwhile()
     counts = study.run(workers, scheduler, refresh=write_polar)
     figures = figure_polars(study)
+    wait_closed(study.closing)
     rows = study.table()
     print(f"{len(rows)} points in {study.out}/: polar.csv, polar.json"
           + (", " + ", ".join(f.name for f in figures) if figures else "") + ", points/ "

@@ -29,13 +29,15 @@ def fmu_root(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A Dask cluster of two worker processes, as `dask scheduler` and `dask worker` give."""
+    """A Dask cluster of two worker processes, as `dask scheduler` and `dask worker --nthreads 1
+    --preload orchestrator.dask_worker` give (docs/studies.md)."""
     import dask
     from distributed import LocalCluster
 
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                         dashboard_address=None, scheduler_kwargs={"dashboard": False})
+                         dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                         preload=["orchestrator.dask_worker"])
     yield c
     c.close()
 
