@@ -85,10 +85,11 @@ class MembraneStructure(BufferedSlave):
 
     def step(self, current_time, step_size):
         dp = self.value("dp")
-        if self.model.iteration == 0 and not dp.any():
-            # Unloaded and undeformed: the iteration would give U = 0 and spend the
-            # prestrain, leaving the next (loaded) tangent singular. Keep it for later.
+        if self.model.iteration == 0 and not dp.any() and not self.model.u.any():
+            # Unloaded and undeformed: that is the equilibrium (R_U = 0); the iteration would
+            # give U = 0 and spend the prestrain, leaving the next (loaded) tangent singular.
             self.log("no load yet: iteration skipped, prestrain kept for the first loaded one")
+            self.put("residual", 0.0)
             return
         prestrain = self.model.first_prestrain(dp, self.value("prestrain"))
         self.model.tangent_reuse = check_tangent_reuse(self.value("tangent_reuse"))

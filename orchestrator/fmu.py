@@ -14,6 +14,11 @@ import re
 import shutil
 from pathlib import Path
 
+# The installed pythonfmu, imported before any FMU is loaded: a loaded FMU puts its resources,
+# with a bundled pythonfmu that has no binaries, first on sys.path, and a build in the same
+# process would then write FMUs without binaries.
+import pythonfmu  # noqa: E402,F401
+
 
 class FMUStepError(RuntimeError):
     """fmi2DoStep returned fmi2Discard (2), fmi2Error (3) or fmi2Fatal (4); ``status`` says which."""
@@ -318,6 +323,8 @@ def check_built(path, model: str, case) -> str | None:
             names = set(z.namelist())
             if "modelDescription.xml" not in names:
                 return f"{path} has no modelDescription.xml"
+            if not any(n.startswith("binaries/") and not n.endswith("/") for n in names):
+                return f"{path} has no binaries"
             found = re.search(rb'modelName="([^"]*)"', z.read("modelDescription.xml"))
             if not found or found.group(1).decode() != model:
                 return f"{path} is not a {model} FMU"

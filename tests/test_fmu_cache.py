@@ -60,3 +60,20 @@ def test_the_default_cache_is_per_user_not_per_folder(monkeypatch, tmp_path):
     assert fmu.cache_root() == tmp_path / "memwing" / "fmus"
     monkeypatch.setenv("MEMWING_FMU_CACHE", str(tmp_path / "mine"))
     assert fmu.cache_root() == tmp_path / "mine"
+
+
+def test_an_fmu_without_binaries_is_rebuilt(tmp_path):
+    """A loaded FMU's bundled pythonfmu (no binaries) once shadowed the installed one, and
+    later builds in that process wrote FMUs without binaries: they are refused and rebuilt."""
+    case = cases.get("square", nc=2, ns=2)
+    paths = fmu.build_or_reuse(case, tmp_path)
+    target = paths["UniformPressure"]
+    stripped = tmp_path / "stripped.fmu"
+    with zipfile.ZipFile(target) as src, zipfile.ZipFile(stripped, "w") as dst:
+        for item in src.infolist():
+            if not item.filename.startswith("binaries/"):
+                dst.writestr(item, src.read(item))
+    shutil.copy(stripped, target)
+    assert "has no binaries" in fmu.check_built(target, "UniformPressure", case)
+    fmu.build_or_reuse(case, tmp_path)
+    assert fmu.check_built(target, "UniformPressure", case) is None

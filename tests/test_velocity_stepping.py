@@ -334,3 +334,13 @@ def test_an_unwritable_fmu_cache_is_a_one_line_error(tmp_path, capsys):
     assert cli.main(["run", "sail", "--mesh", "4x4", "--out", str(tmp_path / "o"), "--fmu-dir", str(blocker / "c")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("memwing: ") and len(err.strip().splitlines()) == 1
+
+
+def test_no_load_is_its_own_equilibrium(fmu_root):
+    """At alpha = 0 the flat wing carries no load: converged at once, with no lift (R_U of
+    the unloaded, undeformed membrane is 0, not the 1 that stands before any iteration)."""
+    import memwing
+
+    r = memwing.run("rectangular", mesh=(4, 4), overrides={"flow.alpha_deg": 0.0}, fmu_dir=fmu_root)
+    assert r.converged and r.CL == 0.0 and not r.displacement.any()
+    assert r.n_implicit_iterations <= 2
