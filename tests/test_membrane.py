@@ -68,6 +68,26 @@ def irregular_patch(n=3, seed=0):
     return m.with_nodes(nodes)
 
 
+REGIMES = {"prestressed": wrinkle.TAUT, "taut": wrinkle.TAUT, "wrinkled": wrinkle.WRINKLED, "slack": wrinkle.SLACK}
+
+
+def check_tangent(M, regime):
+    """K_L + K_NL of M against central differences of its internal force, at a state well
+    inside one regime of the wrinkle law (measured 1e-9 .. 1e-8 relative: the differences'
+    truncation and rounding)."""
+    g = M.gauss_state()
+    assert np.all(g.state == REGIMES[regime])
+    e1, e2, _ = wrinkle.principal(M.material_strain(g.strain))
+    margin = {"wrinkled": -(e2 + M.nu * e1), "slack": -e1}.get(regime, e2 + M.nu * e1)
+    assert margin.min() > 1e-3                          # far from the switching surfaces
+    K = M.system(0.0)[0].toarray()
+    Kfd = finite_difference_tangent(M)
+    if regime == "slack":
+        assert np.abs(K).max() == 0.0 and np.abs(Kfd).max() < 1e-12 * M.E * M.thickness
+    else:
+        assert np.linalg.norm(K - Kfd) / np.linalg.norm(K) < 1e-6
+
+
 def finite_difference_tangent(M, h=1e-6):
     """Central differences of the internal force over every free equation: (n_eq, n_eq)."""
     u0, Kfd = M.u.copy(), np.zeros((M.n_eq, M.n_eq))
@@ -97,19 +117,7 @@ def state_with(regime, seed):
 def test_tangent_matches_finite_difference_of_internal_force(regime, seed):
     """K_L + K_NL = dF/du. In wrinkled regions the material tangent is the exact
     derivative of the C_W stress (wrinkle.respond, consistent=True), not C_W itself."""
-    M = state_with(regime, seed)
-    code = {"taut": wrinkle.TAUT, "wrinkled": wrinkle.WRINKLED, "slack": wrinkle.SLACK}[regime]
-    g = M.gauss_state()
-    assert np.all(g.state == code)
-    e1, e2, _ = wrinkle.principal(g.strain)
-    margin = {"taut": e2 + 0.3 * e1, "wrinkled": -(e2 + 0.3 * e1), "slack": -e1}[regime]
-    assert margin.min() > 1e-3  # far from the switching surfaces
-    K = M.system(0.0)[0].toarray()
-    Kfd = finite_difference_tangent(M)
-    if regime == "slack":
-        assert np.abs(K).max() == 0.0 and np.abs(Kfd).max() < 1e-12 * E * D
-    else:
-        assert np.linalg.norm(K - Kfd) / np.linalg.norm(K) < 1e-6
+    check_tangent(state_with(regime, seed), regime)
 
 
 def test_paper_wrinkled_tangent_is_the_secant():

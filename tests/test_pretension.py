@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from memwing import cases, mesh, nondim, wrinkle
+from memwing import cases, mesh, nondim
 from memwing import membrane as mb
-from test_membrane import finite_difference_tangent
+from test_membrane import check_tangent
 
 E, D, NU = 1.0e6, 1.0e-3, 0.3
 EPS0 = 1.0e-3                        # T = E d eps0 / (1 - nu) = 1.43 N/m
@@ -104,21 +104,7 @@ def prestressed_state(regime, seed, eps0=2e-3):
 @pytest.mark.parametrize("regime", ["prestressed", "taut", "wrinkled", "slack"])
 @pytest.mark.parametrize("seed", [1, 2])
 def test_tangent_with_pretension_matches_finite_difference_of_internal_force(regime, seed):
-    M = prestressed_state(regime, seed)
-    code = {"prestressed": wrinkle.TAUT, "taut": wrinkle.TAUT, "wrinkled": wrinkle.WRINKLED,
-            "slack": wrinkle.SLACK}[regime]
-    g = M.gauss_state()
-    assert np.all(g.state == code)
-    e1, e2, _ = wrinkle.principal(M.material_strain(g.strain))
-    margin = {"wrinkled": -(e2 + NU * e1), "slack": -e1}.get(regime, e2 + NU * e1)
-    assert margin.min() > 1e-3                          # far from the switching surfaces
-    K = M.system(0.0)[0].toarray()
-    Kfd = finite_difference_tangent(M)
-    if regime == "slack":
-        assert np.abs(K).max() == 0.0 and np.abs(Kfd).max() < 1e-12 * E * D
-    else:
-        # measured 1e-9 .. 1e-8 (the central difference's truncation and rounding)
-        assert np.linalg.norm(K - Kfd) / np.linalg.norm(K) < 1e-6
+    check_tangent(prestressed_state(regime, seed), regime)
 
 
 def test_follower_pressure_tangent_with_pretension_converges_quadratically():

@@ -85,7 +85,6 @@ def test_sail_schemes_agree_10x10(fmu_root):
     """The sail's default implicit phase (structure converged per lattice solve, IQN-ILS)
     and the paper's plain iteration with every Newton increment relaxed by 0.3 reach the
     same equilibrium."""
-    case = cases.get("sail", nc=10, ns=10)
     default = coupled_run(fmu_root, "sail", 10, Settings())[1]
     plain = coupled_run(fmu_root, "sail", 10, Settings(acceleration="constant", omega=1.0, structure_iterations=1),
                         structure_parameters={"relaxation": 0.3})[1]
@@ -163,7 +162,6 @@ def test_an_iteration_that_held_equations_is_never_taken_for_converged(structure
 
 @pytest.mark.slow
 def test_sail_24x24_converges(fmu_root):
-    case = cases.get("sail")
     _, result = coupled_run(fmu_root, "sail", 24, Settings())
     assert result.converged and result.history[-1]["R_U"] < 1e-10
     assert result.history[-1]["interface_residual"] < 1e-8

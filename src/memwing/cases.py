@@ -11,7 +11,7 @@ carry a case exactly (node positions included) into the FMUs built for it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
