@@ -12,12 +12,44 @@ import atexit
 import hashlib
 import re
 import shutil
+import sys
 from pathlib import Path
 
-# The installed pythonfmu, imported before any FMU is loaded: a loaded FMU puts its resources,
-# with a bundled pythonfmu that has no binaries, first on sys.path, and a build in the same
-# process would then write FMUs without binaries.
-import pythonfmu  # noqa: E402,F401
+
+def installed_pythonfmu(strict: bool = True):
+    """Import pythonfmu from its installation (by location), before this process loads an
+    FMU, and return it.
+
+    A pythonfmu FMU puts its own resources folder first on sys.path when it is loaded, and
+    that folder holds a copy of pythonfmu without the binaries; a build afterwards would take
+    that copy and write FMUs without binaries (check_built refuses them). A process spawned
+    by one that has loaded FMUs inherits such a sys.path, hence the import by location.
+    Once imported, it is the one every later import (the FMUs' too) finds in sys.modules.
+    ``strict``: RuntimeError if this process already took pythonfmu from elsewhere."""
+    import importlib.metadata
+    import importlib.util
+
+    installed = Path(importlib.metadata.distribution("pythonfmu").locate_file("pythonfmu")).resolve()
+    module = sys.modules.get("pythonfmu")
+    if module is None:
+        spec = importlib.util.spec_from_file_location("pythonfmu", installed / "__init__.py",
+                                                      submodule_search_locations=[str(installed)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["pythonfmu"] = module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            sys.modules.pop("pythonfmu", None)
+            raise
+    if strict and Path(module.__file__).resolve().parent != installed:
+        raise RuntimeError(f"this process imported pythonfmu from {Path(module.__file__).parent}, not from "
+                           f"its installation {installed}, so an FMU built here would lack its binaries: "
+                           "start it with orchestrator.fmu imported first (Dask workers: --preload "
+                           "orchestrator.dask_worker)")
+    return module
+
+
+installed_pythonfmu(strict=False)
 
 
 class FMUStepError(RuntimeError):

@@ -318,36 +318,12 @@ def solve_point(task: dict) -> dict:
 
 def pythonfmu_first() -> None:
     """Import pythonfmu (and its builder) from its installation, before this process loads an
-    FMU: the preload of the workers (orchestrator.dask_worker) and the start of every solve.
+    FMU: the preload of the workers (orchestrator.dask_worker) and the start of every solve
+    (orchestrator.fmu.installed_pythonfmu; RuntimeError, the point fails and the cache stays
+    sound, if this process already took pythonfmu from elsewhere)."""
+    from .fmu import installed_pythonfmu
 
-    A pythonfmu FMU puts its own resources folder first on sys.path when it is loaded, and
-    that folder holds a copy of pythonfmu without the binaries; a build afterwards (a worker
-    that reused one geometry's FMUs, then builds another's) would take that copy and write
-    FMUs without binaries into the cache. A worker process spawned by a process that has
-    loaded FMUs inherits such a sys.path, so the installed package is imported by its
-    location. Once imported, it is the one every later import (the FMUs' too) finds in
-    sys.modules. RuntimeError (the point fails, the cache stays sound) if this process
-    already took pythonfmu from elsewhere."""
-    import importlib.metadata
-    import importlib.util
-
-    installed = Path(importlib.metadata.distribution("pythonfmu").locate_file("pythonfmu")).resolve()
-    module = sys.modules.get("pythonfmu")
-    if module is None:
-        spec = importlib.util.spec_from_file_location("pythonfmu", installed / "__init__.py",
-                                                      submodule_search_locations=[str(installed)])
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["pythonfmu"] = module
-        try:
-            spec.loader.exec_module(module)
-        except BaseException:
-            sys.modules.pop("pythonfmu", None)
-            raise
-    if Path(module.__file__).resolve().parent != installed:
-        raise RuntimeError(f"this worker process imported pythonfmu from {Path(module.__file__).parent}, not from "
-                           f"its installation {installed}, so an FMU built here would lack its binaries: start "
-                           "the workers with --preload orchestrator.dask_worker")
-    import pythonfmu.builder  # noqa: F401
+    installed_pythonfmu()
 
 
 def write_point(solved: dict, task: dict) -> dict:
