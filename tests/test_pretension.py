@@ -13,7 +13,7 @@ import pytest
 
 from memwing import cases, mesh, nondim
 from memwing import membrane as mb
-from test_membrane import check_tangent
+from test_membrane import check_tangent, irregular_patch
 
 E, D, NU = 1.0e6, 1.0e-3, 0.3
 EPS0 = 1.0e-3                        # T = E d eps0 / (1 - nu) = 1.43 N/m
@@ -73,15 +73,6 @@ def test_pi2_and_pretension_are_inverse():
 
 
 # -- consistent tangent with pretension ---------------------------------------------------
-
-def irregular_patch(n=3, seed=0):
-    m = mesh.rectangle(1.0, 1.0, n, n, y0=0.0)
-    rng = np.random.default_rng(seed)
-    nodes = m.nodes.copy()
-    inner = np.setdiff1d(np.arange(m.n_nodes), m.node_sets["perimeter"])
-    nodes[inner, :2] += 0.15 / n * rng.uniform(-1, 1, (inner.size, 2))
-    return m.with_nodes(nodes)
-
 
 def prestressed_state(regime, seed, eps0=2e-3):
     """As tests/test_membrane.py's state_with, on a membrane with pretension eps0; the
