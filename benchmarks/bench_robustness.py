@@ -1,10 +1,12 @@
 """Robustness of the coupled solve with default settings: one row per run of `memwing run`.
 
     python benchmarks/bench_robustness.py [--quick] [--only sail] [--out DIR] [--fmu-dir DIR]
+        [--options "--steps 50"]
 
 Each run is a whole `memwing run` process with no solver option; the row gives whether it
 converged (R_U < 1e-10 and the interface tolerance), CL, CDi, CM_le, the velocity steps
-taken, the rollbacks, the implicit iterations and the wall time. ``--quick`` runs the
+taken, the rollbacks, the implicit iterations and the wall time. ``--options`` adds options
+to every run (to try a candidate default on the whole matrix). ``--quick`` runs the
 smaller part of the matrix that the slow-marked test runs. The matrix:
 
 * sail and rectangular wing at 8x8, 16x16, 24x24, 32x32, 40x40, 48x48, 64x64, 48x24, 24x48;
@@ -39,11 +41,11 @@ def matrix():
     return runs
 
 
-def run_one(case, mesh, options, out: Path, fmu_dir: Path) -> dict:
+def run_one(case, mesh, options, out: Path, fmu_dir: Path, extra=()) -> dict:
     """One `memwing run` as its own process: its results.json fields, or its error."""
     folder = out / f"{case}-{mesh}{''.join(options).replace('--', '-')}"
     command = [sys.executable, "-m", "orchestrator.cli", "run", case, "--mesh", mesh, *options,
-               "--out", str(folder), "--fmu-dir", str(fmu_dir)]
+               "--out", str(folder), "--fmu-dir", str(fmu_dir), *extra]
     t0 = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -67,6 +69,7 @@ def main():
     ap.add_argument("--out", type=Path, default=None, help="result folders (default: a temporary one)")
     ap.add_argument("--fmu-dir", type=Path, default=Path("fmu-build"))
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
+    ap.add_argument("--options", default="", help="more options of every run, e.g. \"--steps 50\"")
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="memwing-robustness-"))
     runs = QUICK if args.quick else matrix()
@@ -75,7 +78,7 @@ def main():
           f"{'steps':>5} {'rollb':>5} {'impl':>5} {'wall s':>7}", flush=True)
     rows = []
     for case, mesh, options in runs:
-        row = run_one(case, mesh, options, out, args.fmu_dir)
+        row = run_one(case, mesh, options, out, args.fmu_dir, args.options.split())
         rows.append(row)
         if "error" in row:
             print(f"{case:<12} {mesh:<6} {row['options']:<12} FAIL  {row['error']}  ({row['wall_s']:.1f} s)", flush=True)

@@ -10,6 +10,11 @@ factorizes (memwing.vortex_lattice, "Force-free wake"; docs/wake.md), with the p
 the fixed free-stream wake, exactly as without these parameters. The reuse solves of
 ``refactor_interval`` > 1 keep the wake of their factorization (moved with the trailing
 edge), which is part of the FMU state with the LU.
+
+The exact solves (``refactor_interval`` = 1) of a fixed wake solve the system at the current
+shape by GMRES preconditioned by the last LU, factorizing only when GMRES needs more than
+``krylov_max_iterations`` (0: factorize at every exact solve); ``krylov_iterations`` and
+``factorizations`` report what each solve did.
 """
 
 import warnings
@@ -42,6 +47,17 @@ class VortexLattice(AeroSlave):
                       "pitching moment about the root leading edge, nose-up positive", **out)
         self.refactor_interval = 1
         self.solves_on_factorization = 0
+        self.factorization = None
+        self.krylov_max_iterations = 30
+        self.add_integer("krylov_max_iterations",
+                         "exact solves: GMRES iterations preconditioned by the last LU before the "
+                         "system is factorized instead (0 = factorize at every exact solve)",
+                         causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        self.krylov_iterations = self.factorizations = 0
+        self.add_integer("krylov_iterations", "GMRES iterations of the last solve (0: it factorized or "
+                         "reused the LU)", causality=Fmi2Causality.output)
+        self.add_integer("factorizations", "LU factorizations of the influence matrix so far",
+                         causality=Fmi2Causality.output)
         self.add_integer("refactor_interval",
                          "assemble and factorize the influence matrix every this many solves and "
                          "reuse the last LU in between (1 = every solve, exact)",
@@ -94,11 +110,14 @@ class VortexLattice(AeroSlave):
 
         if self.refactor_interval < 1:
             raise ValueError(f"refactor_interval must be >= 1, got {self.refactor_interval}")
+        if self.krylov_max_iterations < 0:
+            raise ValueError(f"krylov_max_iterations must be >= 0, got {self.krylov_max_iterations}")
         prepare = self.refactor_interval > 1 and 24 * self.n_panels**2 <= VELOCITY_MATRIX_BYTES
         # an LU stored without the matrix (the interval was 1 then) is not reused: it would
         # cost a Biot-Savart evaluation per solve until the next factorization
         reuse = (0 < self.solves_on_factorization < self.refactor_interval
-                 and (self.model.prepared or not prepare))
+                 and (self.factorization.velocity is not None or not prepare))
+        exact = "krylov" if self.refactor_interval == 1 and self.krylov_max_iterations > 0 else "direct"
         # reuse with a relaxed wake: the stored LU's wake (moved with the trailing edge) is
         # reused with it, so the approximation stays of first order in the change of shape
         with warnings.catch_warnings(record=True) as caught:
@@ -106,23 +125,32 @@ class VortexLattice(AeroSlave):
             result = self.model.solve(self.positions(), self.speed(current_time, step_size),
                                       alpha=self.value("alpha"), rho=self.value("rho"),
                                       S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
-                                      moment_point=self.moment_point, reuse_factorization=reuse,
-                                      prepare_reuse=prepare)
+                                      moment_point=self.moment_point, factorization=self.factorization,
+                                      method="reuse" if reuse else exact, prepare_reuse=prepare,
+                                      krylov_iterations=max(1, self.krylov_max_iterations))
         for w in caught:   # a wake that did not converge goes to the FMU log; others as before
             if issubclass(w.category, WakeNotConverged):
                 self.log(f"{self.modelName} '{self.instance_name}' at t = {current_time:g}: {w.message}",
                          Fmi2Status.warning)
             else:
                 warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-        self.solves_on_factorization = self.solves_on_factorization + 1 if reuse else 1
+        self.factorization = result.factorization
+        self.solves_on_factorization = 1 if result.factorized else self.solves_on_factorization + 1
+        self.factorizations += int(result.factorized)
+        self.krylov_iterations = result.krylov_iterations
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):
             self.put(name, getattr(result, name))
         self.put("wake_residual", result.wake_residual or 0.0)
 
     def model_state(self):
-        return {"lattice": self.model.get_state(), "solves": self.solves_on_factorization}
+        # the factorization is a value (never changed in place): shared, not copied
+        return {"factorization": None if self.factorization is None else self.factorization.to_dict(),
+                "solves": self.solves_on_factorization}
 
     def restore_model(self, state):
-        self.model.set_state(state["lattice"])
+        from memwing.vortex_lattice import Factorization
+
+        f = state.get("factorization")
+        self.factorization = None if f is None else Factorization.from_dict(f)
         self.solves_on_factorization = int(state["solves"])

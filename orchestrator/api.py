@@ -170,6 +170,8 @@ class Result:
             "converged": self.converged, "n_explicit_steps": self.n_explicit_steps,
             "n_implicit_iterations": self.n_implicit_iterations,
             "residual_history": [row["R_U"] for row in self.history if not row["event"]],
+            "krylov_iterations": [row["krylov_iterations"] for row in self.history
+                                  if not row["event"] and row.get("krylov_iterations")],
             **{k: last.get(k) for k in ("n_taut", "n_wrinkled", "n_slack")},
             "wall_time_s": sum(self.time_split_s.values()), "time_split_s": self.time_split_s,
             "solve_split_s": self.solve_split_s,

@@ -427,6 +427,10 @@ def main(argv=None) -> int:
     if t:
         print("time: " + ", ".join(f"{k.replace('_', ' ')} {v:.2f} s" for k, v in t.items())
               + (" (solve: " + ", ".join(f"{k} {v:.2f} s" for k, v in solve.items()) + ")" if solve else ""))
+    krylov = data.get("krylov_iterations")
+    if krylov:
+        print(f"lattice: {len(krylov)} solves by GMRES on the last LU, {sum(krylov)} iterations "
+              f"({min(krylov)}-{max(krylov)} each)")
     for note in data.get("notes") or ():
         print(f"note: {note}")
     print(f"results in {out}/")

@@ -194,6 +194,8 @@ class Exchange:
         self.dp = np.zeros(aero.refs("dp").size)
         self.outputs = [name for name in ("CL", "CDi", "CM_le") if name in aero.variables]
         self.holds = "n_held" in structure.variables      # our MembraneStructure; optional
+        self.krylov = "krylov_iterations" in aero.variables  # our VortexLattice; optional
+        self.krylov_iterations = 0                            # GMRES iterations of the last aero solve
         self.can_roll_back = all(getattr(f, "can_checkpoint", False) for f in (structure, aero))
 
     def _clock(self, name, start):
@@ -211,6 +213,7 @@ class Exchange:
         self._clock("aerodynamics", t1)
         t2 = time.perf_counter()
         out = self.aero.get("dp"), {name: self.aero.get(name) for name in self.outputs}
+        self.krylov_iterations = self.aero.get_integer("krylov_iterations") if self.krylov else 0
         self._clock("exchange", t2)
         return out
 
@@ -280,13 +283,14 @@ class Recorder:
 
 
 def _row(phase, step, iteration, V, dV, structure: StructureStep | None, interface, factor,
-         coefficients, event=None, rollbacks=0):
+         coefficients, event=None, rollbacks=0, krylov_iterations=0):
     counts = structure.counts() if structure is not None else dict(n_taut=0, n_wrinkled=0, n_slack=0, n_held=0)
     return dict(phase=phase, step=step, iteration=iteration, V_inf=V, dV=dV,
                 R_U=structure.residual if structure is not None else math.nan,
                 interface_residual=interface, factor=factor,
                 structure_steps=structure.iterations if structure is not None else 0,
-                **counts, rollbacks=rollbacks, event=event, **coefficients)
+                **counts, rollbacks=rollbacks, krylov_iterations=krylov_iterations, event=event,
+                **coefficients)
 
 
 class VelocityStepping:
@@ -329,7 +333,8 @@ class VelocityStepping:
                 result = ex.solve_structure(dp)
                 self.coefficients = coefficients
                 self.recorder.record(**_row("explicit", step + 1, 1, V_next, V_next - V, result, None,
-                                            None, coefficients, rollbacks=self.rollbacks))
+                                            None, coefficients, rollbacks=self.rollbacks,
+                                            krylov_iterations=ex.krylov_iterations))
             except StepFailed as exc:
                 self._failed(str(exc), f"explicit step to V = {V_next:.4g} m/s")
                 ex.restore(checkpoint)
@@ -385,7 +390,8 @@ class VelocityStepping:
                     self.coefficients = coefficients
                     result = ex.solve_structure(accelerate(y_sent, y_aero) / w, s.structure_iterations, tol)
                     self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, result, interface,
-                                                accelerate.factor, coefficients, rollbacks=self.rollbacks))
+                                                accelerate.factor, coefficients, rollbacks=self.rollbacks,
+                                                krylov_iterations=ex.krylov_iterations))
                     if result.stuck:
                         raise StepFailed(_no_equilibrium(result))
                     if not equilibrated and result.residual > s.divergence_factor * max(best_residual, s.tol):

@@ -267,8 +267,9 @@ def test_factorization_reuse():
     flat = mesh.rectangle(1.0, 5.0, 6, 16)
     bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.01 * np.sin(np.pi * t))
     lattice = VortexLattice(6, 16)
-    lattice.factorize(flat.nodes, ALPHA)
-    reused = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+    flat_lu = lattice.factorize(flat.nodes, ALPHA)
+    reused = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="reuse")
+    assert reused.factorization is flat_lu and not reused.factorized
     # exactly the stored (flat) matrix with the bent geometry's normals on the right
     A_flat = lattice.influence_matrix(flat.nodes, ALPHA)
     v = 10.0 * np.array([np.cos(ALPHA), 0, np.sin(ALPHA)])
@@ -276,8 +277,45 @@ def test_factorization_reuse():
     fresh = lattice.solve(bent.nodes, 10.0, ALPHA)
     flat_cl = lattice.solve(flat.nodes, 10.0, ALPHA).CL
     assert abs(reused.CL - fresh.CL) < 0.1 * abs(fresh.CL - flat_cl)
-    same = lattice.solve(flat.nodes, 10.0, ALPHA, reuse_factorization=True)
+    same = lattice.solve(flat.nodes, 10.0, ALPHA, factorization=flat_lu, method="reuse")
     assert same.CL == pytest.approx(flat_cl, rel=1e-12)
+
+
+@pytest.mark.parametrize("amplitude", [0.0, 0.01, 0.1, 0.3])
+def test_krylov_solve_equals_the_direct_solve(amplitude):
+    """GMRES on the bent geometry's system, preconditioned by the flat plate's LU, gives the
+    direct solve's answer (to 1e-12 of dp), in a few iterations (13 for a camber of 0.3-0.6 c)
+    and without factorizing."""
+    flat = mesh.rectangle(1.0, 5.0, 6, 16)
+    bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: amplitude * np.sin(np.pi * t) * (1 + y / 5))
+    lattice = VortexLattice(6, 16)
+    flat_lu = lattice.factorize(flat.nodes, ALPHA)
+    krylov = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov")
+    direct = lattice.solve(bent.nodes, 10.0, ALPHA)
+    assert direct.factorized and direct.factorization is not flat_lu and direct.krylov_iterations == 0
+    assert not krylov.factorized and krylov.factorization is flat_lu
+    assert 0 < krylov.krylov_iterations <= 15 or (amplitude == 0 and krylov.krylov_iterations == 0)
+    np.testing.assert_allclose(krylov.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
+    for name in ("CL", "CDi", "CM_le"):
+        assert getattr(krylov, name) == pytest.approx(getattr(direct, name), rel=1e-12, abs=1e-14)
+
+
+def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
+    flat = mesh.rectangle(1.0, 5.0, 6, 16)
+    bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.2 * np.sin(np.pi * t))
+    lattice = VortexLattice(6, 16)
+    flat_lu = lattice.factorize(flat.nodes, ALPHA)
+    result = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_iterations=1)
+    assert result.factorized and result.krylov_iterations == 1 and result.factorization is not flat_lu
+    direct = lattice.solve(bent.nodes, 10.0, ALPHA)
+    np.testing.assert_allclose(result.dp, direct.dp, rtol=0, atol=1e-13 * np.abs(direct.dp).max())
+    # the new factorization is of the bent geometry: a reuse with it is exact there
+    again = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=result.factorization, method="reuse")
+    np.testing.assert_allclose(again.gamma, direct.gamma, rtol=1e-12)
+    with pytest.raises(ValueError, match="unknown method"):
+        lattice.solve(bent.nodes, 10.0, ALPHA, method="lu")
+    with pytest.raises(ValueError, match="krylov_iterations"):
+        lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_iterations=0)
 
 
 @pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
@@ -285,14 +323,14 @@ def test_prepared_reuse_takes_the_force_velocity_from_the_stored_matrix(velocity
     flat = mesh.rectangle(1.0, 5.0, 6, 16)
     lattice = VortexLattice(6, 16, velocity_at=velocity_at)
     exact = lattice.solve(flat.nodes, 10.0, ALPHA, prepare_reuse=True)
-    assert lattice.prepared and lattice.get_state()["velocity"].shape == (3 * 96, 96)
-    state = lattice.get_state()
+    stored = exact.factorization
+    assert stored.velocity.shape == (3 * 96, 96)
 
     def no_biot_savart(*args, **kwargs):
         raise AssertionError("a prepared reuse solve evaluated Biot-Savart")
 
     monkeypatch.setattr(Filaments, "velocity", no_biot_savart)
-    same = lattice.solve(flat.nodes, 10.0, ALPHA, reuse_factorization=True)
+    same = lattice.solve(flat.nodes, 10.0, ALPHA, factorization=stored, method="reuse")
     scale = np.abs(exact.velocity).max()
     np.testing.assert_allclose(same.velocity, exact.velocity, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(same.dp, exact.dp, rtol=0, atol=1e-12 * np.abs(exact.dp).max())
@@ -301,22 +339,20 @@ def test_prepared_reuse_takes_the_force_velocity_from_the_stored_matrix(velocity
     errors = []
     for amplitude in (0.01, 0.005):
         bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: amplitude * np.sin(np.pi * t))
-        lattice.set_state(state)
-        reused = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+        reused = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=stored, method="reuse")
         monkeypatch.undo()
         fresh = VortexLattice(6, 16, velocity_at=velocity_at).solve(bent.nodes, 10.0, ALPHA)
         monkeypatch.setattr(Filaments, "velocity", no_biot_savart)
         errors.append(np.abs(reused.dp - fresh.dp).max() / np.abs(fresh.dp).max())
     assert errors[0] / errors[1] > 1.8
     assert errors[0] < 2e-3       # 6e-4 (midpoint) and 7e-4 (control point) measured
-    # the matrix is part of the state: a restored lattice reuses it again
-    lattice.set_state(state)
-    again = lattice.solve(bent.nodes, 10.0, ALPHA, reuse_factorization=True)
+    # the matrix is part of the factorization's dict (an FMU state): restored, it is reused again
+    restored = type(stored).from_dict(stored.to_dict())
+    again = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=restored, method="reuse")
     np.testing.assert_array_equal(again.dp, reused.dp)
-    # a new factorization without preparing drops the matrix
+    # a new factorization without preparing has no matrix
     monkeypatch.undo()
-    lattice.solve(flat.nodes, 10.0, ALPHA)
-    assert not lattice.prepared and lattice.get_state()["velocity"] is None
+    assert lattice.solve(flat.nodes, 10.0, ALPHA).factorization.velocity is None
 
 
 @pytest.mark.parametrize("nc, ns", [(1, 5), (5, 1), (3, 4)])
@@ -327,7 +363,7 @@ def test_velocity_matrix_matches_biot_savart_in_row_blocks(nc, ns, velocity_at):
     x = x + 0.02 * np.random.default_rng(nc * 10 + ns).normal(size=x.shape)
     lattice = VortexLattice(nc, ns, velocity_at=velocity_at, chunk_bytes=512, workers=2)
     exact = lattice.solve(x, 10.0, ALPHA, prepare_reuse=True)
-    same = lattice.solve(x, 10.0, ALPHA, reuse_factorization=True)
+    same = lattice.solve(x, 10.0, ALPHA, factorization=exact.factorization, method="reuse")
     scale = np.abs(exact.velocity).max()
     np.testing.assert_allclose(same.velocity, exact.velocity, rtol=0, atol=1e-12 * scale)
 

@@ -184,22 +184,25 @@ def test_reuse_keeps_the_wake_of_the_factorization():
     alpha = np.radians(10.0)
     lattice = VortexLattice(6, 8, wake="relaxed")
     full = lattice.solve(m.nodes, V, alpha, prepare_reuse=True)
-    state = lattice.get_state()
-    assert state["wake"].shape == full.wake.shape and state["wake_sweeps"] == full.wake_sweeps
-    same = lattice.solve(m.nodes, V, alpha, reuse_factorization=True)
+    stored = full.factorization
+    assert stored.wake.shape == full.wake.shape and stored.wake_sweeps == full.wake_sweeps
+    same = lattice.solve(m.nodes, V, alpha, factorization=stored, method="reuse")
     np.testing.assert_allclose(same.dp, full.dp, rtol=0, atol=1e-12 * np.abs(full.dp).max())
     assert np.array_equal(same.wake, full.wake) and same.wake_residual == full.wake_residual
     # the stored wake moves with the trailing edge; a fresh solve of the moved plate agrees
     shift = np.array([3.0, -2.0, 1.0])
-    moved = lattice.solve(m.nodes + shift, V, alpha, reuse_factorization=True)
+    moved = lattice.solve(m.nodes + shift, V, alpha, factorization=stored, method="reuse")
     np.testing.assert_allclose(moved.wake, full.wake + shift, rtol=0, atol=1e-12)
     fresh = VortexLattice(6, 8, wake="relaxed").solve(m.nodes + shift, V, alpha)
     np.testing.assert_allclose(fresh.dp, full.dp, rtol=0, atol=1e-8 * np.abs(full.dp).max())
-    # a restored state reuses the same wake
+    # a factorization through its dict (an FMU state) reuses the same wake
     lattice.solve(m.nodes, V, np.radians(3.0))
-    lattice.set_state(state)
-    again = lattice.solve(m.nodes, V, alpha, reuse_factorization=True)
+    restored = type(stored).from_dict(stored.to_dict())
+    again = lattice.solve(m.nodes, V, alpha, factorization=restored, method="reuse")
     assert np.array_equal(again.dp, same.dp) and np.array_equal(again.wake, same.wake)
+    # a krylov solve of a relaxed lattice relaxes its wake: it factorizes
+    relaxed = lattice.solve(m.nodes, V, alpha, factorization=stored, method="krylov")
+    assert relaxed.factorized and relaxed.krylov_iterations == 0
     # the system of the returned wake is the one that was factored
     A = lattice.influence_matrix(m.nodes, alpha, wake=full.wake)
     np.testing.assert_allclose(A @ full.gamma, -full.normals @ (V * freestream_direction(alpha)),
@@ -329,8 +332,8 @@ def test_fmu_state_round_trip_with_reuse(lattice_fmu, serialize):
         fmu.close()
     assert np.array_equal(first[0], again[0]) and first[1:] == again[1:]
     lattice, solve = library(case, wake="relaxed", wake_sweeps=3)
-    solve(x0, prepare_reuse=True)
-    reused = solve(x1, reuse_factorization=True)
+    stored = solve(x0, prepare_reuse=True).factorization
+    reused = solve(x1, factorization=stored, method="reuse")
     np.testing.assert_allclose(first[0], reused.dp, rtol=0, atol=1e-10 * np.abs(reused.dp).max())
     assert first[1] == pytest.approx(reused.CL, rel=1e-10)
 

@@ -80,8 +80,18 @@ there changed by -38 % to +133 % (from the fixed wake's) with wake_length and wa
 against -0.14 % to -0.20 % in this plane and -0.15 % to -0.19 % in the near-field drag.
 The fixed and the relaxed CL and CDi are thus the same far-field quantity and their
 difference is the wake's effect on the loading; the near-field values (CL_near, CD_near)
-are, as always, from the panel forces. A reuse solve (``reuse_factorization``) keeps the
-stored LU's wake, moved with the trailing edge.
+are, as always, from the panel forces. A reuse solve (``method="reuse"``) keeps the
+factorization's wake, moved with the trailing edge.
+
+Solves and factorizations. A solve's :class:`Factorization` (the LU of Eq. 10a at its
+geometry, a value) comes back in its result and is passed to later solves:
+``method="direct"`` assembles and factorizes at the positions given; ``"reuse"`` takes the
+given factorization as it is (an approximation of first order in the change of shape since
+it was made); ``"krylov"`` assembles the system at the positions given and solves it by
+GMRES (:mod:`memwing.krylov`) preconditioned by the given factorization, to a relative
+residual of :data:`KRYLOV_RTOL`, as exact as the direct solve; when GMRES needs more than
+``krylov_iterations`` iterations the assembled system is factorized instead. A relaxed wake
+is relaxed at every factorizing solve, so a krylov solve of a relaxed lattice factorizes.
 """
 
 from __future__ import annotations
@@ -94,6 +104,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from . import krylov
 from .biot_savart import Filaments
 from .mesh import fold_defect, panel_normals
 
@@ -102,6 +113,10 @@ VELOCITY_POINTS = ("midpoint", "control_point")
 # the force-free wake's defaults (module docstring, "Force-free wake"; docs/wake.md)
 WAKE_DEFAULTS = {"wake_panels": 16, "wake_length": 5.0, "wake_sweeps": 10, "wake_tolerance": 1e-2,
                  "wake_core": 0.25}
+METHODS = ("direct", "reuse", "krylov")
+# relative residual |b - A x| / |b| of a krylov solve: the backward error of the direct
+# LU solve is of order 1e-15 |A| |x|, so the two agree to about cond(A) 1e-13
+KRYLOV_RTOL = 1e-13
 
 
 class WakeNotConverged(RuntimeWarning):
@@ -171,6 +186,42 @@ class VortexLatticeResult:
     wake_residual: float | None = None
     wake_sweeps: int = 0
     wake_converged: bool | None = None
+    # the factorization this solve used or made (pass it to later solves), whether it made
+    # it, and the GMRES iterations of a krylov solve (0 otherwise)
+    factorization: Factorization | None = None
+    factorized: bool = True
+    krylov_iterations: int = 0
+
+
+@dataclass(frozen=True)
+class Factorization:
+    """The LU of Eq. 10a's ring system at one geometry (LAPACK's of its transpose) and what
+    solves with it reuse: the force-point velocity matrix (``prepare_reuse``: induced
+    velocity components per unit ring circulation, (3 Np, Np)), and for a relaxed wake the
+    wake lines relative to the trailing-edge nodes with their residual and sweeps. A value:
+    nothing changes it in place, so checkpoints share it."""
+
+    lu: np.ndarray
+    piv: np.ndarray
+    velocity: np.ndarray | None = None
+    wake: np.ndarray | None = None
+    wake_residual: float | None = None
+    wake_sweeps: int = 0
+
+    def to_dict(self) -> dict:
+        """Its fields as a dict of arrays and scalars (an FMU state); :meth:`from_dict`."""
+        return {k: v for k, v in vars(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Factorization":
+        f = {k: data.get(k) for k in ("lu", "piv", "velocity", "wake")}
+        return cls(**{k: None if v is None else np.asarray(v) for k, v in f.items()},
+                   wake_residual=None if data.get("wake_residual") is None else float(data["wake_residual"]),
+                   wake_sweeps=int(data.get("wake_sweeps", 0)))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with A x = b, A the factorized ring system."""
+        return scipy.linalg.lu_solve((self.lu, self.piv), b, trans=1, check_finite=False)
 
 
 @dataclass(frozen=True)
@@ -254,10 +305,6 @@ class VortexLattice:
         self.wake_tolerance, self.wake_core = float(wake_tolerance), float(wake_core)
         self.chunk_bytes = int(chunk_bytes)
         self.workers = workers
-        self._lu = None
-        self._velocity = None
-        self._wake_offsets = None   # relaxed wake of the stored LU, relative to the TE nodes
-        self._wake_info = None      # (residual, sweeps) of that wake
 
     @property
     def relaxed(self) -> bool:
@@ -419,54 +466,31 @@ class VortexLattice:
         return w - g[:, -1:]
 
     def factorize(self, positions, alpha: float, prepare_reuse: bool = False,
-                  c_ref: float | None = None) -> None:
-        """Assemble the system at these positions and store its LU for
-        ``solve(..., reuse_factorization=True)`` (see :meth:`solve` for ``prepare_reuse``);
-        a relaxed lattice relaxes its wake first (``c_ref``: as in :meth:`solve`)."""
+                  c_ref: float | None = None) -> Factorization:
+        """The :class:`Factorization` of the system at these positions (see :meth:`solve`
+        for ``prepare_reuse``); a relaxed lattice relaxes its wake first (``c_ref``: as in
+        :meth:`solve`)."""
         check_angle(alpha)
         g = self.grid(positions)
         if self.relaxed:
             c_ref = self.reference(g)["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
-            self._relax(g, alpha, c_ref, prepare_reuse)
-        else:
-            self._factorize(self._geometry(g, alpha), prepare_reuse)
+            return self._relax(g, alpha, c_ref, prepare_reuse)[1]
+        return self._factorize(self._geometry(g, alpha), prepare_reuse)
 
-    def get_state(self) -> dict:
-        """The stored factorization, force-velocity matrix and (relaxed wake) the wake they
-        belong to (what a later reuse depends on), for checkpoints. They are shared, not
-        copied: a factorization replaces them and nothing changes them in place."""
-        lu, piv = self._lu if self._lu is not None else (None, None)
-        residual, sweeps = self._wake_info if self._wake_info is not None else (None, None)
-        return {"lu": lu, "piv": piv, "velocity": self._velocity,   # never changed in place: shared
-                "wake": self._wake_offsets, "wake_residual": residual, "wake_sweeps": sweeps}
-
-    def set_state(self, state: dict) -> None:
-        no_lu = state["lu"] is None
-        self._lu = None if no_lu else (np.asarray(state["lu"]), np.asarray(state["piv"]))
-        v = state.get("velocity")
-        self._velocity = None if no_lu or v is None else np.asarray(v)
-        w = state.get("wake")
-        self._wake_offsets = None if no_lu or w is None else np.asarray(w, dtype=float)
-        self._wake_info = (None if self._wake_offsets is None or state.get("wake_residual") is None
-                           else (float(state["wake_residual"]), int(state["wake_sweeps"])))
-
-    @property
-    def prepared(self) -> bool:
-        """Whether the stored factorization has its force-velocity matrix (``prepare_reuse``)."""
-        return self._velocity is not None
-
-    def _factorize(self, geo: _Geometry, prepare_reuse: bool, wake_offsets=None):
-        self._lu = self._velocity = None   # never a matrix of another geometry; free them first
-        self._wake_offsets, self._wake_info = wake_offsets, None
+    def _factorize(self, geo: _Geometry, prepare_reuse: bool, wake_offsets=None, matrix=None,
+                   wake_info=(None, 0)) -> Factorization:
+        """Factorize the ring system of ``geo`` (or its assembled ``matrix``, overwritten)."""
+        a = self._ring_influence(geo) if matrix is None else matrix
         # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
-        self._lu = scipy.linalg.lu_factor(self._ring_influence(geo).T, overwrite_a=True, check_finite=False)
-        self._velocity = self._velocity_matrix(geo) if prepare_reuse else None
+        lu, piv = scipy.linalg.lu_factor(a.T, overwrite_a=True, check_finite=False)
+        return Factorization(lu, piv, self._velocity_matrix(geo) if prepare_reuse else None,
+                             wake_offsets, *wake_info)
 
     # ------------------------------------------------------------------ force-free wake
-    def _relax(self, g: np.ndarray, alpha: float, c_ref: float, prepare_reuse: bool) -> _Geometry:
-        """Relax the wake at the grid g (module docstring, "Force-free wake"); leaves the LU
-        (and with ``prepare_reuse`` the force-velocity matrix) of the last wake stored and
-        returns that geometry. Runs at unit speed: the wake's shape does not depend on it.
+    def _relax(self, g: np.ndarray, alpha: float, c_ref: float, prepare_reuse: bool):
+        """Relax the wake at the grid g (module docstring, "Force-free wake"): the last
+        wake's geometry and its :class:`Factorization` (with ``prepare_reuse`` the
+        force-velocity matrix too). Runs at unit speed: the wake's shape does not depend on it.
 
         Only the last ring of each strip runs into the wake, so a new wake changes ns columns
         of the ring system: the sweeps solve it by Woodbury's identity with the LU of the
@@ -480,10 +504,10 @@ class VortexLattice:
         offsets = np.broadcast_to(stations[:, None] * u, (ns + 1, n + 1, 3))
         core = self._wake_core(g)
         geo = self._geometry(g, alpha, offsets)
-        self._factorize(geo, False, offsets)
-        lu0, order = self._lu, self._ring_order()
+        straight = factorization = self._factorize(geo, False, offsets)
+        order = self._ring_order()
         points, normals = geo.control_points[order], geo.normals[order]
-        rings0 = scipy.linalg.lu_solve(lu0, -normals @ u, trans=1, check_finite=False)
+        rings0 = straight.solve(-normals @ u)
         wash0 = self._wake_wash(geo, points, normals)
         last = (nc - 1) * ns + np.arange(ns)          # ring index q of each strip's last ring
         rings = rings0
@@ -491,7 +515,7 @@ class VortexLattice:
             if sweep:
                 geo = replace(geo, wake=g[:, -1:] + offsets)
                 change = np.diff(self._wake_wash(geo, points, normals) - wash0, axis=1)
-                z = scipy.linalg.lu_solve(lu0, change, trans=1, check_finite=False)
+                z = straight.solve(change)
                 capacitance = np.eye(ns) + z[last]
                 rings = rings0 - z @ np.linalg.solve(capacitance, rings0[last])
             gamma = self._horseshoes(rings)
@@ -506,16 +530,16 @@ class VortexLattice:
                 raise ValueError("the wake relaxation gave non-finite wake points")
             offsets = new - new[:, :1]
         if sweep:
-            self._factorize(geo, False, offsets)
-        self._wake_info = (residual, sweep)
-        if prepare_reuse:
-            self._velocity = self._velocity_matrix(geo)
+            factorization = self._factorize(geo, prepare_reuse, offsets, wake_info=(residual, sweep))
+        else:
+            factorization = replace(factorization, wake_residual=residual,
+                                    velocity=self._velocity_matrix(geo) if prepare_reuse else None)
         if residual > self.wake_tolerance:
             warnings.warn(f"the relaxed wake did not converge in {self.wake_sweeps} sweeps: its segments "
                           f"are up to {residual:.3g} rad off the local velocity (wake_tolerance "
                           f"{self.wake_tolerance:g}); the results are those of this last wake",
                           WakeNotConverged, stacklevel=3)
-        return geo
+        return geo, factorization
 
     def _wake_wash(self, geo: _Geometry, points, normals) -> np.ndarray:
         """(M, ns+1): velocity along ``normals`` at ``points`` of each wake line (its
@@ -529,12 +553,9 @@ class VortexLattice:
         lines.normal_wash(points, normals, combine)
         return out
 
-    def _circulation(self, normals: np.ndarray, v_inf: np.ndarray):
-        """Ring strengths (ring order q) from the stored LU and the right-hand side of
-        Eq. 10a, and the horseshoe circulations gamma (Np,) in panel order."""
-        order = self._ring_order()
-        rings = scipy.linalg.lu_solve(self._lu, -normals[order] @ v_inf, trans=1, check_finite=False)
-        return rings, self._horseshoes(rings)
+    def _rhs(self, normals: np.ndarray, v_inf: np.ndarray) -> np.ndarray:
+        """The right-hand side of Eq. 10a in ring order q."""
+        return -normals[self._ring_order()] @ v_inf
 
     def _horseshoes(self, rings: np.ndarray) -> np.ndarray:
         """Horseshoe circulations gamma (Np,) in panel order from the ring strengths."""
@@ -594,46 +615,68 @@ class VortexLattice:
 
     def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
               S_ref: float | None = None, c_ref: float | None = None, moment_point=None,
-              reuse_factorization: bool = False, prepare_reuse: bool = False) -> VortexLatticeResult:
+              factorization: Factorization | None = None, method: str = "direct",
+              prepare_reuse: bool = False, krylov_iterations: int = 30) -> VortexLatticeResult:
         """Circulations (Eq. 10a), panel forces and pressures (Eq. 10b) and coefficients.
 
         S_ref, c_ref and moment_point default to :meth:`reference` of these positions; pass
-        the undeformed values when the geometry deforms. Each solve stores its LU; with
-        ``reuse_factorization=True`` the stored LU (of an earlier, nearby geometry) is used
-        with this geometry's normals in the right-hand side and this geometry's bound
-        segments for the forces, an approximation of first order in the change of geometry
-        since the factorization. ``prepare_reuse=True`` also stores, with a new LU, the
-        induced velocity at the force points per unit circulation (3 Np^2 numbers, about twice
-        the cost of the system matrix); reuse solves then take the velocity of Eq. 10b from
-        it instead of evaluating Biot–Savart again: an error of the same (first) order in the
-        change of geometry, a few times larger than Biot–Savart's at the new geometry.
+        the undeformed values when the geometry deforms. ``method`` and ``factorization``
+        (module docstring, "Solves and factorizations"): "direct" factorizes at these
+        positions; "reuse" solves with ``factorization`` (of an earlier, nearby geometry)
+        and this geometry's normals in the right-hand side and bound segments for the
+        forces; "krylov" solves this geometry's system by GMRES preconditioned by
+        ``factorization``, factorizing it instead after ``krylov_iterations``. Without a
+        factorization "reuse" and "krylov" solve directly. ``prepare_reuse=True`` also
+        stores, with a new factorization, the induced velocity at the force points per unit
+        circulation (3 Np^2 numbers, about twice the cost of the system matrix); reuse
+        solves then take the velocity of Eq. 10b from it instead of evaluating Biot–Savart
+        again: an error of the same (first) order in the change of geometry, a few times
+        larger than Biot–Savart's at the new geometry. The result carries the factorization
+        used or made.
 
         A relaxed lattice (``wake="relaxed"``, ``wake_sweeps`` > 0) relaxes its wake in every
         solve that factorizes (module docstring, "Force-free wake"; c_ref sets the wake's
-        length); a reuse solve keeps the stored LU's wake, moved with the trailing edge (its
-        shape relative to the trailing-edge nodes is part of what is reused).
+        length); a reuse solve keeps the factorization's wake, moved with the trailing edge.
         """
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         check_angle(alpha)
-        reuse = reuse_factorization and self._lu is not None
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+        if int(krylov_iterations) != krylov_iterations or krylov_iterations < 1:
+            raise ValueError(f"krylov_iterations must be a positive integer, got {krylov_iterations!r}")
+        if factorization is None or (method == "krylov" and self.relaxed):
+            method = "direct"
         g = self.grid(positions)
-        geo = self._geometry(g, alpha, self._wake_offsets if reuse else None)
+        geo = self._geometry(g, alpha, factorization.wake if method == "reuse" else None)
         ref = self.reference(geo.grid) if any(v is None for v in (S_ref, c_ref, moment_point)) else {}
         S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
         c_ref = ref["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
         moment_point = ref["moment_point"] if moment_point is None else np.asarray(moment_point, float)
-        if not reuse:
-            if self.relaxed:
-                geo = self._relax(g, alpha, c_ref, prepare_reuse)
-            else:
-                self._factorize(geo, prepare_reuse)
         v_inf = V_inf * freestream_direction(alpha)
-        rings, gamma = self._circulation(geo.normals, v_inf)
+        rhs = self._rhs(geo.normals, v_inf)
+        iterations, rings = 0, None
+        if method == "krylov":
+            a = self._ring_influence(geo)
+            rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
+                                                        KRYLOV_RTOL, int(krylov_iterations))
+            if not converged:     # too far from the preconditioner's geometry: factorize here
+                factorization, rings = self._factorize(geo, prepare_reuse, matrix=a), None
+                method = "direct"
+            del a
+        elif method == "direct":
+            if self.relaxed:
+                geo, factorization = self._relax(g, alpha, c_ref, prepare_reuse)
+                rhs = self._rhs(geo.normals, v_inf)
+            else:
+                factorization = self._factorize(geo, prepare_reuse)
+        if rings is None:
+            rings = factorization.solve(rhs)
+        gamma = self._horseshoes(rings)
 
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
-        if reuse and self.prepared:
-            v = v_inf + (self._velocity @ rings).reshape(3, -1).T
+        if method == "reuse" and factorization.velocity is not None:
+            v = v_inf + (factorization.velocity @ rings).reshape(3, -1).T
         else:
             points, own = self._force_points(geo)
             on_across = None if own is None else own[:, 0] * self.ns + own[:, 1]
@@ -651,7 +694,7 @@ class VortexLattice:
             wake = geo.wake
         else:
             wake = geo.grid[:, -1:] + self.wake_stations(geo.grid, c_ref)[:, None] * self._wake_direction(alpha)
-        info = self._wake_info if self.relaxed and self._wake_info is not None else None
+        relaxed = self.relaxed and factorization.wake_residual is not None
         return VortexLatticeResult(
             gamma=gamma, dp=dp, forces=forces, force_points=mid, velocity=v,
             control_points=geo.control_points, normals=geo.normals, areas=geo.areas,
@@ -661,8 +704,10 @@ class VortexLattice:
             CM_le=moment / (q * S_ref * c_ref), lift=lift, drag=drag,
             V_inf=V_inf, alpha=float(alpha), rho=rho, q=q,
             S_ref=float(S_ref), c_ref=float(c_ref), moment_point=moment_point, wake=wake,
-            wake_residual=None if info is None else info[0], wake_sweeps=0 if info is None else info[1],
-            wake_converged=None if info is None else info[0] <= self.wake_tolerance)
+            wake_residual=factorization.wake_residual if relaxed else None,
+            wake_sweeps=factorization.wake_sweeps if relaxed else 0,
+            wake_converged=factorization.wake_residual <= self.wake_tolerance if relaxed else None,
+            factorization=factorization, factorized=method == "direct", krylov_iterations=iterations)
 
     # ------------------------------------------------------------------ far field
     def _trefftz(self, geo: _Geometry, gamma, v_inf, rho, alpha):
