@@ -10,7 +10,10 @@ aerodynamics / structure / exchange, reports), the peak resident memory of the p
 implicit iterations, CL, CDi, CM_le, and a machine yardstick (a dense 1000 x 1000 LU in this
 process, best of 5), so figures from a drifting machine can be compared by their ratio.
 ``--lattice-panels N`` also times one full lattice solve on a flat N-panel rectangle
-against a bare LU + solve of a dense matrix of the same size, in the same process.
+against a bare LU + solve of a dense matrix of the same size, in the same process, and a
+solve of the cambered rectangle by GMRES preconditioned by the flat one's LU (what each
+implicit iteration of a coupled run does), with its iterations and its difference from the
+direct solve.
 """
 
 from __future__ import annotations
@@ -54,19 +57,32 @@ def whole_run(case, mesh, out, fmu_dir):
     return wall, usage.ru_maxrss * 1024, json.loads((out / "results.json").read_text())
 
 
-def lattice_against_lu(n_panels: int) -> tuple[float, float]:
+def lattice_against_lu(n_panels: int) -> dict:
+    """Seconds of a full direct solve, a bare LU + solve and a krylov solve; its iterations
+    and largest dp difference from the direct solve (relative to the largest dp)."""
     from memwing import mesh
     from memwing.vortex_lattice import VortexLattice
 
     n = int(round(np.sqrt(n_panels)))
-    m = mesh.rectangle(1.0, 2.0, n, n)
+    flat = mesh.rectangle(1.0, 2.0, n, n)
+    cambered = mesh.rectangle(1.0, 2.0, n, n, camber=lambda t, y: 0.03 * np.sin(np.pi * t))
+    lattice, alpha = VortexLattice(n, n), np.radians(5.0)
     t0 = time.perf_counter()
-    VortexLattice(n, n).solve(m.nodes, 10.0, np.radians(5.0))
+    first = lattice.solve(flat.nodes, 10.0, alpha)
     full = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    krylov = lattice.solve(cambered.nodes, 10.0, alpha, factorization=first.factorization, method="krylov")
+    t_krylov = time.perf_counter() - t0
+    del first
+    direct = lattice.solve(cambered.nodes, 10.0, alpha)
+    error = float(np.abs(krylov.dp - direct.dp).max() / np.abs(direct.dp).max())
+    iterations = krylov.krylov_iterations
+    del direct, krylov      # their LUs
     a = np.random.default_rng(1).normal(size=(n * n, n * n)) + n * n * np.eye(n * n)
     t0 = time.perf_counter()
     scipy.linalg.lu_solve(scipy.linalg.lu_factor(a, overwrite_a=True, check_finite=False), np.ones(n * n))
-    return full, time.perf_counter() - t0
+    return {"full": full, "bare": time.perf_counter() - t0, "krylov": t_krylov,
+            "iterations": iterations, "error": error}
 
 
 def main(argv=None) -> int:
@@ -98,9 +114,11 @@ def main(argv=None) -> int:
                               str(data["n_implicit_iterations"]), f"{data['CL']:.6f}", f"{data['CDi']:.6f}",
                               f"{data['CM_le']:.6f}"]))
     if args.lattice_panels:
-        full, bare = lattice_against_lu(args.lattice_panels)
-        print(f"lattice at {args.lattice_panels} panels: full solve {full:.2f} s, bare LU + solve {bare:.2f} s, "
-              f"ratio {full / bare:.2f}")
+        r = lattice_against_lu(args.lattice_panels)
+        print(f"lattice at {args.lattice_panels} panels: full solve {r['full']:.2f} s, bare LU + solve "
+              f"{r['bare']:.2f} s, ratio {r['full'] / r['bare']:.2f}; krylov solve of the cambered plate "
+              f"{r['krylov']:.2f} s ({r['iterations']} GMRES iterations, ratio {r['krylov'] / r['bare']:.2f}), "
+              f"dp equal to the direct solve's to {r['error']:.1e}")
     print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")
     return 0
 

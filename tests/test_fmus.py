@@ -190,6 +190,42 @@ def test_lattice_reuses_only_a_prepared_factorization(built, instances):
     assert not errors(A)
 
 
+def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
+    """With refactor_interval 1 the second and later solves are GMRES solves preconditioned
+    by the first LU: the direct solve's dp, no new factorization; krylov_max_iterations 0
+    factorizes every solve, as before; a state restores the factorization and counters."""
+    nc, ns = MESHES["sail"]
+    case = cases.get("sail", nc=nc, ns=ns)
+    lattice = library_lattice(case)
+    shapes = [case.mesh.nodes + np.outer(case.mesh.nodes[:, 0] * (1 - case.mesh.nodes[:, 0]), [0, 0, a])
+              for a in (0.0, 0.05, 0.1)]
+    exact = [lattice.solve(x, case.V_final, alpha=case.alpha, rho=case.rho).dp for x in shapes]
+
+    def solve(fmu, x, t):
+        for c, axis in enumerate("xyz"):
+            fmu.set(axis, x[:, c])
+        fmu.step(t, 1.0)
+        return fmu.get("dp"), fmu.get_integer("krylov_iterations"), fmu.get_integer("factorizations")
+
+    A = instances(built["sail"]["VortexLattice"]).initialize()
+    first = solve(A, shapes[0], 0.0)
+    state = A.get_state()
+    runs = [first] + [solve(A, x, float(k)) for k, x in enumerate(shapes[1:], 1)]
+    assert [r[1:] for r in runs] == [(0, 1)] + [(r[1], 1) for r in runs[1:]] and all(r[1] > 0 for r in runs[1:])
+    for (dp, _, _), ref in zip(runs, exact):
+        np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+    A.set_state(state)
+    again = solve(A, shapes[2], 5.0)
+    assert again[1:] == runs[2][1:] and np.array_equal(again[0], runs[2][0])
+    B = instances(built["sail"]["VortexLattice"]).initialize()
+    B.set_integer("krylov_max_iterations", 0)
+    direct = [solve(B, x, float(k)) for k, x in enumerate(shapes)]
+    assert [r[1:] for r in direct] == [(0, 1), (0, 2), (0, 3)]
+    for (dp, _, _), ref in zip(direct, exact):
+        np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+    assert not errors(A) and not errors(B)
+
+
 # ------------------------------------------------------------------ FMU state
 def couple_jacobi(S, A, t0, n, h=1.0):
     for i in range(n):
