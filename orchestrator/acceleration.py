@@ -70,14 +70,21 @@ class IQNILS(Constant):
     The first iteration of a sequence relaxes with the constant omega. ``max_columns`` (100,
     preCICE's usual number of reused iterations) bounds the secant pairs kept: they must span
     the directions in which the Jacobian has eigenvalues outside the unit circle, whose number
-    grows with the mesh (30 stalled the 48x48 sail at an interface residual of 3e-7)."""
+    grows with the mesh (30 stalled the 48x48 sail at an interface residual of 3e-7).
+    ``max_step`` (None: no limit) caps the norm of the quasi-Newton update |x_next - x|: a
+    trust radius for restarts after a failed iteration, where secants of a few pairs
+    overshoot (the update keeps its direction)."""
 
     name = "iqn-ils"
 
-    def __init__(self, omega: float = 0.5, max_columns: int = 100, filter_tol: float = 1e-10):
+    def __init__(self, omega: float = 0.5, max_columns: int = 100, filter_tol: float = 1e-10,
+                 max_step: float | None = None):
         super().__init__(omega)
+        if max_step is not None and not (np.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"max_step must be positive and finite, got {max_step!r}")
         self.max_columns = max_columns
         self.filter_tol = filter_tol
+        self.max_step = max_step
         self.reset()
 
     def reset(self) -> None:
@@ -86,6 +93,7 @@ class IQNILS(Constant):
 
     @property
     def factor(self) -> float | None:
+        """omega for a relaxed step, the scale of a limited quasi-Newton step, else None."""
         return self._factor
 
     def __call__(self, current, candidate):
@@ -105,16 +113,26 @@ class IQNILS(Constant):
         self._V = [v for v, k in zip(self._V, keep) if k]
         self._W = [w for w, k in zip(self._W, keep) if k]
         a = np.linalg.lstsq(V[:, keep], -r, rcond=None)[0]
-        return current + W[:, keep] @ a + r
+        update = W[:, keep] @ a + r
+        if self.max_step is not None:
+            size = np.linalg.norm(update)
+            if size > self.max_step:
+                self._factor = self.max_step / size
+                update = update * self._factor
+        return current + update
 
 
 METHODS = {m.name: m for m in (Constant, Aitken, IQNILS)}
 
 
-def make(name: str, omega: float | None = None) -> Constant:
-    """The accelerator ``name`` ('constant', 'aitken', 'iqn-ils') with factor omega."""
+def make(name: str, omega: float | None = None, max_step: float | None = None) -> Constant:
+    """The accelerator ``name`` ('constant', 'aitken', 'iqn-ils') with factor omega; an
+    IQN-ILS with ``max_step`` (the others' steps are at most |r| already)."""
     try:
         cls = METHODS[name]
     except KeyError:
         raise ValueError(f"unknown acceleration {name!r}; choose one of {sorted(METHODS)}") from None
-    return cls() if omega is None else cls(omega)
+    options = {} if omega is None else {"omega": omega}
+    if cls is IQNILS and max_step is not None:
+        options["max_step"] = max_step
+    return cls(**options)

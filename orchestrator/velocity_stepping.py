@@ -26,7 +26,11 @@ the step failed.
   A failed iteration (an FMU discarded it, the structure found no equilibrium, R_U grew
   ``divergence_factor``-fold over its best, or, with the structure in equilibrium per
   solve, the interface residual ``growth_limit``-fold over its best) restores the state
-  with the best interface residual and restarts the accelerator with half its first factor.
+  with the best interface residual and restarts the accelerator with half its first factor
+  and, for IQN-ILS, a trust radius: its updates at most half as large as the one that led
+  to the failure (and at most half the last radius), as a trust-region method shrinks its
+  radius; a restart that only halved the first factor met the same overshoot two
+  iterations later.
   When that fails ``max_restarts`` times, or iteration 0 fails, the explicit phase left the
   shape too far behind its load: both FMUs go back to their state at the start and ramp
   again with twice the steps, up to ``max_ramps`` times.
@@ -357,7 +361,7 @@ class VelocityStepping:
         """Iterations at V_final until converged: (converged, iterations, dp_aero)."""
         s, ex, w = self.settings, self.ex, self.weights
         tol = s.tol / 10 if s.structure_tol is None else s.structure_tol
-        omega = s.omega
+        omega, radius, last_step = s.omega, None, math.inf
         accelerate = acceleration.make(s.acceleration, omega)
         equilibrated = s.structure_iterations > 1   # then dp -> dp_aero is a map: its residual must not grow
         best_residual = math.inf
@@ -388,7 +392,9 @@ class VelocityStepping:
                         ex.free(best)
                         best, best_interface = ex.checkpoint(), interface
                     self.coefficients = coefficients
-                    result = ex.solve_structure(accelerate(y_sent, y_aero) / w, s.structure_iterations, tol)
+                    y_next = accelerate(y_sent, y_aero)
+                    last_step = float(np.linalg.norm(y_next - y_sent))
+                    result = ex.solve_structure(y_next / w, s.structure_iterations, tol)
                     self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, result, interface,
                                                 accelerate.factor, coefficients, rollbacks=self.rollbacks,
                                                 krylov_iterations=ex.krylov_iterations))
@@ -406,7 +412,8 @@ class VelocityStepping:
                                              "from the best state did not get past it") from exc
                     ex.restore(best)
                     omega = 0.5 * (omega or accelerate.omega)
-                    accelerate = acceleration.make(s.acceleration, omega)
+                    radius = 0.5 * min(last_step, math.inf if radius is None else radius)
+                    accelerate = acceleration.make(s.acceleration, omega, radius if math.isfinite(radius) else None)
                     self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, None, None, omega,
                                                 self.coefficients, event=f"rollback: {exc}",
                                                 rollbacks=self.rollbacks))

@@ -52,3 +52,28 @@ def test_reset_forgets_the_previous_sequence():
 def test_bad_relaxation_options(name, omega):
     with pytest.raises(ValueError):
         acceleration.make(name, omega)
+
+
+def test_iqn_ils_trust_radius_keeps_the_direction_and_still_converges():
+    """max_step caps |x_next - x| along the quasi-Newton direction, reports the scale as
+    its factor, and the limited iteration still finds the fixed point (here with
+    eigenvalues up to 3, where plain or relaxed iteration diverges)."""
+    G, b, exact = problem(spread=(-0.5, 3.0), seed=3)
+    radius = 0.02 * np.linalg.norm(exact)
+    free, limited = acceleration.IQNILS(0.3), acceleration.make("iqn-ils", 0.3, max_step=radius)
+    x, limited_steps = np.zeros(len(b)), 0
+    for _ in range(6):
+        candidate = G @ x + b
+        step_free = free(x, candidate) - x
+        step = limited(x, candidate) - x
+        assert np.linalg.norm(step) <= radius * (1 + 1e-12) or limited.factor == 0.3
+        assert step @ step_free == pytest.approx(np.linalg.norm(step) * np.linalg.norm(step_free), rel=1e-12)
+        if limited.factor not in (None, 0.3):
+            limited_steps += 1
+            assert limited.factor == pytest.approx(np.linalg.norm(step) / np.linalg.norm(step_free), rel=1e-12)
+        x = x + step
+    assert limited_steps > 0
+    x, k = iterate(acceleration.make("iqn-ils", 0.3, max_step=radius), G, b)
+    assert k is not None and np.allclose(x, exact, atol=1e-9)
+    with pytest.raises(ValueError, match="max_step"):
+        acceleration.IQNILS(0.3, max_step=0.0)
