@@ -307,7 +307,11 @@ def figure_convergence(path, history, title):
         ax2.plot(n[done], [history[k]["CL"] for k in done], "tab:orange", lw=1)
         ax2.set_ylabel("C_L", color="tab:orange")
     explicit = [k for k in done if history[k]["phase"] == "explicit"]
-    ax_dv.semilogy(n[explicit], [history[k]["dV"] for k in explicit], "k.", ms=2)
+    steps = [history[k]["dV"] for k in explicit]
+    ax_dv.plot(n[explicit], steps, "k.", ms=2)
+    if steps and max(steps) > 10 * min(steps):   # a log axis only where the sizes span a decade
+        ax_dv.set_yscale("log")
+    ax_dv.set_ylim(bottom=0 if ax_dv.get_yscale() == "linear" else None)
     ax_dv.set_ylabel("velocity step [m/s]")
     ax_dv.set_title(f"{len(rolled)} rollback(s) (red)" + (f", {len(ramps)} ramp(s) again (purple)" if ramps else ""),
                     fontsize=8, loc="right")
