@@ -30,6 +30,19 @@ def test_sail_32x32_converges_with_defaults_to_the_strongly_relaxed_answer(tmp_p
 
 
 @pytest.mark.slow
+def test_rectangular_48x48_sequenced_recovers_from_a_failed_start(tmp_path, fmu_root):
+    """Sequenced from 12x12 and 24x24, the 48x48 rectangular wing's implicit phase fails
+    once (IQN-ILS overshoots from the carried shape); restarted with a trust radius it
+    converges (with the first factor halved alone it failed five restarts, then did not
+    converge from rest in 300 iterations). CL, CDi, CM_le: those of the run from rest."""
+    code, data = run(tmp_path, fmu_root, "rectangular", "48x48")
+    assert code == 0 and data["converged"] and data["residual_history"][-1] < 1e-10
+    assert any("started from a given shape" in note for note in data["notes"])
+    assert data["n_implicit_iterations"] < 100
+    assert (data["CL"], data["CDi"], data["CM_le"]) == pytest.approx((0.65385, 0.06668, -0.15471), abs=1e-5)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("case, mesh, options", [("rectangular", "16x16", ("--alpha", "25")),
                                                  ("sail", "8x8", ())])
 def test_other_cases_converge_with_defaults(tmp_path, fmu_root, case, mesh, options):
