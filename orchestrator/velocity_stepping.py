@@ -28,7 +28,8 @@ the step failed.
   solve, the interface residual ``growth_limit``-fold over its best) restores the state
   with the best interface residual and restarts the accelerator with half its first factor
   and, for IQN-ILS, a trust radius: its updates at most half as large as the one that led
-  to the failure (and at most half the last radius), as a trust-region method shrinks its
+  to the failure (and at most half the last radius), doubled at every iteration that
+  improves on the best interface residual, as a trust-region method shrinks and grows its
   radius; a restart that only halved the first factor met the same overshoot two
   iterations later.
   When that fails ``max_restarts`` times, or iteration 0 fails, the explicit phase left the
@@ -391,6 +392,8 @@ class VelocityStepping:
                     if interface < best_interface:      # the state this solve saw is the best yet
                         ex.free(best)
                         best, best_interface = ex.checkpoint(), interface
+                        if radius is not None and hasattr(accelerate, "max_step"):   # a good step: the radius grows
+                            radius = accelerate.max_step = 2.0 * radius
                     self.coefficients = coefficients
                     y_next = accelerate(y_sent, y_aero)
                     last_step = float(np.linalg.norm(y_next - y_sent))
