@@ -26,13 +26,16 @@ the step failed.
   A failed iteration (an FMU discarded it, the structure found no equilibrium, R_U grew
   ``divergence_factor``-fold over its best, or, with the structure in equilibrium per
   solve, the interface residual ``growth_limit``-fold over its best) restores the state
-  with the best interface residual and restarts the accelerator with half its first factor
-  and, for IQN-ILS, a trust radius: its updates at most half as large as the one that led
-  to the failure (and at most half the last radius), doubled at every iteration that
-  improves on the best interface residual, as a trust-region method shrinks and grows its
-  radius; a restart that only halved the first factor met the same overshoot two
-  iterations later.
-  When that fails ``max_restarts`` times, or iteration 0 fails, the explicit phase left the
+  with the best interface residual and restarts the accelerator with half its first factor;
+  after an overshoot (the interface residual grew) IQN-ILS also gets a trust radius: its
+  updates at most half as large as the one that overshot (and at most half the last
+  radius), doubled after every iteration that lowered the interface residual, as a
+  trust-region method shrinks and grows its radius (a restart that only halved the first
+  factor met the same overshoot two iterations later). A structure that finds no
+  equilibrium with the pressures sent is not an overshoot: the shape is too far from the
+  load path, and the ramp taken again is the remedy.
+  When that fails ``max_restarts`` times, or after a restart ``stall_iterations`` go by
+  without a better interface residual, or iteration 0 fails, the explicit phase left the
   shape too far behind its load: both FMUs go back to their state at the start and ramp
   again with twice the steps, up to ``max_ramps`` times.
 
@@ -70,6 +73,11 @@ class StepFailed(CouplingError):
     """One exchange failed (an FMU discarded its step, or a check failed): roll back."""
 
 
+class Overshoot(StepFailed):
+    """An implicit iteration's interface residual grew far over its best: the accelerator's
+    update was too large."""
+
+
 class ImplicitFailed(CouplingError):
     """The implicit phase found no way from the shape the explicit phase left: ramp again."""
 
@@ -89,6 +97,7 @@ class Settings:
     divergence_factor: float = 1e4     # an implicit R_U this many times its best failed
     steps_to_grow: int = 4             # good explicit steps in a row before the step size doubles
     max_restarts: int = 5              # implicit rollbacks before the ramp is taken again
+    stall_iterations: int = 50         # after a restart: iterations without a better interface residual before the ramp is taken again
     max_ramps: int = 3                 # ramps again from the start, each with twice the steps
     structure_iterations: int = 50     # structure do_steps per lattice solve, implicit phase
     structure_tol: float | None = None  # their estimated error bound (default tol / 10)
@@ -98,7 +107,7 @@ class Settings:
 
     def check(self):
         for name in ("n_steps", "max_iterations", "steps_to_grow", "structure_iterations",
-                     "explicit_refactor_interval"):
+                     "explicit_refactor_interval", "stall_iterations"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -362,7 +371,7 @@ class VelocityStepping:
         """Iterations at V_final until converged: (converged, iterations, dp_aero)."""
         s, ex, w = self.settings, self.ex, self.weights
         tol = s.tol / 10 if s.structure_tol is None else s.structure_tol
-        omega, radius, last_step = s.omega, None, math.inf
+        omega, radius, last_step, previous_interface = s.omega, None, math.inf, math.inf
         accelerate = acceleration.make(s.acceleration, omega)
         equilibrated = s.structure_iterations > 1   # then dp -> dp_aero is a map: its residual must not grow
         best_residual = math.inf
@@ -379,7 +388,7 @@ class VelocityStepping:
             except StepFailed as exc:
                 raise ImplicitFailed(f"implicit iteration 0 (the structure brought into equilibrium with "
                                      f"the last explicit pressures): {exc}") from exc
-        best, best_interface, restarts, dp_aero = None, math.inf, 0, ex.dp
+        best, best_interface, best_iteration, restarts, dp_aero = None, math.inf, 0, 0, ex.dp
         try:
             for it in range(1, s.max_iterations + 1):
                 try:
@@ -387,13 +396,18 @@ class VelocityStepping:
                     y_sent, y_aero = w * ex.dp, w * dp_aero
                     interface = float(np.linalg.norm(y_aero - y_sent) / max(np.linalg.norm(y_aero), 1e-300))
                     if equilibrated and interface > s.growth_limit * best_interface:
-                        raise StepFailed(f"the interface residual grew to {interface:.3g}, "
+                        raise Overshoot(f"the interface residual grew to {interface:.3g}, "
                                          f"{interface / best_interface:.3g} times its best")
                     if interface < best_interface:      # the state this solve saw is the best yet
                         ex.free(best)
-                        best, best_interface = ex.checkpoint(), interface
-                        if radius is not None and hasattr(accelerate, "max_step"):   # a good step: the radius grows
-                            radius = accelerate.max_step = 2.0 * radius
+                        best, best_interface, best_iteration = ex.checkpoint(), interface, it
+                    elif restarts and it - best_iteration > s.stall_iterations:
+                        raise ImplicitFailed(f"implicit iteration {it}: no better interface residual than "
+                                             f"{best_interface:.3g} in {s.stall_iterations} iterations "
+                                             f"after {restarts} restart(s)")
+                    if interface < previous_interface and radius is not None and hasattr(accelerate, "max_step"):
+                        radius = accelerate.max_step = 2.0 * radius   # the last step did well: the radius grows
+                    previous_interface = interface
                     self.coefficients = coefficients
                     y_next = accelerate(y_sent, y_aero)
                     last_step = float(np.linalg.norm(y_next - y_sent))
@@ -414,9 +428,12 @@ class VelocityStepping:
                         raise ImplicitFailed(f"implicit iteration {it}: {exc}; {restarts - 1} restarts "
                                              "from the best state did not get past it") from exc
                     ex.restore(best)
+                    previous_interface = best_interface
                     omega = 0.5 * (omega or accelerate.omega)
-                    radius = 0.5 * min(last_step, math.inf if radius is None else radius)
-                    accelerate = acceleration.make(s.acceleration, omega, radius if math.isfinite(radius) else None)
+                    if isinstance(exc, Overshoot):   # the update was too large: a (smaller) trust radius
+                        radius = 0.5 * min(last_step, math.inf if radius is None else radius)
+                    accelerate = acceleration.make(s.acceleration, omega,
+                                                   radius if radius is not None and math.isfinite(radius) else None)
                     self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, None, None, omega,
                                                 self.coefficients, event=f"rollback: {exc}",
                                                 rollbacks=self.rollbacks))
