@@ -403,6 +403,8 @@ def build_or_reuse(case, root=None) -> dict:
     try:
         build_fmus.build(case, stage)
         (stage / "build.sha256").write_text(key + "\n")
+        if out.is_dir() and not problems():    # another run put a good folder there meanwhile
+            return paths
         if out.is_dir():                       # damaged: move it aside, then replace it
             old = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".old"))
             os.replace(out, old / "fmus")

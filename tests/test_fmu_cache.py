@@ -47,6 +47,32 @@ def test_concurrent_builds_share_one_complete_folder(tmp_path):
     assert len(folders) == 1 and not folders[0].name.startswith(".")
 
 
+def test_a_good_folder_another_run_publishes_during_a_build_is_kept(tmp_path, monkeypatch):
+    """Two runs find the cache empty and both build; the one that finishes second keeps the
+    folder the first published (readers may already be loading from it) instead of taking
+    it for damaged and moving it away (a sweep's worker once lost its VortexLattice.fmu)."""
+    import build_fmus
+
+    case = cases.get("square", nc=2, ns=3)
+    first = fmu.build_or_reuse(case, tmp_path / "first")
+    published = {}
+    real_build = build_fmus.build
+
+    def build_while_another_run_publishes(case_, stage, *args, **kwargs):
+        out = first["MembraneStructure"].parent
+        target = tmp_path / "cache" / out.name
+        shutil.copytree(out, target)                     # the other run's complete folder
+        published["inode"] = target.stat().st_ino
+        return real_build(case_, stage, *args, **kwargs)
+
+    monkeypatch.setattr(build_fmus, "build", build_while_another_run_publishes)
+    paths = fmu.build_or_reuse(case, tmp_path / "cache")
+    folder = paths["MembraneStructure"].parent
+    assert folder.stat().st_ino == published["inode"]    # the published folder, not replaced
+    assert [d.name for d in (tmp_path / "cache").iterdir()] == [folder.name]   # no stage left
+    assert all(fmu.check_built(p, name, case) is None for name, p in paths.items())
+
+
 def test_a_corrupt_fmu_file_is_a_one_line_error_and_leaves_no_extraction(tmp_path):
     bad = tmp_path / "bad.fmu"
     bad.write_bytes(b"not a zip")
