@@ -59,8 +59,8 @@ class VortexLattice(AeroSlave):
         self.add_integer("factorizations", "LU factorizations of the influence matrix so far",
                          causality=Fmi2Causality.output)
         self.add_integer("refactor_interval",
-                         "assemble and factorize the influence matrix every this many solves and "
-                         "reuse the last LU in between (1 = every solve, exact)",
+                         "solve at the current shape every this many solves (1: every solve, exact, "
+                         "by GMRES on the last LU; more: by a new LU) and reuse the last LU in between",
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         # the force-free wake (memwing.vortex_lattice.WAKE_DEFAULTS but wake_sweeps: 0 keeps
         # the fixed free-stream wake of earlier builds)
