@@ -16,6 +16,7 @@ class Constant:
     """x_next = x + omega r: plain iteration for omega = 1, under-relaxation below."""
 
     name = "constant"
+    max_step = None      # no limit on |x_next - x| (IQN-ILS may have one)
 
     def __init__(self, omega: float = 1.0):
         if not np.isfinite(omega) or not 0.0 < omega <= 1.0:

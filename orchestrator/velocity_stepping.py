@@ -371,7 +371,7 @@ class VelocityStepping:
         """Iterations at V_final until converged: (converged, iterations, dp_aero)."""
         s, ex, w = self.settings, self.ex, self.weights
         tol = s.tol / 10 if s.structure_tol is None else s.structure_tol
-        omega, radius, last_step, previous_interface = s.omega, None, math.inf, math.inf
+        omega, last_step, previous_interface = s.omega, math.inf, math.inf
         accelerate = acceleration.make(s.acceleration, omega)
         equilibrated = s.structure_iterations > 1   # then dp -> dp_aero is a map: its residual must not grow
         best_residual = math.inf
@@ -405,8 +405,8 @@ class VelocityStepping:
                         raise ImplicitFailed(f"implicit iteration {it}: no better interface residual than "
                                              f"{best_interface:.3g} in {s.stall_iterations} iterations "
                                              f"after {restarts} restart(s)")
-                    if interface < previous_interface and radius is not None and hasattr(accelerate, "max_step"):
-                        radius = accelerate.max_step = 2.0 * radius   # the last step did well: the radius grows
+                    if interface < previous_interface and accelerate.max_step is not None:
+                        accelerate.max_step *= 2.0     # the last step did well: the trust radius grows
                     previous_interface = interface
                     self.coefficients = coefficients
                     y_next = accelerate(y_sent, y_aero)
@@ -430,10 +430,10 @@ class VelocityStepping:
                     ex.restore(best)
                     previous_interface = best_interface
                     omega = 0.5 * (omega or accelerate.omega)
-                    if isinstance(exc, Overshoot):   # the update was too large: a (smaller) trust radius
-                        radius = 0.5 * min(last_step, math.inf if radius is None else radius)
-                    accelerate = acceleration.make(s.acceleration, omega,
-                                                   radius if radius is not None and math.isfinite(radius) else None)
+                    radius = accelerate.max_step   # an overshoot: a (smaller) trust radius; else as it was
+                    if isinstance(exc, Overshoot):       # (last_step is finite: an overshoot follows a step)
+                        radius = 0.5 * min(last_step, radius or math.inf)
+                    accelerate = acceleration.make(s.acceleration, omega, radius)
                     self.recorder.record(**_row("implicit", step, it, self.V_final, 0.0, None, None, omega,
                                                 self.coefficients, event=f"rollback: {exc}",
                                                 rollbacks=self.rollbacks))
