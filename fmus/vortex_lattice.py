@@ -127,7 +127,7 @@ class VortexLattice(AeroSlave):
                                       S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
                                       moment_point=self.moment_point, factorization=self.factorization,
                                       method="reuse" if reuse else exact, prepare_reuse=prepare,
-                                      krylov_iterations=max(1, self.krylov_max_iterations))
+                                      krylov_max_iterations=max(1, self.krylov_max_iterations))
         for w in caught:   # a wake that did not converge goes to the FMU log; others as before
             if issubclass(w.category, WakeNotConverged):
                 self.log(f"{self.modelName} '{self.instance_name}' at t = {current_time:g}: {w.message}",

@@ -263,9 +263,7 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
         automatic = aero is None and not isinstance(case_or_file, cases.Case) and start is None
         sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if automatic else []
     sequence = [tuple(m) for m in sequence]
-    if sequence and (aero is not None or isinstance(case_or_file, cases.Case)):
-        raise ValueError("mesh sequencing needs a case file or name (to make the coarser lattices) and "
-                         "memwing's own aero FMUs (an aero FMU file is built for one lattice)")
+    check_sequence(sequence, aero, case_or_file)
     t0, levels = time.perf_counter(), []
     for coarse in sequence:
         start = run_case(resolve_case(case_or_file, coarse, overrides)[0], options, None, fmu_dir,
@@ -285,6 +283,14 @@ SEQUENCE_ABOVE = 1024     # panels: finer lattices are sequenced by default (mea
                           # sail 50 s with 8x8, 16x16 first against 69 s from rest; 48x48 231 s
                           # against 481 s, which needed a second ramp)
 SEQUENCE_COARSEST = 256   # panels: the coarsest level of an automatic sequence has at most this many
+
+
+def check_sequence(sequence, aero=None, case_or_file=None) -> None:
+    """ValueError if coarser meshes ``sequence`` (not "auto") are asked for where they cannot be
+    made: with an aero FMU file (built for one lattice) or a Case object (no case to remesh)."""
+    if sequence != "auto" and len(sequence) and (aero is not None or isinstance(case_or_file, cases.Case)):
+        raise ValueError("mesh sequencing needs a case file or name (to make the coarser lattices) and "
+                         "memwing's own aero FMUs (an aero FMU file is built for one lattice)")
 
 
 def auto_sequence(nc: int, ns: int) -> list[tuple[int, int]]:

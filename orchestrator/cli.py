@@ -393,8 +393,7 @@ def main(argv=None) -> int:
         options = api.resolve_options(solver, **options_given)
         if case.analysis != "rigid":
             case.membrane()             # the supports and the lattice, checked before any build
-        if args.aero is not None and isinstance(args.sequence, list) and args.sequence:
-            raise ValueError("--sequence needs memwing's own aero FMUs: an --aero FMU is built for one lattice")
+        api.check_sequence(args.sequence, args.aero)
         if args.aero is not None and not args.aero.is_file():
             raise ValueError(f"--aero {args.aero}: no such FMU file")
         out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"

@@ -103,4 +103,4 @@ def test_command_sequence_option(tmp_path, capsys):
         cli.main(["run", "sail", "--sequence", "4y4"])
     assert cli.main(["run", "rectangular", "--mesh", "8x8", "--sequence", "4x4", "--aero", str(tmp_path / "a.fmu"),
                      "--fmu-dir", str(tmp_path)]) == 2
-    assert "--sequence needs memwing's own aero FMUs" in capsys.readouterr().err
+    assert "mesh sequencing needs a case file or name" in capsys.readouterr().err

@@ -305,7 +305,7 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
     bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.2 * np.sin(np.pi * t))
     lattice = VortexLattice(6, 16)
     flat_lu = lattice.factorize(flat.nodes, ALPHA)
-    result = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_iterations=1)
+    result = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_max_iterations=1)
     assert result.factorized and result.krylov_iterations == 1 and result.factorization is not flat_lu
     direct = lattice.solve(bent.nodes, 10.0, ALPHA)
     np.testing.assert_allclose(result.dp, direct.dp, rtol=0, atol=1e-13 * np.abs(direct.dp).max())
@@ -314,8 +314,8 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
     np.testing.assert_allclose(again.gamma, direct.gamma, rtol=1e-12)
     with pytest.raises(ValueError, match="unknown method"):
         lattice.solve(bent.nodes, 10.0, ALPHA, method="lu")
-    with pytest.raises(ValueError, match="krylov_iterations"):
-        lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_iterations=0)
+    with pytest.raises(ValueError, match="krylov_max_iterations"):
+        lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_max_iterations=0)
 
 
 @pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)

@@ -90,7 +90,7 @@ given factorization as it is (an approximation of first order in the change of s
 it was made); ``"krylov"`` assembles the system at the positions given and solves it by
 GMRES (:mod:`memwing.krylov`) preconditioned by the given factorization, to a relative
 residual of :data:`KRYLOV_RTOL`, as exact as the direct solve; when GMRES needs more than
-``krylov_iterations`` iterations the assembled system is factorized instead. A relaxed wake
+``krylov_max_iterations`` iterations the assembled system is factorized instead. A relaxed wake
 is relaxed at every factorizing solve, so a krylov solve of a relaxed lattice factorizes.
 """
 
@@ -244,18 +244,22 @@ class _Geometry:
 
     def filaments_with(self, core: float, wake=None) -> Filaments:
         """The filaments of this lattice with the core radius ``core`` (m) and the wake lines
-        ``wake`` (default this geometry's): side lines, then wake lines (no across segments),
-        then the legs."""
-        wake = self.wake if wake is None else wake
+        ``wake`` (None: legs from the trailing edge): side lines, then wake lines (no across
+        segments), then the legs."""
         points = self.line if wake is None else np.concatenate([self.line, wake[:, 1:]], axis=1)
         nc = self.line.shape[1] // 2
         return Filaments(points.transpose(1, 0, 2), self.u, core, step=2, across_rows=nc, **self.options)
+
+    def wake_filaments(self, core: float, wake: np.ndarray) -> Filaments:
+        """The wake lines ``wake`` (ns+1, n+1, 3) alone, from the trailing-edge nodes, with
+        their legs and the core radius ``core``."""
+        return Filaments(wake.transpose(1, 0, 2), self.u, core, across_rows=1, **self.options)
 
     @cached_property
     def filaments(self) -> Filaments:
         """Side-line pieces, bound segments, wake segments and legs of this geometry, built
         on first use (a reuse solve needs none)."""
-        return self.filaments_with(self.core)
+        return self.filaments_with(self.core, self.wake)
 
 
 class VortexLattice:
@@ -544,7 +548,7 @@ class VortexLattice:
     def _wake_wash(self, geo: _Geometry, points, normals) -> np.ndarray:
         """(M, ns+1): velocity along ``normals`` at ``points`` of each wake line (its
         segments from the trailing-edge node and its semi-infinite leg) per unit strength."""
-        lines = Filaments(geo.wake.transpose(1, 0, 2), geo.u, geo.core, across_rows=1, **geo.options)
+        lines = geo.wake_filaments(geo.core, geo.wake)
         out = np.empty((len(points), self.ns + 1))
 
         def combine(r, d, along, across, leg):
@@ -570,11 +574,11 @@ class VortexLattice:
         (rebuilt for each wake; their legs run from the last wake nodes)."""
         nc, ns = self.nc, self.ns
         side, bound, legs = self._segment_strengths(gamma, self.wake_panels)
-        wing = Filaments(geo.line.transpose(1, 0, 2), geo.u, core, step=2, across_rows=nc, **geo.options)
+        wing = geo.filaments_with(core)
         no_legs, no_across = np.zeros(ns + 1), np.zeros((1, ns))
 
         def velocity(points, wake):
-            lines = Filaments(wake.transpose(1, 0, 2), geo.u, core, across_rows=1, **geo.options)
+            lines = geo.wake_filaments(core, wake)
             return (wing.velocity(points, side[:2 * nc - 1], bound, no_legs)
                     + lines.velocity(points, side[2 * nc - 1:], no_across, legs))
 
@@ -616,7 +620,7 @@ class VortexLattice:
     def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
               S_ref: float | None = None, c_ref: float | None = None, moment_point=None,
               factorization: Factorization | None = None, method: str = "direct",
-              prepare_reuse: bool = False, krylov_iterations: int = 30) -> VortexLatticeResult:
+              prepare_reuse: bool = False, krylov_max_iterations: int = 30) -> VortexLatticeResult:
         """Circulations (Eq. 10a), panel forces and pressures (Eq. 10b) and coefficients.
 
         S_ref, c_ref and moment_point default to :meth:`reference` of these positions; pass
@@ -625,7 +629,7 @@ class VortexLattice:
         positions; "reuse" solves with ``factorization`` (of an earlier, nearby geometry)
         and this geometry's normals in the right-hand side and bound segments for the
         forces; "krylov" solves this geometry's system by GMRES preconditioned by
-        ``factorization``, factorizing it instead after ``krylov_iterations``. Without a
+        ``factorization``, factorizing it instead after ``krylov_max_iterations``. Without a
         factorization "reuse" and "krylov" solve directly. ``prepare_reuse=True`` also
         stores, with a new factorization, the induced velocity at the force points per unit
         circulation (3 Np^2 numbers, about twice the cost of the system matrix); reuse
@@ -642,8 +646,8 @@ class VortexLattice:
         check_angle(alpha)
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
-        if int(krylov_iterations) != krylov_iterations or krylov_iterations < 1:
-            raise ValueError(f"krylov_iterations must be a positive integer, got {krylov_iterations!r}")
+        if int(krylov_max_iterations) != krylov_max_iterations or krylov_max_iterations < 1:
+            raise ValueError(f"krylov_max_iterations must be a positive integer, got {krylov_max_iterations!r}")
         if factorization is None or (method == "krylov" and self.relaxed):
             method = "direct"
         g = self.grid(positions)
@@ -658,7 +662,7 @@ class VortexLattice:
         if method == "krylov":
             a = self._ring_influence(geo)
             rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                        KRYLOV_RTOL, int(krylov_iterations))
+                                                        KRYLOV_RTOL, int(krylov_max_iterations))
             if not converged:     # too far from the preconditioner's geometry: factorize here
                 factorization, rings = self._factorize(geo, prepare_reuse, matrix=a), None
                 method = "direct"
