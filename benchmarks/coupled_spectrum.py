@@ -1,7 +1,7 @@
 """Largest eigenvalues of the linearized coupled map at a converged state, and where their
 modes live.
 
-    python benchmarks/coupled_spectrum.py [--case sail] [--mesh 24x24] [-k 6] [--fmu-dir DIR]
+    python benchmarks/coupled_spectrum.py [--case sail] [--mesh 24x24] [-k 6] [--bending] [--fmu-dir DIR]
 
 The implicit phase iterates the map G: dp -> dp_aero(x_eq(dp)): the structure in
 equilibrium with the pressures dp, then the lattice on that shape. Its Jacobian at the
@@ -14,7 +14,8 @@ outside the unit circle, the more iterations it takes.
 
 The same spectrum with the taut (isotropic) material tangent in place of the wrinkled one,
 at the same state and stresses, shows how much of it comes from the wrinkle model: a
-wrinkled point has no stiffness across its wrinkles.
+wrinkled point has no stiffness across its wrinkles. ``--bending`` gives the membrane its
+film's bending stiffness (memwing.bending), which resists bending across the wrinkles.
 """
 
 import argparse
@@ -83,10 +84,11 @@ def main():
     ap.add_argument("--case", default="sail")
     ap.add_argument("--mesh", type=parse_mesh, default=(24, 24))
     ap.add_argument("-k", type=int, default=6, help="eigenvalues to find")
+    ap.add_argument("--bending", action="store_true", help="the film's bending stiffness on")
     ap.add_argument("--fmu-dir", default="fmu-build")
     args = ap.parse_args()
     nc, ns = args.mesh
-    case = cases.get(args.case, nc=nc, ns=ns)
+    case = cases.get(args.case, nc=nc, ns=ns, bending=args.bending or None)
     with threadpool_limits(1, "blas"):
         t0 = time.perf_counter()
         x, dp = converged_state(case, args.fmu_dir)

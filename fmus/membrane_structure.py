@@ -37,6 +37,10 @@ class MembraneStructure(BufferedSlave):
                       "persistent isotropic prestrain eps0 of the membrane (Pi2 = eps0 E d / (q b), "
                       "Eq. 11): in the material's strain throughout, prestress E eps0 / (1 - nu); "
                       "when > 0 the artificial prestrain is not used", **par)
+        self.add_real("bending_stiffness", None, getattr(case, "bending_stiffness", 0.0), "N.m",
+                      "bending stiffness D of the film, a plate term on the deflection of the flat "
+                      "membrane (E d^3 / (12 (1 - nu^2)) for the film itself); 0 = the pure membrane "
+                      "of tension-field theory", **par)
         self.add_real("relaxation", None, 1.0, "1",
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
@@ -76,7 +80,7 @@ class MembraneStructure(BufferedSlave):
         self.model = self.case(E=self.value("E"), nu=self.value("nu"),
                                thickness=self.value("thickness"),
                                prestrain=self.value("prestrain")).membrane(
-            pretension=self.value("pretension"))
+            pretension=self.value("pretension"), bending=self.value("bending_stiffness"))
         start = np.stack([self.value(f"u_start_{axis}") for axis in "xyz"], axis=1)
         if start.any():
             self.model.start_from(start)

@@ -177,6 +177,7 @@ class Result:
             "solve_split_s": self.solve_split_s,
             "V_final": c.V_final, "q": c.q, "S_ref": c.S_ref, "c_ref": c.c_ref, "span": c.span,
             "E": c.E, "thickness": c.thickness, "rho": c.rho, "pretension": c.pretension,
+            "bending_stiffness": c.bending_stiffness,
             "boundary_conditions": c.notes, "supports": c.constraints, "rollbacks": self.rollbacks,
             "notes": self.notes, "max_camber_z_over_c": float(np.abs(self.displacement[:, 2]).max() / c.c_ref),
         }

@@ -94,7 +94,8 @@ def solver_options(args) -> dict:
 def case_overrides(args) -> dict:
     """Case-file keys set by options (--set last, so it wins)."""
     return {"flow.Pi1": args.Pi1, "flow.alpha_deg": args.alpha, "material.nu": args.nu,
-            "material.Pi2": args.Pi2, "planform.aspect_ratio": args.aspect_ratio, **dict(args.overrides)}
+            "material.Pi2": args.Pi2, "material.bending": args.bending or None,
+            "planform.aspect_ratio": args.aspect_ratio, **dict(args.overrides)}
 
 
 def coupled(case, options, args, label):
@@ -259,6 +260,8 @@ def add_case_options(p, square_note: bool = True) -> None:
     p.add_argument("--Pi1", type=float, help="aeroelastic parameter (E d / (q b))^(1/3), dimensionless"
                    + (" (square: one value instead of the sweep 5, 10, 20, 40)" if square_note else ""))
     p.add_argument("--Pi2", type=float, help="pretension parameter eps0 E d / (q b) (Eq. 11), dimensionless")
+    p.add_argument("--bending", action="store_true", help="give the membrane its film's bending stiffness "
+                   "E d^3 / (12 (1 - nu^2)) (not in the paper; see docs/usage.md)")
     p.add_argument("--alpha", type=float, help="angle of attack, degrees")
     p.add_argument("--nu", type=float, help="Poisson's ratio, dimensionless")
     p.add_argument("--aspect-ratio", type=float, help="a rectangle's or an ellipse's aspect ratio"

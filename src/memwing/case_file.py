@@ -47,7 +47,8 @@ SCHEMA = {
     "mesh": {"nc": (int, REQUIRED), "ns": (int, REQUIRED), "chordwise": (str, "uniform"),
              "spanwise": (str, "uniform")},
     "material": {"E": (float, REQUIRED), "nu": (float, REQUIRED), "thickness": (float, REQUIRED),
-                 "prestrain": (float, 0.0), "pretension": (float, None), "Pi2": (float, None)},
+                 "prestrain": (float, 0.0), "pretension": (float, None), "Pi2": (float, None),
+                 "bending": (bool, False)},
     "flow": {"alpha_deg": (float, REQUIRED), "V_inf": (float, None), "Pi1": (float, None),
              "rho": (float, 1.225)},
     "reference": {"S_ref": (float, None), "c_ref": (float, None), "b": (float, None),
@@ -216,7 +217,8 @@ def case_arguments(spec: dict) -> tuple[dict, dict]:
                 analysis=top["analysis"], S_ref=reference.get("S_ref", S_ref),
                 c_ref=reference.get("c_ref", c_ref), span=reference.get("b", b),
                 alpha=math.radians(flow["alpha_deg"]), rho=flow["rho"], nu=material["nu"],
-                E=material["E"], thickness=material["thickness"], prestrain=material["prestrain"])
+                E=material["E"], thickness=material["thickness"], prestrain=material["prestrain"],
+                bending=material["bending"])
     for key in ("S_ref", "c_ref", "b"):
         _positive(f"{key!r} in [reference]", reference.get(key, 1.0))
     _positive("'E' in [material]", args["E"])

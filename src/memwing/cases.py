@@ -18,6 +18,7 @@ import numpy as np
 
 from . import case_file
 from . import mesh as meshes
+from .bending import film_stiffness
 from .membrane import Membrane
 from .nondim import dynamic_pressure, pi2
 from .wrinkle import check_material
@@ -47,6 +48,7 @@ class Case:
     analysis: str = "aeroelastic"  # or "uniform-pressure" (p = q on every panel), "rigid"
     prestrain: float = 0.0       # artificial prestrain of the first iteration (Sec. III.A); 0 = sized to the load
     pretension: float = 0.0      # persistent isotropic prestrain eps0 (Pi2 = eps0 E d / (q b), Eq. 11)
+    bending: bool = False        # the film's bending stiffness (memwing.bending; not in the paper)
     moment_point: tuple | None = None   # m; None: the lattice's default (the root leading edge)
     notes: str = ""
 
@@ -58,6 +60,8 @@ class Case:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
         if not math.isfinite(self.alpha) or abs(self.alpha) >= math.pi / 2:
             raise ValueError(f"alpha must be finite and below 90 degrees, got {math.degrees(self.alpha)!r} deg")
+        if not isinstance(self.bending, (bool, np.bool_)):
+            raise ValueError(f"bending must be true or false, got {self.bending!r}")
         for name in ("prestrain", "pretension"):
             value = getattr(self, name)
             if value < 0 or not math.isfinite(value):
@@ -92,6 +96,11 @@ class Case:
         return pi2(self.pretension, self.E, self.thickness, self.q, self.span)
 
     @property
+    def bending_stiffness(self) -> float:
+        """The film's D = E d^3 / (12 (1 - nu^2)) with ``bending``, else 0 (N m)."""
+        return film_stiffness(self.E, self.nu, self.thickness) if self.bending else 0.0
+
+    @property
     def aero(self) -> str:
         """The aerodynamic FMU of this analysis."""
         return "UniformPressure" if self.analysis == "uniform-pressure" else "VortexLattice"
@@ -119,6 +128,7 @@ class Case:
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""
         options.setdefault("pretension", self.pretension)
+        options.setdefault("bending", self.bending_stiffness)
         return Membrane(self.mesh, self.E, self.nu, self.thickness, self.constraints,
                         span=self.span, **options)
 
@@ -142,7 +152,8 @@ def fmu_parameters(case: Case, model: str) -> dict:
     third-party aero model is treated as VortexLattice is)."""
     if model == "MembraneStructure":
         return {"E": case.E, "nu": case.nu, "thickness": case.thickness,
-                "prestrain": case.prestrain, "pretension": case.pretension}
+                "prestrain": case.prestrain, "pretension": case.pretension,
+                "bending_stiffness": case.bending_stiffness}
     if model == "UniformPressure":
         return {"p": case.q, "V_ref": case.V_final}
     return {"alpha": case.alpha, "rho": case.rho, "S_ref": case.S_ref, "c_ref": case.c_ref}
@@ -155,7 +166,7 @@ SHORT_KEYS = {"nc": "mesh.nc", "ns": "mesh.ns", "chordwise": "mesh.chordwise",
               "alpha_deg": "flow.alpha_deg", "rho": "flow.rho", "nu": "material.nu",
               "E": "material.E", "thickness": "material.thickness",
               "prestrain": "material.prestrain", "pretension": "material.pretension",
-              "Pi2": "material.Pi2", "aspect_ratio": "planform.aspect_ratio"}
+              "Pi2": "material.Pi2", "bending": "material.bending", "aspect_ratio": "planform.aspect_ratio"}
 
 
 def get(name: str, **parameters) -> Case:

@@ -15,6 +15,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import wrinkle
+from .bending import bending_matrix
 from .element import (H_GAUSS, deformation_gradient, element_geometry, green_strain, internal_force, pressure_load,
                       pressure_stiffness, tangent_stiffness)
 from .mesh import Mesh, fold_defect, panel_normals
@@ -115,6 +116,10 @@ class Membrane:
     membrane carries the isotropic prestress E eps0 / (1 - nu). It is unrelated to the
     artificial ``prestrain`` of the first iteration (:meth:`first_prestrain`), which it makes
     unnecessary. 0 (default) is the unstressed membrane.
+    ``bending`` is the film's bending stiffness D >= 0 (N m; :func:`memwing.bending.film_stiffness`
+    gives E d^3 / (12 (1 - nu^2))): a plate term on the deflection of a flat membrane
+    (:mod:`memwing.bending`), constant in the displacements, in the tangent and the internal
+    force. 0 (default) is the paper's pure membrane.
     """
 
     mesh: Mesh
@@ -128,6 +133,7 @@ class Membrane:
     load_stiffness: bool = True
     tangent_reuse: float = 0.0
     pretension: float = 0.0
+    bending: float = 0.0
 
     def __post_init__(self):
         wrinkle.check_material(self.E, self.nu)
@@ -135,6 +141,8 @@ class Membrane:
         self.pretension = check_pretension(self.pretension)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
             raise ValueError(f"thickness must be positive and finite, got {self.thickness!r}")
+        if not np.isfinite(self.bending) or self.bending < 0:
+            raise ValueError(f"bending stiffness must be finite and >= 0, got {self.bending!r}")
         quads = self.mesh.quads
         self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
         if self.span is None:
@@ -171,10 +179,15 @@ class Membrane:
         nodes take their representative's value, so the state is one the iteration can reach."""
         u = np.asarray(u, dtype=float)
         self.u = u                                   # checks shape and finiteness
+        self.u = self.expand(self.free_values(u))
+
+    def free_values(self, u: np.ndarray) -> np.ndarray:
+        """The free-DOF vector of nodal values u (n_nodes, 3): each equation takes its
+        representative node's value; constrained components are dropped."""
         own = (self.dof_eq >= 0) & (self.mesh.representative == np.arange(self.mesh.n_nodes))[:, None]
         free = np.zeros(self.n_eq)
         free[self.dof_eq[own]] = u[own]
-        self.u = self.expand(free)
+        return free
 
     # -- DOF numbering and sparse pattern ---------------------------------------------
     def _number_equations(self, quads):
@@ -243,8 +256,12 @@ class Membrane:
         cols = np.broadcast_to(nodal[:, None, :, None, :], shape).ravel()
         keep = (rows >= 0) & (cols >= 0)
         self._k_keep = np.flatnonzero(keep)
-        key = cols[keep] * self.n_eq + rows[keep]
-        unique, self._k_slot = np.unique(key, return_inverse=True)
+        self._bending_matrix = self._bending_on_equations(dof_eq)
+        b = self._bending_matrix.tocoo()
+        key = np.concatenate([cols[keep] * self.n_eq + rows[keep], b.col * self.n_eq + b.row])
+        unique, slot = np.unique(key, return_inverse=True)
+        self._k_slot = slot[:keep.sum()]
+        self._bending_data = np.bincount(slot[keep.sum():], weights=b.data, minlength=len(unique)) if b.nnz else None
         self._k_indices = (unique % self.n_eq).astype(np.int32)
         self._k_indptr = np.concatenate(
             [[0], np.cumsum(np.bincount(unique // self.n_eq, minlength=self.n_eq))]).astype(np.int32)
@@ -253,11 +270,25 @@ class Membrane:
         self._f_keep = np.flatnonzero(nodal.ravel() >= 0)
         self._f_slot = nodal.ravel()[self._f_keep]
 
+    def _bending_on_equations(self, dof_eq) -> sp.csr_matrix:
+        """The bending stiffness on the free DOFs, S^T K_w S with w = S U the deflections
+        along the reference normal (coincident nodes share their equations); empty
+        without bending."""
+        if not self.bending:
+            return sp.csr_matrix((self.n_eq, self.n_eq))
+        K_w, normal = bending_matrix(self.mesh.nodes, self.mesh.quads, self.bending, self.nu)
+        node, comp = np.nonzero(dof_eq >= 0)
+        S = sp.csr_matrix((normal[comp], (node, dof_eq[node, comp])), shape=(self.mesh.n_nodes, self.n_eq))
+        S.eliminate_zeros()
+        return (S.T @ K_w @ S).tocsr()
+
     def assemble_matrix(self, Ke: np.ndarray) -> sp.csc_matrix:
         """Direct-stiffness assembly of element matrices in node blocks (ne, 4, 4, 3, 3)
-        on the free DOFs."""
+        on the free DOFs, plus the constant bending stiffness if there is one."""
         data = np.bincount(self._k_slot, weights=Ke.reshape(-1)[self._k_keep],
                            minlength=len(self._k_indices))
+        if self._bending_data is not None:
+            data += self._bending_data
         return sp.csc_matrix((data, self._k_indices, self._k_indptr), shape=(self.n_eq, self.n_eq))
 
     def assemble_vector(self, Fe: np.ndarray) -> np.ndarray:
@@ -312,15 +343,23 @@ class Membrane:
         return state
 
     def internal_force(self, u=None) -> np.ndarray:
-        """Assembled internal force F on the free DOFs at displacement u (Eq. A2c)."""
+        """Assembled internal force F on the free DOFs at displacement u (Eq. A2c), the
+        bending's K_b U included."""
         _, F, _, resp = self._material_state(u)
-        return self.assemble_vector(internal_force(F, resp.stress, self.geometry))
+        return self.assemble_vector(internal_force(F, resp.stress, self.geometry)) + self._bending_force(u)
+
+    def _bending_force(self, u=None):
+        """K_b U at displacement u; 0 without bending."""
+        if self._bending_data is None:
+            return 0.0
+        return self._bending_matrix @ self.free_values(self.u if u is None else u)
 
     def out_of_balance(self, dp, u=None) -> np.ndarray:
         """R - F on the free DOFs at displacement u, the right-hand side of Eq. (6)."""
         x, F, _, resp = self._material_state(u)
         dp = self._check_pressure(dp)
-        return self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
+        return (self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
+                - self._bending_force(u))
 
     def load(self, dp, u=None) -> np.ndarray:
         """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
