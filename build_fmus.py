@@ -50,19 +50,19 @@ def parse_mesh(text: str) -> tuple[int, int]:
 
 
 def parse_override(text: str) -> tuple[str, object]:
-    """KEY=VALUE of --set: a case-file key (``flow.alpha_deg``) or a short name (``alpha_deg``,
-    memwing.cases.SHORT_KEYS), the value as JSON (``3``, ``0.5``, ``"cosine"``) or text."""
-    from memwing.cases import SHORT_KEYS
+    """KEY=VALUE of --set: a case-file key (``flow.alpha_deg``, ``analysis``) or a short name
+    (``alpha_deg``, memwing.cases.SHORT_KEYS), the value as JSON (``3``, ``0.5``, ``"cosine"``)
+    or text."""
+    from memwing.cases import case_file_key
 
     key, sep, value = text.partition("=")
     key = key.strip()
     if not sep or not all(part.isidentifier() for part in key.split(".")):
         raise argparse.ArgumentTypeError(f"override must look like KEY=VALUE, got {text!r}")
-    if "." not in key:
-        if key not in SHORT_KEYS:
-            raise argparse.ArgumentTypeError(f"unknown parameter {key!r}: give a case-file key "
-                                             f"(TABLE.KEY) or one of {', '.join(sorted(SHORT_KEYS))}")
-        key = SHORT_KEYS[key]
+    try:
+        key = case_file_key(key)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:

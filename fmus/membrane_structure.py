@@ -86,6 +86,7 @@ class MembraneStructure(BufferedSlave):
             self.model.start_from(start)
             for c, axis in enumerate("xyz"):
                 self.put(axis, self.model.positions[:, c])
+        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
 
     def step(self, current_time, step_size):
         dp = self.value("dp")

@@ -330,6 +330,7 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
     t0 = time.perf_counter()
     if aero is not None and case.analysis == "uniform-pressure":
         raise ValueError("a uniform-pressure analysis has no aero model to swap")
+    case.check_structure()
     paths = build_or_reuse(case, fmu_dir)
     aero_path = Path(aero) if aero is not None else paths[case.aero]
     if not aero_path.is_file():

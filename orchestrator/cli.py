@@ -394,8 +394,7 @@ def main(argv=None) -> int:
                                  f"of memory; {have / 2**30:.3g} GiB are available")
         case, solver = api.resolve_case(args.case, args.mesh, case_overrides(args))
         options = api.resolve_options(solver, **options_given)
-        if case.analysis != "rigid":
-            case.membrane()             # the supports and the lattice, checked before any build
+        case.check_structure()          # before any build
         api.check_sequence(args.sequence, args.aero)
         if args.aero is not None and not args.aero.is_file():
             raise ValueError(f"--aero {args.aero}: no such FMU file")

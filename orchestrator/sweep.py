@@ -153,18 +153,14 @@ def numbers(flag: str):
 
 
 def parse_set(text: str) -> tuple[str, list]:
-    """KEY=V1,V2,... of ``memwing sweep --set``: a dotted case-file key or a short name
-    (memwing.cases.SHORT_KEYS), and its values (parse_values)."""
+    """KEY=V1,V2,... of ``memwing sweep --set``: a case-file key or a short name
+    (memwing.cases.case_file_key), and its values (parse_values)."""
     key, sep, values = text.partition("=")
     key = key.strip()
     if not sep or not key or not all(part.isidentifier() for part in key.split(".")):
         raise argparse.ArgumentTypeError(f"--set must look like KEY=V1,V2,..., got {text!r}")
-    if "." not in key:
-        if key not in cases.SHORT_KEYS:
-            raise argparse.ArgumentTypeError(f"unknown parameter {key!r}: give a case-file key "
-                                             f"(TABLE.KEY) or one of {', '.join(sorted(cases.SHORT_KEYS))}")
-        key = cases.SHORT_KEYS[key]
     try:
+        key = cases.case_file_key(key)
         return key, parse_values(values, numeric=False)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"--set {key}: {exc}") from None
@@ -503,8 +499,8 @@ class Study:
                 p.case, solver = api.resolve_case(case_arg, mesh, {**fixed, **overrides})
                 p.options = api.resolve_options(solver, **options_given)
                 geometry = hashlib.sha256(json.dumps(p.case.geometry(), sort_keys=True).encode()).digest()
-                if p.case.analysis != "rigid" and geometry not in checked:
-                    p.case.membrane()          # the supports and the lattice, once per geometry
+                if geometry not in checked:
+                    p.case.check_structure()   # once per geometry
                     checked.add(geometry)
             except (ValueError, TypeError, OSError) as exc:
                 p.case, p.options, p.error = None, None, error_text(exc)

@@ -222,3 +222,33 @@ def test_ar6_rectangle_clamped_all_round(tmp_path):
     # clamped all round: the membrane bulges up under the suction and lifts more than the flat plate
     flat = memwing.run(replace(wing, name="ar6-rigid", analysis="rigid"), fmu_dir=tmp_path)
     assert from_file.CL > flat.CL > 0
+
+
+def test_keys_for_overrides():
+    assert cases.case_file_key("alpha_deg") == "flow.alpha_deg"
+    assert cases.case_file_key("analysis") == "analysis"          # top-level keys as they are
+    assert cases.case_file_key("material.E") == "material.E"
+    with pytest.raises(ValueError, match="unknown parameter 'foo'.*top-level key"):
+        cases.case_file_key("foo")
+
+
+def test_set_a_top_level_key_from_the_command_line(tmp_path, capsys):
+    out = tmp_path / "rigid"
+    assert cli.main(["run", "rectangular", "--mesh", "4x4", "--set", "analysis=rigid", "--out", str(out),
+                     "--fmu-dir", str(tmp_path / "fmus")]) == 0
+    assert json.loads((out / "results.json").read_text())["analysis"] == "rigid"
+
+
+def test_a_free_rotation_is_refused_before_any_build(tmp_path, capsys):
+    """Held along its leading edge only, the rectangle could turn about it: refused with the
+    hinge named, before an FMU is built (exit 2, no output folder)."""
+    file, fmus = tmp_path / "hinged.toml", tmp_path / "fmus"
+    file.write_text('name = "hinged"\n[planform]\nshape = "rectangle"\nchord = 1.0\nspan = 2.0\n'
+                    '[mesh]\nnc = 4\nns = 4\n[supports]\nleading_edge = "xyz"\n'
+                    '[material]\nE = 1e9\nnu = 0.3\nthickness = 2e-4\n[flow]\nalpha_deg = 6.0\nPi1 = 15.0\n')
+    assert cli.main(["run", str(file), "--out", str(tmp_path / "out"), "--fmu-dir", str(fmus)]) == 2
+    assert "rotation about the axis along y through (0, 0, 0) m" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not fmus.exists()
+    with pytest.raises(ValueError, match="rigid-body motion free"):
+        memwing.run(file, fmu_dir=fmus)
+    assert not fmus.exists()

@@ -443,6 +443,19 @@ def test_bad_constraints_and_inputs_are_named():
 def test_a_mechanism_is_named_before_newton_wanders_along_it():
     """Held at one corner only, the membrane can rotate freely: named at the first iteration."""
     M = mb.Membrane(mesh.rectangle(1.0, 1.0, 4, 4, y0=0.0), E, 0.3, D, {"le_root": "xyz"})
-    with pytest.raises(ValueError, match="rigid-body motion free.*rotation"):
+    with pytest.raises(ValueError, match=r"3 rigid-body motions free .*rotation about the axis along . through \(0, 0, 0\) m"):
         M.newton_iteration(100.0, prestrain=1e-3)
     assert M.iteration == 0 and not M.u.any()
+
+
+@pytest.mark.parametrize("supports, motion", [
+    ({"leading_edge": "xyz"}, r"a rigid-body motion free .*rotation about the axis along y through \(0, 1, 0\) m"),
+    ({"root": "xyz"}, r"rotation about the axis along x through \(0.5, 0, 0\) m"),
+    ({"le_root": "xyz", "te_root": "xyz"}, r"rotation about the axis along x through \(0.5, 0, 0\) m"),
+    ({"leading_edge": "xz", "te_root": "y"}, r"rotation about the axis along y through \(0, 1, 0\) m"),
+])
+def test_the_free_rigid_motion_is_named_by_its_axis(supports, motion):
+    """A hinge line is named as the axis it is, not as the centroid's largest component."""
+    M = mb.Membrane(mesh.rectangle(1.0, 2.0, 4, 4, y0=0.0), E, 0.3, D, supports)
+    with pytest.raises(ValueError, match=motion):
+        M.check_supports()

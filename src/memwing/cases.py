@@ -125,6 +125,13 @@ class Case:
         data = self.to_dict()
         return {k: data[k] for k in GEOMETRY}
 
+    def check_structure(self) -> None:
+        """ValueError if this case's membrane cannot be solved: a degenerate lattice, a
+        support set that names nothing or leaves a rigid-body motion free. Nothing to check
+        for a rigid analysis. Cheap: callers run it before any FMU is built."""
+        if self.analysis != "rigid":
+            self.membrane().check_supports()
+
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""
         options.setdefault("pretension", self.pretension)
@@ -167,6 +174,17 @@ SHORT_KEYS = {"nc": "mesh.nc", "ns": "mesh.ns", "chordwise": "mesh.chordwise",
               "E": "material.E", "thickness": "material.thickness",
               "prestrain": "material.prestrain", "pretension": "material.pretension",
               "Pi2": "material.Pi2", "bending": "material.bending", "aspect_ratio": "planform.aspect_ratio"}
+
+
+def case_file_key(name: str) -> str:
+    """The case-file key ``name`` stands for: a dotted key (TABLE.KEY) or a top-level key as
+    it is, a short name (SHORT_KEYS) as its dotted key; ValueError for anything else."""
+    if "." in name or name in case_file.SCHEMA[""]:
+        return name
+    if name not in SHORT_KEYS:
+        raise ValueError(f"unknown parameter {name!r}: give a case-file key (TABLE.KEY), a top-level key "
+                         f"({', '.join(case_file.SCHEMA[''])}) or one of {', '.join(sorted(SHORT_KEYS))}")
+    return SHORT_KEYS[name]
 
 
 def get(name: str, **parameters) -> Case:

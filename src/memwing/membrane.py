@@ -38,6 +38,24 @@ class ConvergenceError(RuntimeError):
 _COMPONENTS = {"x": 0, "y": 1, "z": 2, "1": 0, "2": 1, "3": 2}
 
 
+def _rotation(c: np.ndarray, centre: np.ndarray, extent: float) -> str:
+    """Words for the rigid motion v(x) = t + w x (x - centre), c = (t, w), w != 0 (a free
+    translation is refused earlier, by the components the supports fix)."""
+    t, w = c[:3], c[3:]
+    point = centre + np.cross(w, t) / (w @ w)       # the axis's point nearest the centre
+    point[np.abs(point) < 1e-9 * extent] = 0.0
+    return "rotation about the axis along " + _direction(w) + " through (" + \
+        ", ".join(f"{v:.3g}" for v in point + 0.0) + ") m"
+
+
+def _direction(v: np.ndarray) -> str:
+    v = v / np.linalg.norm(v)
+    k = int(np.argmax(np.abs(v)))
+    if abs(v[k]) > 1 - 1e-6:
+        return "xyz"[k]
+    return "(" + ", ".join(f"{a:.3g}" for a in v + 0.0) + ")"
+
+
 class _SymmetricOrder:
     """A symmetric permutation of a fixed CSC pattern, K[p][:, p] with p = new_to_old,
     applied to any matrix of that pattern by one gather of its values."""
@@ -228,23 +246,24 @@ class Membrane:
         self._build_pattern(eq_rep[rep], quads)
 
     def check_supports(self):
-        """ValueError naming a rigid-body motion (translation, or rotation about an axis
-        through the centroid) that the supports leave free: a mechanism the membrane's
-        stiffness cannot stop, along which Newton would wander without end. The first Newton
-        iteration calls it."""
-        X = self.mesh.nodes - self.mesh.nodes.mean(axis=0)
+        """ValueError naming a rigid-body motion (a translation, or a rotation about a named
+        axis) that the supports leave free: a mechanism the membrane's stiffness cannot stop,
+        along which Newton would wander without end. The first Newton iteration calls it;
+        callers that can, call it before anything is built."""
+        centre = self.mesh.nodes.mean(axis=0)
+        X = self.mesh.nodes - centre
         modes = np.zeros((6, self.mesh.n_nodes, 3))
         modes[[0, 1, 2], :, [0, 1, 2]] = 1.0
         for k, axis in enumerate(np.eye(3)):
             modes[3 + k] = np.cross(axis, X)
-        # the modes' components on the fixed DOFs: a mode with none there is free
+        # the modes' components on the fixed DOFs: a combination with none there is free
         _, sv, vt = np.linalg.svd(modes[:, self._fixed].T, full_matrices=True)
-        if sv.size < 6 or sv.min() <= 1e-9 * sv.max():
-            names = ("translation along x", "translation along y", "translation along z",
-                     "rotation about x", "rotation about y", "rotation about z")
-            name = names[int(np.argmax(np.abs(vt[-1])))]
-            raise ValueError(f"the supports leave a rigid-body motion free (a mechanism, mostly "
-                             f"{name} through the centroid): fix more displacement components")
+        rank = int(np.count_nonzero(sv > 1e-9 * sv.max())) if sv.size else 0
+        if rank < 6:
+            extent = float(np.ptp(self.mesh.nodes, axis=0).max())
+            free = f"{6 - rank} rigid-body motions" if rank < 5 else "a rigid-body motion"
+            raise ValueError(f"the supports leave {free} free (a mechanism; "
+                             f"{_rotation(vt[-1], centre, extent)}): fix more displacement components")
 
     def _build_pattern(self, dof_eq, quads):
         """Equation numbers (n_nodes, 3; -1 if fixed) and the fixed sparse pattern of K,

@@ -703,9 +703,9 @@ class VortexLattice:
             gamma=gamma, dp=dp, forces=forces, force_points=mid, velocity=v,
             control_points=geo.control_points, normals=geo.normals, areas=geo.areas,
             nodes=geo.grid.reshape(-1, 3).copy(), nc=self.nc, ns=self.ns,
-            CL=lift_far / (q * S_ref), CDi=drag_far / (q * S_ref),
-            CL_near=lift / (q * S_ref), CD_near=drag / (q * S_ref),
-            CM_le=moment / (q * S_ref * c_ref), lift=lift, drag=drag,
+            CL=lift_far / (q * S_ref) + 0.0, CDi=drag_far / (q * S_ref) + 0.0,   # + 0.0: no -0.0 at alpha 0
+            CL_near=lift / (q * S_ref) + 0.0, CD_near=drag / (q * S_ref) + 0.0,
+            CM_le=moment / (q * S_ref * c_ref) + 0.0, lift=lift, drag=drag,
             V_inf=V_inf, alpha=float(alpha), rho=rho, q=q,
             S_ref=float(S_ref), c_ref=float(c_ref), moment_point=moment_point, wake=wake,
             wake_residual=factorization.wake_residual if relaxed else None,
