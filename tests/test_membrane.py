@@ -459,3 +459,19 @@ def test_the_free_rigid_motion_is_named_by_its_axis(supports, motion):
     M = mb.Membrane(mesh.rectangle(1.0, 2.0, 4, 4, y0=0.0), E, 0.3, D, supports)
     with pytest.raises(ValueError, match=motion):
         M.check_supports()
+
+
+def test_a_crushed_sliver_is_explained():
+    """A stuck Newton iteration that would fold a wrinkled sliver says why (a spacing
+    clustered at a free edge makes such slivers); a taut or a stocky panel gets no note."""
+    m = mesh.rectangle(1.0, 1.0, 8, 3, chordwise="cosine", y0=0.0)     # edge panels 0.038 by 0.33
+    M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
+    u = np.zeros((m.n_nodes, 3))
+    u[:, 1] = 0.05 * m.nodes[:, 1]             # stretched along y
+    u[:, 0] = -0.05 * m.nodes[:, 0]            # and contracted across: wrinkled
+    M.u = u
+    assert (M.gauss_state().state == wrinkle.WRINKLED).all()
+    assert "times longer than wide and 9 of its 9 Gauss points are wrinkled" in M._sliver_note(0, 1)
+    assert M._sliver_note(4, 1) == ""          # the middle panel is not a sliver
+    M.u = np.stack([0.05 * m.nodes[:, 0], 0.05 * m.nodes[:, 1], 0 * m.nodes[:, 0]], axis=1)
+    assert M._sliver_note(0, 1) == ""          # taut

@@ -18,7 +18,7 @@ from . import wrinkle
 from .bending import bending_matrix
 from .element import (H_GAUSS, deformation_gradient, element_geometry, green_strain, internal_force, pressure_load,
                       pressure_stiffness, tangent_stiffness)
-from .mesh import Mesh, fold_defect, panel_normals
+from .mesh import Mesh, fold_defect, folded_panel, panel_normals
 
 PRESTRAIN_SCALE = 0.05
 MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton step may make
@@ -531,9 +531,26 @@ class Membrane:
 
     def _describe_stuck(self, dU) -> str:
         trial = self.mesh.grid(self.positions + MIN_STEP_LENGTH * dU)
-        why = fold_defect(trial) or f"element normals turn by more than {MAX_ROTATION:g} rad"
+        found = folded_panel(trial)
+        why = f"element normals turn by more than {MAX_ROTATION:g} rad" if found is None else \
+            found[0] + self._sliver_note(*found[1])
         return (f"Newton iteration {self.iteration + 1}: no step along the increment, down to "
                 f"{MIN_STEP_LENGTH:.2g} of it and damped, keeps the membrane whole ({why})")
+
+    def _sliver_note(self, i: int, j: int) -> str:
+        """Why panel (i, j) may fold: it is a sliver of material without stiffness across its
+        wrinkles (tension-field theory), which nothing stops from being crushed; '' otherwise."""
+        corners = self.mesh.grid()[[j, j, j + 1, j + 1], [i, i + 1, i + 1, i]]
+        edges = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
+        area = 0.5 * np.linalg.norm(np.cross(corners[2] - corners[0], corners[3] - corners[1]))
+        aspect = edges.max() ** 2 / area
+        state = self._material_state()[3].state[j * self.mesh.nc + i]
+        loose = int(np.count_nonzero(state != wrinkle.TAUT))
+        if aspect < 4 or not loose:
+            return ""
+        return (f"; that panel is {aspect:.0f} times longer than wide and {loose} of its {state.size} Gauss "
+                "points are wrinkled or slack, without stiffness across the wrinkles, so nothing keeps "
+                "the sliver from being crushed: a spacing less clustered there (at a free edge) avoids it")
 
     def scaled_prestrain(self, dp, scale: float = PRESTRAIN_SCALE) -> float:
         """An artificial prestrain sized to the load: scale * (mean|dp| b / (E d))^(2/3).

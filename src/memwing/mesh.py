@@ -116,6 +116,12 @@ def fold_defect(grid: np.ndarray, n: np.ndarray | None = None) -> str | None:
     (i, j): a panel without area, one folded or self-intersecting (a corner turning against
     its normal), or normals flipped between neighbours; None if there is nothing.
     ``n``: the grid's :func:`panel_normals`, if they are at hand."""
+    found = folded_panel(grid, n)
+    return None if found is None else found[0]
+
+
+def folded_panel(grid: np.ndarray, n: np.ndarray | None = None) -> tuple[str, tuple[int, int]] | None:
+    """:func:`fold_defect`'s message and the first panel (i, j) it names; None if none."""
     n = panel_normals(grid) if n is None else n
     area = 0.5 * np.linalg.norm(n, axis=-1)
     extent = np.ptp(grid.reshape(-1, 3), axis=0).max()
@@ -123,19 +129,19 @@ def fold_defect(grid: np.ndarray, n: np.ndarray | None = None) -> str | None:
     bad = np.argwhere(area <= tol)
     if bad.size:
         j, i = bad[0]
-        return f"{len(bad)} panel(s) with zero area, first (i, j) = ({i}, {j})"
+        return f"{len(bad)} panel(s) with zero area, first (i, j) = ({i}, {j})", (int(i), int(j))
     here = np.stack([grid[:-1, :-1], grid[:-1, 1:], grid[1:, 1:], grid[1:, :-1]])   # h1..h4
     nxt, prev = np.roll(here, -1, axis=0), np.roll(here, 1, axis=0)
     signed = 0.5 * np.einsum("c...k,...k->c...", np.cross(nxt - here, prev - here), n) / (2 * area)
     bad = np.argwhere((signed < -tol).any(axis=0))
     if bad.size:
         j, i = bad[0]
-        return f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})"
+        return f"{len(bad)} folded or self-intersecting panel(s), first (i, j) = ({i}, {j})", (int(i), int(j))
     for bad in (np.argwhere(np.einsum("...k,...k->...", n[1:], n[:-1]) < 0),
                 np.argwhere(np.einsum("...k,...k->...", n[:, 1:], n[:, :-1]) < 0)):
         if bad.size:
             j, i = bad[0]
-            return f"panel normals flip between neighbours (folded lattice) at panel (i, j) = ({i}, {j})"
+            return f"panel normals flip between neighbours (folded lattice) at panel (i, j) = ({i}, {j})", (int(i), int(j))
     return None
 
 
