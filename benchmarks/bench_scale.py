@@ -1,7 +1,7 @@
 """Whole runs at growing meshes: wall time as a whole process, its split, peak memory.
 
     python benchmarks/bench_scale.py [--case sail] [--meshes 24x24,50x50] [--repeats 3]
-        [--lattice-panels 10000] [--fmu-dir DIR]
+        [--lattice-panels 10000] [--fmu-dir DIR] [--options=--bending]
 
 For each mesh it runs ``memwing run CASE --mesh M`` as a separate process (once first to
 build the FMUs, then ``--repeats`` times) and prints: elements, the whole-process wall time
@@ -13,7 +13,7 @@ process, best of 5), so figures from a drifting machine can be compared by their
 against a bare LU + solve of a dense matrix of the same size, in the same process, and a
 solve of the cambered rectangle by GMRES preconditioned by the flat one's LU (what each
 implicit iteration of a coupled run does), with its iterations and its difference from the
-direct solve.
+direct solve. ``--options`` adds options to every run (e.g. ``--options=--bending``).
 """
 
 from __future__ import annotations
@@ -42,10 +42,10 @@ def yardstick() -> float:
     return best
 
 
-def whole_run(case, mesh, out, fmu_dir):
+def whole_run(case, mesh, out, fmu_dir, options=()):
     """Wall time (s), peak RSS (bytes) and results.json of one `memwing run` process."""
     cmd = [sys.executable, "-c", "import sys; from orchestrator.interrupt import main; sys.exit(main())",
-           "run", case, "--mesh", mesh, "--out", str(out), "--fmu-dir", str(fmu_dir)]
+           "run", case, "--mesh", mesh, "--out", str(out), "--fmu-dir", str(fmu_dir), *options]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -92,7 +92,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--lattice-panels", type=int, default=0)
     ap.add_argument("--fmu-dir", type=Path, default=None)
+    ap.add_argument("--options", default="", help="more options of every run, e.g. --options=--bending")
     args = ap.parse_args(argv)
+    options = args.options.split()
     fmu_dir = args.fmu_dir or Path(tempfile.mkdtemp(prefix="memwing-scale-"))
     print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")
     header = ("mesh", "elements", "wall median [s]", "range", "build+load", "solve", "aero", "structure",
@@ -101,8 +103,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="memwing-scale-out-") as tmp:
         for mesh in args.meshes.split(","):
             out = Path(tmp) / mesh
-            whole_run(args.case, mesh, out, fmu_dir)            # builds the FMUs
-            runs = [whole_run(args.case, mesh, out, fmu_dir) for _ in range(args.repeats)]
+            whole_run(args.case, mesh, out, fmu_dir, options)            # builds the FMUs
+            runs = [whole_run(args.case, mesh, out, fmu_dir, options) for _ in range(args.repeats)]
             walls = [r[0] for r in runs]
             wall, rss, data = sorted(runs, key=lambda r: r[0])[len(runs) // 2]
             t, s = data["time_split_s"], data["solve_split_s"]
