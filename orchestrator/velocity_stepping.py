@@ -445,6 +445,20 @@ class VelocityStepping:
             ex.free(best)
 
 
+def _slack_note(rows) -> str:
+    """A failed run's last good state, if a tenth or more of its Gauss points were slack:
+    material that carries no load (far from the supports, or between free edges)."""
+    done = [r for r in rows if not r["event"] and r["n_taut"] + r["n_wrinkled"] + r["n_slack"]]
+    if not done:
+        return ""
+    last = done[-1]
+    total = last["n_taut"] + last["n_wrinkled"] + last["n_slack"]
+    if last["n_slack"] < 0.1 * total:
+        return ""
+    return (f" (at the last good state {last['n_slack']} of {total} Gauss points were slack: material "
+            "that carries no load there, e.g. far from the supports or between free edges)")
+
+
 def _no_equilibrium(result: StructureStep) -> str:
     return (f"the structure has no equilibrium with these pressures: its Newton iteration "
             f"converged while holding {result.n_held} loaded equations (nodes surrounded by slack "
@@ -511,7 +525,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
         if converged and defect:
             raise CouplingError(f"no physical equilibrium found: the coupled iteration converged, but {defect}")
     except CouplingError as exc:
-        raise CouplingError(str(exc), recorder.rows) from exc
+        raise CouplingError(str(exc) + _slack_note(recorder.rows), recorder.rows) from exc
     finally:
         exchange.free(start)
     return CouplingResult(converged, exchange.x, dp, loop.coefficients, recorder.rows, steps, iterations,

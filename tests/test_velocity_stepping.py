@@ -10,6 +10,7 @@ from memwing import cases, membrane, vortex_lattice
 from orchestrator import cli
 from orchestrator.api import open_fmu
 from orchestrator.fmu import build_or_reuse, load
+from orchestrator import velocity_stepping as vs
 from orchestrator.velocity_stepping import CouplingError, Settings, check_grids, newton_error, run
 
 
@@ -342,3 +343,11 @@ def test_no_load_is_its_own_equilibrium(fmu_root):
     r = memwing.run("rectangular", mesh=(4, 4), overrides={"flow.alpha_deg": 0.0}, fmu_dir=fmu_root)
     assert r.converged and r.CL == 0.0 and not r.displacement.any()
     assert r.n_implicit_iterations <= 2
+
+
+def test_a_failed_run_says_how_much_was_slack():
+    row = lambda taut, wrinkled, slack, event=None: dict(n_taut=taut, n_wrinkled=wrinkled, n_slack=slack, event=event)  # noqa: E731
+    assert vs._slack_note([row(90, 5, 5)]) == ""
+    note = vs._slack_note([row(50, 20, 30), row(0, 0, 0, event="rollback: ...")])
+    assert "30 of 100 Gauss points were slack" in note
+    assert vs._slack_note([]) == ""
