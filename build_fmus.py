@@ -19,6 +19,7 @@ and ``relaxation``. See docs/fmus.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 import shutil
@@ -26,6 +27,7 @@ import sys
 import tempfile
 import zipfile
 from pathlib import Path
+from xml.etree import ElementTree
 from xml.sax.saxutils import quoteattr
 
 from fmus.memwing_fmi import CASE_FILE, LIB_DIR   # where the slaves look for them
@@ -96,10 +98,31 @@ def build(case, out: Path | str | None = None, models=tuple(SLAVES)) -> dict[str
 
 def _build_fmu(script: Path, dest: Path, project_files: list[Path]) -> Path:
     """One FMU of the slave ``script`` with memwing's project files; with FMU state."""
+    from unittest import mock
+
+    import pythonfmu.builder
     from pythonfmu import FmuBuilder
 
-    return Path(FmuBuilder.build_FMU(script, dest=dest, project_files=project_files,
-                                     canGetAndSetFMUstate=True, canSerializeFMUstate=True))
+    # pythonfmu pretty-prints modelDescription.xml through xml.dom.minidom, 8 of the 13.6 s
+    # that the three FMUs of a 50x50 lattice took to build (90,000 elements); ElementTree's
+    # indent writes the same document in a fraction of that.
+    fast = mock.patch.object(pythonfmu.builder, "parseString", _PrettyXml) \
+        if hasattr(pythonfmu.builder, "parseString") else contextlib.nullcontext()
+    with fast:
+        return Path(FmuBuilder.build_FMU(script, dest=dest, project_files=project_files,
+                                         canGetAndSetFMUstate=True, canSerializeFMUstate=True))
+
+
+class _PrettyXml:
+    """``minidom.parseString(data)`` as far as pythonfmu uses it: ``toprettyxml(encoding)``."""
+
+    def __init__(self, data: bytes):
+        self.root = ElementTree.fromstring(data)
+
+    def toprettyxml(self, encoding: str = "UTF-8") -> bytes:
+        ElementTree.indent(self.root, space="\t")
+        declaration = f'<?xml version="1.0" encoding="{encoding}"?>\n'
+        return (declaration + ElementTree.tostring(self.root, encoding="unicode")).encode(encoding)
 
 
 def build_aero(script, case, nc: int | None = None, ns: int | None = None, out=None,
