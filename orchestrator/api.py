@@ -284,6 +284,8 @@ SEQUENCE_ABOVE = 1024     # panels: finer lattices are sequenced by default (mea
                           # sail 50 s with 8x8, 16x16 first against 69 s from rest; 48x48 231 s
                           # against 481 s, which needed a second ramp)
 SEQUENCE_COARSEST = 256   # panels: the coarsest level of an automatic sequence has at most this many
+SLOW_COUPLING = 40        # implicit iterations above which a membrane run points to --bending (the robustness
+                          # matrix: 12-33 up to 24x24, 53-115 from 32x32 on; 10-17 with bending)
 
 
 def check_sequence(sequence, aero=None, case_or_file=None) -> None:
@@ -391,6 +393,10 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
                         run_result.rollbacks, split, {"aerodynamics": t.aerodynamics, "structure": t.structure,
                                                       "exchange": t.exchange}, notes + run_result.notes, options,
                         dict(aero_parameters or {}))
+    if case.analysis == "aeroelastic" and not case.bending and result.n_implicit_iterations > SLOW_COUPLING:
+        result.notes.append(f"{result.n_implicit_iterations} implicit iterations: the pure membrane's wrinkled "
+                            "material leaves grid-scale modes to the coupling; with the film's bending stiffness "
+                            "(--bending, a change of the model: docs/usage.md) they stay at 10-20 on any mesh")
     lacking = [k for k in COEFFICIENTS if k not in result.coefficients and case.analysis != "uniform-pressure"]
     if lacking:
         result.notes.append(f"the {result.aero_model} FMU has no output {', '.join(lacking)}: "

@@ -140,3 +140,15 @@ def test_sail_with_bending_through_the_fmus(tmp_path):
     assert bent.n_implicit_iterations < plain.n_implicit_iterations
     assert bent.summary()["bending_stiffness"] > 0 and plain.summary()["bending_stiffness"] == 0
     assert abs(bent.CL - plain.CL) < 0.03
+
+
+def test_a_slow_membrane_coupling_points_to_bending(tmp_path, monkeypatch):
+    """Above SLOW_COUPLING implicit iterations a pure-membrane run says that bending would keep
+    them low (here with the threshold lowered so that the 8x8 sail, 12 iterations, is slow)."""
+    from orchestrator import api
+
+    monkeypatch.setattr(api, "SLOW_COUPLING", 5)
+    plain = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    assert any("--bending" in note for note in plain.notes)
+    bent = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path, overrides={"material.bending": True})
+    assert not any("--bending" in note for note in bent.notes)
