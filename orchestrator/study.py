@@ -22,6 +22,9 @@ from .sweep import Axis, Study
 
 KEYS = ("CL", "CDi", "CM_le")
 H_DEFINITION = "1/sqrt(nc*ns)"
+# An observed order below this is half the lowest formal one (the lattice's, about 1/ns):
+# the meshes are not in the asymptotic range and the extrapolation means little
+LOWEST_ORDER = 0.5
 
 
 def mesh_size(nc: int, ns: int) -> float:
@@ -77,6 +80,9 @@ def analyse(rows: list[dict]) -> dict:
         if e.oscillatory:
             notes.append(f"{key}: the differences change sign (oscillatory convergence): its order and "
                          "extrapolation are unreliable")
+        elif e.order < LOWEST_ORDER:
+            notes.append(f"{key}: observed order {e.order:.2g}, far below any the method has: these meshes "
+                         "are not in the asymptotic range, its extrapolation and GCI are unreliable")
     return {"meshes": meshes, "richardson": analysis, "notes": notes}
 
 

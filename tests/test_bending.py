@@ -152,3 +152,12 @@ def test_a_slow_membrane_coupling_points_to_bending(tmp_path, monkeypatch):
     assert any("--bending" in note for note in plain.notes)
     bent = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path, overrides={"material.bending": True})
     assert not any("--bending" in note for note in bent.notes)
+
+
+def test_bending_takes_a_stiffness_or_is_refused():
+    m = square(3)
+    for bad in (True, "1e-3", None, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="bending stiffness must be a finite number >= 0 in N m"):
+            mb.Membrane(m, 1.0e6, 0.3, 1e-3, {"perimeter": "xyz"}, bending=bad)
+    with pytest.raises(ValueError, match="a rigid analysis has no membrane"):
+        cases.get("elliptic", bending=True)

@@ -23,3 +23,16 @@ def test_oscillatory_and_degenerate_inputs():
         richardson((0.1, 0.2, 0.4), (1.0, 1.0, 1.1))
     with pytest.raises(ValueError, match="distinct"):
         richardson((0.1, 0.1, 0.4), (1.0, 1.1, 1.2))
+
+
+def test_a_study_flags_an_order_far_below_the_methods():
+    """Three meshes outside the asymptotic range (order 0.006): the study says its
+    extrapolation means little instead of printing it bare."""
+    from orchestrator.study import analyse
+
+    rows = [{"mesh": m, "CL": 1.0 + d, "CDi": 0.1 + d, "CM_le": -0.16 + 1e-3 * k, "converged": True}
+            for k, (m, d) in enumerate([("4x4", 0.02), ("8x8", 0.01), ("16x16", 0.005)])]
+    rows[2]["CM_le"] = rows[1]["CM_le"] + 0.996 * (rows[1]["CM_le"] - rows[0]["CM_le"])
+    notes = analyse(rows)["notes"]
+    assert any(n.startswith("CM_le: observed order") and "unreliable" in n for n in notes)
+    assert not any(n.startswith("CL:") for n in notes)          # order 1: nothing to say

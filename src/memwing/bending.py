@@ -19,6 +19,13 @@ Linear w has no energy (patch test); the simply supported square plate converges
 order (the one-sided recovery along its edges), to 2 % at 64 x 64 (tests/test_bending.py).
 Supports that fix w give w = 0 and leave the slope free (simple support); free edges have
 the natural conditions.
+
+A limit of the recovery: the panel-scale checkerboard w = (-1)^(i+j) and sawtooth w = (-1)^i
+have zero element-centre gradients (or, at the nodes, zero means of them), so they get no
+bending energy (the sawtooth a hundredth of its second differences', from the edges). The
+membrane's tension and the follower-pressure stiffness are all that resist those two; the
+coupled spectra with bending (benchmarks/README.md) show no mode of theirs. A stabilized
+recovery that gives them their energy without spoiling the plate's consistency is not done.
 """
 
 from __future__ import annotations

@@ -62,6 +62,8 @@ class Case:
             raise ValueError(f"alpha must be finite and below 90 degrees, got {math.degrees(self.alpha)!r} deg")
         if not isinstance(self.bending, (bool, np.bool_)):
             raise ValueError(f"bending must be true or false, got {self.bending!r}")
+        if self.bending and self.analysis == "rigid":
+            raise ValueError("bending stiffness is the membrane's; a rigid analysis has no membrane")
         for name in ("prestrain", "pretension"):
             value = getattr(self, name)
             if value < 0 or not math.isfinite(value):

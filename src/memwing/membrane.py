@@ -159,8 +159,10 @@ class Membrane:
         self.pretension = check_pretension(self.pretension)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
             raise ValueError(f"thickness must be positive and finite, got {self.thickness!r}")
-        if not np.isfinite(self.bending) or self.bending < 0:
-            raise ValueError(f"bending stiffness must be finite and >= 0, got {self.bending!r}")
+        if isinstance(self.bending, (bool, np.bool_)) or not isinstance(self.bending, (int, float, np.floating)) \
+                or not np.isfinite(self.bending) or self.bending < 0:
+            raise ValueError(f"bending stiffness must be a finite number >= 0 in N m, got {self.bending!r} (the "
+                             "film's own is memwing.bending.film_stiffness(E, nu, thickness))")
         quads = self.mesh.quads
         self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
         if self.span is None:
