@@ -284,6 +284,9 @@ SEQUENCE_ABOVE = 1024     # panels: finer lattices are sequenced by default (mea
                           # sail 50 s with 8x8, 16x16 first against 69 s from rest; 48x48 231 s
                           # against 481 s, which needed a second ramp)
 SEQUENCE_COARSEST = 256   # panels: the coarsest level of an automatic sequence has at most this many
+SPEED_OF_SOUND_AIR = 340.3   # m/s at 15 deg C
+GAS_DENSITY = 10.0           # kg/m3: below this the fluid is taken for air (water is 1000)
+INCOMPRESSIBLE_MACH = 0.3    # where compressibility starts to matter (about 5 % in the pressures)
 SLOW_COUPLING = 40        # implicit iterations above which a membrane run points to --bending (the robustness
                           # matrix: 12-33 up to 24x24, 53-115 from 32x32 on; 10-17 with bending)
 
@@ -393,6 +396,10 @@ def run_case(case: cases.Case, options: Options, aero=None, fmu_dir=None, progre
                         run_result.rollbacks, split, {"aerodynamics": t.aerodynamics, "structure": t.structure,
                                                       "exchange": t.exchange}, notes + run_result.notes, options,
                         dict(aero_parameters or {}))
+    mach = case.V_final / SPEED_OF_SOUND_AIR
+    if case.analysis != "uniform-pressure" and case.rho < GAS_DENSITY and mach > INCOMPRESSIBLE_MACH:
+        result.notes.append(f"V_final = {case.V_final:.4g} m/s is Mach {mach:.2g} in air: the vortex lattice is "
+                            f"incompressible potential flow, fair up to about Mach {INCOMPRESSIBLE_MACH:g}")
     if case.analysis == "aeroelastic" and not case.bending and result.n_implicit_iterations > SLOW_COUPLING:
         result.notes.append(f"{result.n_implicit_iterations} implicit iterations: the pure membrane's wrinkled "
                             "material leaves grid-scale modes to the coupling; with the film's bending stiffness "

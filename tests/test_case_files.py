@@ -252,3 +252,13 @@ def test_a_free_rotation_is_refused_before_any_build(tmp_path, capsys):
     with pytest.raises(ValueError, match="rigid-body motion free"):
         memwing.run(file, fmu_dir=fmus)
     assert not fmus.exists()
+
+
+def test_a_compressible_speed_is_noted(tmp_path):
+    """The lattice is incompressible: a run in air beyond Mach 0.3 says so."""
+    fast = memwing.run("rectangular", mesh=(4, 4), overrides={"analysis": "rigid", "flow.V_inf": 150.0},
+                       fmu_dir=tmp_path)
+    assert any("Mach 0.44 in air" in note for note in fast.notes)
+    slow = memwing.run("rectangular", mesh=(4, 4), overrides={"analysis": "rigid", "flow.V_inf": 50.0},
+                       fmu_dir=tmp_path)
+    assert not any("Mach" in note for note in slow.notes)
