@@ -32,8 +32,8 @@ def plate_deflection(m, D=1.0, nu=0.3, q=1.0):
 
 
 def test_simply_supported_plate_converges_to_navier():
-    """Measured: 12.2 %, 5.1 %, 2.3 % high at 16, 32, 64 (the one-sided gradient recovery
-    along the edges makes it first order, observed 1.2-1.4); extrapolated within 0.5 %."""
+    """Measured: 7.7 %, 3.3 %, 1.5 % high at 16, 32, 64 (the one-sided gradient recovery
+    along the edges makes it first order, observed 1.27); extrapolated within 0.2 %."""
     n = (16, 32, 64)
     w = [plate_deflection(square(k)) / NAVIER_ALPHA for k in n]
     assert w[0] > w[1] > w[2] > 1.0
@@ -59,17 +59,51 @@ def test_linear_deflection_has_no_bending_energy(lattice):
     assert abs(K - K.T).max() < 1e-12 * abs(K).max()
 
 
+@pytest.mark.parametrize("lattice", ["square", "sail", "strip", "tall"])
+def test_only_plane_deflections_are_free(lattice):
+    """The energy's kernel is the three plane deflections and nothing else: the panel-scale
+    checkerboard and sawtooth, which the recovered gradients do not see, get their energy
+    from the stabilization."""
+    m = {"square": square(8), "sail": mesh.triangle(1.0, 2.0, 8, 8, chordwise="cosine"),
+         "strip": mesh.rectangle(1.0, 2.0, 1, 8), "tall": mesh.rectangle(1.0, 1.0, 5, 17)}[lattice]
+    K, _ = bending_matrix(m.nodes, m.quads, 1.0, 0.3)
+    rep = m.representative
+    keep = np.unique(rep)                      # coincident nodes move as one
+    S = np.zeros((m.n_nodes, len(keep)))
+    S[np.arange(m.n_nodes), np.searchsorted(keep, rep)] = 1.0
+    values = np.linalg.eigvalsh(S.T @ K.toarray() @ S)
+    assert np.count_nonzero(np.abs(values) < 1e-9 * values.max()) == 3
+
+
+def test_panel_scale_deflections_get_their_second_differences():
+    """Inside a uniform 16 x 16 lattice (h = 1/16): the sawtooth (-1)^i has the energy of
+    its second differences, D/2 (4/h^2)^2 a unit area (measured 518k against 524k); the
+    checkerboard (-1)^(i+j) that of its twist and curvatures, D/2 (64 - 32 (1 - nu)) / h^4
+    (1.47M against 1.36M)."""
+    n, nu = 16, 0.3
+    m = square(n)
+    K, _ = bending_matrix(m.nodes, m.quads, 1.0, nu)
+    g = m.grid()
+    i, j = np.rint(g[..., 0] * n).astype(int), np.rint(g[..., 1] * n).astype(int)
+    inner = ((i > 1) & (i < n - 1) & (j > 1) & (j < n - 1)).ravel()
+    for w, expected in ((-1.0) ** i, 0.5 * 16 * n**4), ((-1.0) ** (i + j), 0.5 * (64 - 32 * (1 - nu)) * n**4):
+        w = w.ravel()
+        density = 0.5 * (w * (K @ w))[inner].sum() / (inner.sum() / n**2)
+        assert density == pytest.approx(expected, rel=0.1)
+
+
 def test_constant_curvature_is_exact_inside_a_uniform_lattice():
     """w = x^2 / 2 + x y: constant curvatures (1, 0, 2); the energy density D/2 kappa^T C kappa
-    is exact on elements two rows from the edges, and the moments are uniform, so interior
-    nodes carry no force."""
-    m = square(12)
+    is exact on elements three rows from the edges (the stabilization's stencil reaches one
+    row further than the recovery's), and the moments are uniform, so interior nodes carry
+    no force."""
+    m = square(16)
     D, nu = 1.0, 0.3
     K, _ = bending_matrix(m.nodes, m.quads, D, nu)
     x, y = m.nodes[:, 0], m.nodes[:, 1]
     w = 0.5 * x**2 + x * y
     g = m.grid()
-    deep = (g[..., 0] > 0.2) & (g[..., 0] < 0.8) & (g[..., 1] > 0.2) & (g[..., 1] < 0.8)
+    deep = (g[..., 0] > 0.25) & (g[..., 0] < 0.75) & (g[..., 1] > 0.25) & (g[..., 1] < 0.75)
     assert np.abs((K @ w)[deep.ravel()]).max() < 1e-10
     kappa = np.array([1.0, 0.0, 2.0])
     C = D * np.array([[1, nu, 0], [nu, 1, 0], [0, 0, (1 - nu) / 2]])
