@@ -167,7 +167,7 @@ def test_case_option_and_fmu_parameter(tmp_path):
 @pytest.mark.slow
 def test_sail_with_bending_through_the_fmus(tmp_path):
     """The 12 x 12 sail with the film's bending stiffness converges through the FMUs in fewer
-    implicit iterations than the pure membrane (measured 11 against 17; CL 1.0321 against 1.0426)."""
+    implicit iterations than the pure membrane (measured 11 against 17; CL 1.0311 against 1.0426)."""
     plain = memwing.run("sail", mesh=(12, 12), fmu_dir=tmp_path)
     bent = memwing.run("sail", mesh=(12, 12), fmu_dir=tmp_path, overrides={"material.bending": True})
     assert plain.converged and bent.converged
