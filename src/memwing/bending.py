@@ -4,7 +4,7 @@ Tension-field theory (:mod:`memwing.wrinkle`) gives a wrinkled point no stiffnes
 its wrinkles, so the mean surface there may bend across them for nothing; the paper's
 membrane has no other stiffness. A real film resists that bending with
 D = E d^3 / (12 (1 - nu^2)). Against a pressure dp it dominates at wavelengths below about
-2 pi (D / dp)^(1/3) (0.2-0.3 m for the paper's sail), which the grid resolves from about
+2 pi (D / dp)^(1/3) (0.18 m for the paper's sail, dp about 2q), which the grid resolves from about
 16 x 16 on: without it, the shape across the wrinkles, and with it the coupled map's
 largest eigenvalues, are left to the grid.
 
@@ -17,8 +17,8 @@ node's gradient is the area-weighted mean of its elements' centre gradients, and
 the derivative of the bilinear interpolant of those (2 x 2 Gauss points per element).
 The recovery does not see the panel-scale checkerboard (-1)^(i+j) and sawtooth (-1)^i (their
 element-centre gradients, or the nodes' means of them, vanish); a consistent stabilization
-(:func:`_stabilization`, zero on quadratic w inside a uniform lattice) gives them the energy
-of their second differences. The energy's kernel is then the plane deflections alone; the
+(:func:`_stabilization`, zero on quadratic w away from the edges of a uniform lattice)
+gives them the energy of their second differences. The energy's kernel is then the plane deflections alone; the
 simply supported square plate converges at first order (the one-sided recovery along its
 edges), 1.5 % high at 64 x 64 and within 0.2 % extrapolated (tests/test_bending.py).
 Supports that fix w give w = 0 and leave the slope free (simple support); free edges have
@@ -112,7 +112,7 @@ _EDGE_MIDPOINTS = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
 def _stabilization(X2, quads, n_nodes, dN0, area, P, D, nu):
     """Rows S (sparse, on w) and weights W of the energy 1/2 sum W (S w)^2 that gives the
     panel-scale deflections the recovery cannot see their curvature, consistently (zero for
-    a quadratic w on a uniform lattice):
+    a quadratic w away from the edges of a uniform lattice):
 
     * across each interior edge, the jump of the element-centre gradients over the centres'
       distance, (g_B - g_A).n / d, less the recovered normal curvature there, n.H n of the
