@@ -61,15 +61,17 @@ def reference_plane(nodes: np.ndarray, quads: np.ndarray):
 
 
 def _shape_derivatives(X2: np.ndarray, rs, jacobian: bool = False):
-    """dN_k/dX_a (ne, 4, 2) and det J (ne,) of bilinear elements X2 (ne, 4, 2) at (r, s);
-    with ``jacobian`` also J^-1 (ne, 2, 2), rows grad r and grad s."""
-    r, s = rs
+    """dN_k/dX_a (ne, 4, 2) and det J (ne,) of bilinear elements X2 (ne, 4, 2) at (r, s),
+    one point for all (2,) or one per element (ne, 2); with ``jacobian`` also J^-1
+    (ne, 2, 2), rows grad r and grad s."""
+    rs = np.broadcast_to(np.asarray(rs, dtype=float), (len(X2), 2))
+    r, s = rs[:, :1], rs[:, 1:]
     cr, cs = _CORNERS[:, 0], _CORNERS[:, 1]
-    dh = 0.25 * np.stack([cr * (1 + cs * s), cs * (1 + cr * r)], axis=-1)     # (4, 2)
-    J = np.einsum("eka,kb->eab", X2, dh)
+    dh = 0.25 * np.stack([cr * (1 + cs * s), cs * (1 + cr * r)], axis=-1)     # (ne, 4, 2)
+    J = np.einsum("eka,ekb->eab", X2, dh)
     det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
     Jinv = np.linalg.inv(J)
-    dN = np.einsum("kb,eba->eka", dh, Jinv)
+    dN = np.einsum("ekb,eba->eka", dh, Jinv)
     return (dN, det, Jinv) if jacobian else (dN, det)
 
 
@@ -177,11 +179,7 @@ def _recovered_curvature(X2, quads, n_nodes, P, elements, rs, u, v=None) -> sp.c
     """Rows on w of u.H v (or <H, u> for a tensor u, v None) at the points rs (one per row)
     of ``elements``, H_ab = sum_k dN_k/dX_a G_kb the Hessian of their interpolated
     recovered gradients G = P w."""
-    cr, cs = _CORNERS[:, 0], _CORNERS[:, 1]
-    r, s = rs[:, :1], rs[:, 1:]
-    dh = 0.25 * np.stack([cr * (1 + cs * s), cs * (1 + cr * r)], axis=-1)         # (m, 4, 2)
-    J = np.einsum("eka,ekb->eab", X2[elements], dh)
-    dN = np.einsum("ekb,eba->eka", dh, np.linalg.inv(J))                          # (m, 4, a)
+    dN, _ = _shape_derivatives(X2[elements], rs)                                  # (m, 4, a)
     tensor = np.einsum("ea,eb->eab", u, v) if v is not None else u               # (m, a, b)
     values = np.einsum("eka,eab->ekb", dN, tensor)                                # on G_kb
     m = len(elements)

@@ -132,7 +132,7 @@ class Case:
         support set that names nothing or leaves a rigid-body motion free. Nothing to check
         for a rigid analysis. Cheap: callers run it before any FMU is built."""
         if self.analysis != "rigid":
-            self.membrane().check_supports()
+            self.membrane(bending=0.0).check_supports()    # the plate term changes no support
 
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""
