@@ -51,8 +51,9 @@ def converged_state(case, fmu_dir):
 def tangent(membrane, dp, taut: bool):
     """K_L + K_NL - dR/du at the membrane's state, with the wrinkled or the taut tangent."""
     x = membrane.positions[membrane.mesh.quads]
-    F = deformation_gradient(x, membrane.geometry)
-    resp = wrinkle.respond(green_strain(F, membrane.geometry), membrane.E, membrane.nu)
+    G = deformation_gradient(membrane.u[membrane.mesh.quads], membrane.geometry)
+    F = membrane.geometry.F0 + G
+    resp = wrinkle.respond(green_strain(G, membrane.geometry), membrane.E, membrane.nu)
     D = np.broadcast_to(wrinkle.taut_matrix(membrane.E, membrane.nu), resp.tangent.shape) if taut else resp.tangent
     Ke = tangent_stiffness(F, resp.stress, D, membrane.geometry) - pressure_stiffness(x, dp)
     return membrane.assemble_matrix(Ke), resp.state

@@ -45,7 +45,7 @@ class Geometry:
     dN_rows: np.ndarray  # (ne, 4, 18) dh_k / dX_a in the initial local frame, rows k, columns (gauss, a)
     dNdN: np.ndarray   # (ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b): 4.6 kB an element
     dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
-    C0: np.ndarray     # (ne, 9, 2, 2) initial metric F0^T F0 (identity for flat elements)
+    F0: np.ndarray     # (ne, 9, 3, 2) initial dX/dX_a: the local frame's e1, e2 for flat elements
     frame: np.ndarray  # (ne, 3, 3) rows e1, e2, n of each element's local frame
 
 
@@ -74,20 +74,26 @@ def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
     F0 = np.einsum("eki,egka->egia", X, dN)
     dV = GAUSS_W * detJ * thickness
     dNdN = np.einsum("eg,egka,eglb->eklgab", dV, dN, dN).reshape(len(X), 16, 36)
-    return Geometry(dN_rows, dNdN, dV, np.einsum("egia,egib->egab", F0, F0), frame)
+    return Geometry(dN_rows, dNdN, dV, F0, frame)
 
 
 def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:
-    """F_ia = dx_i/dX_a (ne, 9, 3, 2) from current nodes x (ne, 4, 3)."""
+    """F_ia = dx_i/dX_a (ne, 9, 3, 2) from current nodes x (ne, 4, 3); from displacements
+    u (ne, 4, 3) the same product gives the displacement gradient G = du/dX = F - F0."""
     return (x.swapaxes(1, 2) @ geo.dN_rows).reshape(-1, 3, 9, 2).transpose(0, 2, 1, 3)
 
 
-def green_strain(F: np.ndarray, geo: Geometry) -> np.ndarray:
-    """Green strain (E11, E22, 2 E12) = (C - C0)/2 in Voigt form (Eq. 2a, 5)."""
-    F1, F2 = F[..., 0], F[..., 1]
-    return np.stack([0.5 * ((F1 * F1).sum(-1) - geo.C0[..., 0, 0]),
-                     0.5 * ((F2 * F2).sum(-1) - geo.C0[..., 1, 1]),
-                     (F1 * F2).sum(-1) - geo.C0[..., 0, 1]], axis=-1)
+def green_strain(G: np.ndarray, geo: Geometry) -> np.ndarray:
+    """Green strain (E11, E22, 2 E12) in Voigt form (Eq. 2a, 5) from the displacement
+    gradient G = du/dX (ne, 9, 3, 2): E = (F0^T G + G^T F0 + G^T G) / 2, which equals
+    (F^T F - F0^T F0) / 2 but without its cancellation: that difference of two metrics
+    near 1 carries a rounding error of eps, against eps |E| here, and its noise in the
+    internal force held the Newton residual R_U (Eq. 8) 1 / |E| times above the
+    rounding of the solve."""
+    F01, F02, G1, G2 = geo.F0[..., 0], geo.F0[..., 1], G[..., 0], G[..., 1]
+    return np.stack([((F01 + 0.5 * G1) * G1).sum(-1),
+                     ((F02 + 0.5 * G2) * G2).sum(-1),
+                     (F01 * G2 + G1 * F02 + G1 * G2).sum(-1)], axis=-1)
 
 
 def stress_matrix(S: np.ndarray) -> np.ndarray:

@@ -357,8 +357,9 @@ class Membrane:
         if cached is not None and cached[0] == key and np.array_equal(cached[1], u):
             return cached[2]
         x = self._element_positions(u)
-        F = deformation_gradient(x, self.geometry)
-        e = green_strain(F, self.geometry)
+        G = deformation_gradient(u[self.mesh.quads], self.geometry)   # du/dX: no cancellation in E
+        F = self.geometry.F0 + G
+        e = green_strain(G, self.geometry)
         state = x, F, e, wrinkle.respond(self.material_strain(e), self.E, self.nu, self.consistent)
         self._cached_state = (key, np.array(u, dtype=float), state)
         return state
