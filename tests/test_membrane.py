@@ -191,6 +191,24 @@ def test_patch_uniform_stretch_gives_exact_uniform_stress():
     assert np.abs(M.internal_force()).max() < 1e-10 * E * D  # interior nodes in equilibrium
 
 
+@pytest.mark.parametrize("size", [1e-3, 1e-6, 1e-9])
+def test_small_strains_have_the_relative_accuracy_of_the_displacements(size):
+    # The strain comes from the displacement gradient, so a strain of 1e-9 keeps its
+    # relative accuracy; as (F^T F - F0^T F0)/2, the difference of two metrics near 1, it
+    # would carry an absolute rounding of eps (2e-7 of a strain of 1e-9), and that noise in
+    # the internal force would hold Newton's R_U above the rounding of its solves.
+    m = irregular_patch(4, seed=7)
+    M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
+    A = size * np.array([[2.0, 0.4], [0.6, -0.3]])
+    M.u = np.c_[m.nodes[:, :2] @ A.T, np.zeros(m.n_nodes)]
+    Eg = 0.5 * (A + A.T + A.T @ A)
+    R = M.geometry.frame[:, :2, :2]
+    local = np.einsum("eai,ij,ebj->eab", R, Eg, R)
+    e = np.stack([local[:, 0, 0], local[:, 1, 1], 2 * local[:, 0, 1]], axis=-1)[:, None, :]
+    np.testing.assert_allclose(M.gauss_state().strain, np.broadcast_to(e, (m.n_panels, 9, 3)),
+                               rtol=1e-12, atol=1e-12 * size)
+
+
 def test_collapsed_head_elements_integrate_the_triangle_area():
     m = mesh.triangle(1.0, 2.0, 4, 4)
     M = mb.Membrane(m, E, 0.5, D, {"luff": "xz", "head": "xyz", "clew": "xyz"})
