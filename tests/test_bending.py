@@ -153,6 +153,24 @@ def test_bending_membrane_equilibrium_under_pressure():
     assert 0 < out[5.0] < out[0.0]
 
 
+@pytest.mark.skipif(np.finfo(np.longdouble).eps >= np.finfo(float).eps,
+                    reason="this platform's long double is a double")
+def test_newton_with_bending_converges_below_the_double_precision_plate_rounding():
+    """The 32x32 sail with bending under a fixed uniform pressure, exact Newton: R_U falls
+    to the rounding of the solves (1e-15). Summed in double precision, the plate force's
+    fourth differences held it near 1e-13 (1e-11 at 50x50, 1e-9 at 100x100)."""
+    case = cases.get("sail", nc=32, ns=32, bending=True)
+    M = case.membrane()
+    dp = np.full(M.mesh.n_panels, 0.3 * case.q)
+    residuals = []
+    for k in range(70):
+        residuals.append(M.newton_iteration(dp, prestrain=M.first_prestrain(dp),
+                                            relaxation=0.5 if k < 4 else 1.0))
+        if residuals[-1] < 1e-14:
+            break
+    assert min(residuals) < 1e-14, residuals[-6:]
+
+
 def test_case_option_and_fmu_parameter(tmp_path):
     case = cases.get("sail", nc=4, ns=4, bending=True)
     assert case.bending_stiffness == pytest.approx(film_stiffness(case.E, case.nu, case.thickness))

@@ -279,6 +279,8 @@ class Membrane:
         self._k_keep = np.flatnonzero(keep)
         self._bending_matrix = self._bending_on_equations(dof_eq)
         b = self._bending_matrix.tocoo()
+        # K_b U in extended precision (see _bending_force)
+        self._bending_extended = sp.csr_matrix(self._bending_matrix, dtype=np.longdouble)
         key = np.concatenate([cols[keep] * self.n_eq + rows[keep], b.col * self.n_eq + b.row])
         unique, slot = np.unique(key, return_inverse=True)
         self._k_slot = slot[:keep.sum()]
@@ -371,10 +373,17 @@ class Membrane:
         return self.assemble_vector(internal_force(F, resp.stress, self.geometry)) + self._bending_force(u)
 
     def _bending_force(self, u=None):
-        """K_b U at displacement u; 0 without bending."""
+        """K_b U at displacement u; 0 without bending.
+
+        Summed in extended precision: K_b U is a fourth difference of U, small against its
+        terms (D U / h^2 each), and the double-precision rounding of that sum is noise at
+        every wavelength, which the membrane's compliance at long wavelengths amplifies (the
+        sail with bending under a fixed pressure: R_U stalled near 1e-11 at 50 x 50 and
+        1e-10..1e-9 at 100 x 100, growing with the plate operator's h^-4 conditioning)."""
         if self._bending_data is None:
             return 0.0
-        return self._bending_matrix @ self.free_values(self.u if u is None else u)
+        U = self.free_values(self.u if u is None else u).astype(np.longdouble)
+        return (self._bending_extended @ U).astype(float)
 
     def out_of_balance(self, dp, u=None) -> np.ndarray:
         """R - F on the free DOFs at displacement u, the right-hand side of Eq. (6)."""
