@@ -26,7 +26,7 @@ import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
 from memwing import cases, wrinkle
-from memwing.element import deformation_gradient, green_strain, pressure_stiffness, tangent_stiffness
+from memwing.element import pressure_stiffness, tangent_stiffness
 from memwing.vortex_lattice import VortexLattice
 from orchestrator.cli import parse_mesh
 from orchestrator.api import open_fmu
@@ -50,10 +50,7 @@ def converged_state(case, fmu_dir):
 
 def tangent(membrane, dp, taut: bool):
     """K_L + K_NL - dR/du at the membrane's state, with the wrinkled or the taut tangent."""
-    x = membrane.positions[membrane.mesh.quads]
-    G = deformation_gradient(membrane.u[membrane.mesh.quads], membrane.geometry)
-    F = membrane.geometry.F0 + G
-    resp = wrinkle.respond(green_strain(G, membrane.geometry), membrane.E, membrane.nu)
+    x, F, _, resp = membrane._material_state()
     D = np.broadcast_to(wrinkle.taut_matrix(membrane.E, membrane.nu), resp.tangent.shape) if taut else resp.tangent
     Ke = tangent_stiffness(F, resp.stress, D, membrane.geometry) - pressure_stiffness(x, dp)
     return membrane.assemble_matrix(Ke), resp.state

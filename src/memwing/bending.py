@@ -30,7 +30,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-_CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+from .element import CORNERS, shape_functions
+
 _G = 1.0 / np.sqrt(3.0)
 _GAUSS_2X2 = np.array([[-_G, -_G], [_G, -_G], [_G, _G], [-_G, _G]])
 
@@ -64,10 +65,7 @@ def _shape_derivatives(X2: np.ndarray, rs, jacobian: bool = False):
     """dN_k/dX_a (ne, 4, 2) and det J (ne,) of bilinear elements X2 (ne, 4, 2) at (r, s),
     one point for all (2,) or one per element (ne, 2); with ``jacobian`` also J^-1
     (ne, 2, 2), rows grad r and grad s."""
-    rs = np.broadcast_to(np.asarray(rs, dtype=float), (len(X2), 2))
-    r, s = rs[:, :1], rs[:, 1:]
-    cr, cs = _CORNERS[:, 0], _CORNERS[:, 1]
-    dh = 0.25 * np.stack([cr * (1 + cs * s), cs * (1 + cr * r)], axis=-1)     # (ne, 4, 2)
+    _, dh = shape_functions(np.broadcast_to(np.asarray(rs, dtype=float), (len(X2), 2)))   # (ne, 4, 2)
     J = np.einsum("eka,ekb->eab", X2, dh)
     det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
     Jinv = np.linalg.inv(J)
@@ -150,7 +148,7 @@ def _stabilization(X2, quads, n_nodes, dN0, area, P, D, nu):
     grad_r, grad_s = Jinv[:, 0, :], Jinv[:, 1, :]
     T = np.einsum("ea,eb->eab", grad_r, grad_s) + np.einsum("ea,eb->eab", grad_s, grad_r)
     size = np.linalg.norm(T, axis=(1, 2))
-    h = 0.25 * _CORNERS[:, 0] * _CORNERS[:, 1]
+    h = 0.25 * CORNERS[:, 0] * CORNERS[:, 1]
     gamma = h - np.einsum("eka,ea->ek", dN0, np.einsum("k,eka->ea", h, X2))
     own = _node_rows((gamma * size[:, None])[:, None, :], quads, n_nodes)
     unit = T / size[:, None, None]

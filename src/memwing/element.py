@@ -23,13 +23,13 @@ _GAUSS_1D = np.array([-_G, 0.0, _G]), np.array([5.0, 8.0, 5.0]) / 9.0
 _R, _S = np.meshgrid(_GAUSS_1D[0], _GAUSS_1D[0], indexing="ij")
 GAUSS_RS = np.stack([_R.ravel(), _S.ravel()], axis=1)                       # (9, 2)
 GAUSS_W = np.outer(_GAUSS_1D[1], _GAUSS_1D[1]).ravel()                       # (9,)
-_CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])   # (r, s) of nodes 1-4
 
 
 def shape_functions(rs: np.ndarray):
     """h_k (Eq. A1e-h) and dh_k/d(r, s) at points rs (n, 2): shapes (n, 4), (n, 4, 2)."""
     r, s = rs[:, :1], rs[:, 1:]
-    cr, cs = _CORNERS[:, 0], _CORNERS[:, 1]
+    cr, cs = CORNERS[:, 0], CORNERS[:, 1]
     h = 0.25 * (1 + cr * r) * (1 + cs * s)
     dh = np.stack([0.25 * cr * (1 + cs * s), 0.25 * cs * (1 + cr * r)], axis=-1)
     return h, dh

@@ -204,9 +204,8 @@ class Membrane:
     def free_values(self, u: np.ndarray) -> np.ndarray:
         """The free-DOF vector of nodal values u (n_nodes, 3): each equation takes its
         representative node's value; constrained components are dropped."""
-        own = (self.dof_eq >= 0) & (self.mesh.representative == np.arange(self.mesh.n_nodes))[:, None]
         free = np.zeros(self.n_eq)
-        free[self.dof_eq[own]] = u[own]
+        free[self._own_eq] = u[self._own]
         return free
 
     # -- DOF numbering and sparse pattern ---------------------------------------------
@@ -277,10 +276,12 @@ class Membrane:
         cols = np.broadcast_to(nodal[:, None, :, None, :], shape).ravel()
         keep = (rows >= 0) & (cols >= 0)
         self._k_keep = np.flatnonzero(keep)
-        self._bending_matrix = self._bending_on_equations(dof_eq)
-        b = self._bending_matrix.tocoo()
-        # K_b U in extended precision (see _bending_force)
-        self._bending_extended = sp.csr_matrix(self._bending_matrix, dtype=np.longdouble)
+        self._own = (dof_eq >= 0) & (self.mesh.representative == np.arange(self.mesh.n_nodes))[:, None]
+        self._own_eq = dof_eq[self._own]       # free_values: each equation's representative node
+        bending = self._bending_on_equations(dof_eq)
+        b = bending.tocoo()
+        # K_b for K_b U in extended precision (_bending_force); None without bending
+        self._bending_extended = sp.csr_matrix(bending, dtype=np.longdouble) if b.nnz else None
         key = np.concatenate([cols[keep] * self.n_eq + rows[keep], b.col * self.n_eq + b.row])
         unique, slot = np.unique(key, return_inverse=True)
         self._k_slot = slot[:keep.sum()]
@@ -380,7 +381,7 @@ class Membrane:
         every wavelength, which the membrane's compliance at long wavelengths amplifies (the
         sail with bending under a fixed pressure: R_U stalled near 1e-11 at 50 x 50 and
         1e-10..1e-9 at 100 x 100, growing with the plate operator's h^-4 conditioning)."""
-        if self._bending_data is None:
+        if self._bending_extended is None:
             return 0.0
         U = self.free_values(self.u if u is None else u).astype(np.longdouble)
         return (self._bending_extended @ U).astype(float)
@@ -552,9 +553,10 @@ class Membrane:
     def _sliver_note(self, i: int, j: int) -> str:
         """Why panel (i, j) may fold: it is a sliver of material without stiffness across its
         wrinkles (tension-field theory), which nothing stops from being crushed; '' otherwise."""
-        corners = self.mesh.grid()[[j, j, j + 1, j + 1], [i, i + 1, i + 1, i]]
+        grid = self.mesh.grid()
+        corners = grid[[j, j, j + 1, j + 1], [i, i + 1, i + 1, i]]
         edges = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
-        area = 0.5 * np.linalg.norm(np.cross(corners[2] - corners[0], corners[3] - corners[1]))
+        area = 0.5 * np.linalg.norm(panel_normals(grid)[j, i])
         aspect = edges.max() ** 2 / area
         state = self._material_state()[3].state[j * self.mesh.nc + i]
         loose = int(np.count_nonzero(state != wrinkle.TAUT))
