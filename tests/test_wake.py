@@ -40,6 +40,28 @@ def pair(m, alpha, **kw):
     return fixed, lattice.solve(m.nodes, V, alpha), lattice
 
 
+def test_wake_stations_grow_geometrically_from_the_trailing_edge_panels_to_the_wake_length():
+    """The wake's first segment is as long as the mean trailing-edge panel, the next ones
+    grow by one ratio r, and n of them reach wake_length c_ref: r is checked against the
+    real root > 1 of first (r^n - 1) = length (r - 1), found by numpy's polynomial roots."""
+    m = rectangle(nc=8, ns=6)
+    lattice = VortexLattice(m.nc, m.ns, wake="relaxed")
+    s = lattice.wake_stations(m.nodes, c_ref=1.0)
+    n, length, first = lattice.wake_panels, lattice.wake_length, 1.0 / m.nc
+    ds = np.diff(s)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(length, rel=1e-14)
+    assert ds[0] == pytest.approx(first, rel=1e-12)
+    ratio = ds[1:] / ds[:-1]
+    coefficients = np.zeros(n + 1)    # first r^n - length r + (length - first) = 0
+    coefficients[0], coefficients[-2], coefficients[-1] = first, -length, length - first
+    roots = np.roots(coefficients)
+    r = max(z.real for z in roots if abs(z.imag) < 1e-9 and z.real > 1 + 1e-9)
+    assert ratio == pytest.approx(np.full(n - 1, r), rel=1e-12)
+    # panels long enough to reach the length in n equal segments: equal segments
+    short = lattice.wake_stations(m.nodes, c_ref=first * n / length / 2)
+    assert np.diff(short) == pytest.approx(np.full(n, np.diff(short)[0]), rel=1e-14)
+
+
 # --------------------------------------------------------------------------- (a) small alpha
 def test_small_alpha_converges_in_few_sweeps_and_hardly_changes_lift():
     """At 2 deg the relaxed wake lies between the two straight wakes, the free-stream one

@@ -102,7 +102,6 @@ from functools import cached_property
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 
 from . import krylov
 from .biot_savart import Filaments
@@ -370,13 +369,18 @@ class VortexLattice:
         if n * first >= length:
             return length * k / n
 
-        def excess(log_r):   # reach of n segments first r^k, minus the length
+        def excess(log_r):   # reach of n segments first r^k, minus the length: increasing
             return first * np.expm1(n * log_r) / np.expm1(log_r) - length
 
-        hi = 1.0
+        # bisection for its root (scipy.optimize would cost a third of a second to import,
+        # in every process that runs the lattice): 2^-60 of the bracket
+        lo, hi = 1e-12, 1.0
         while excess(hi) < 0:
-            hi *= 2.0
-        log_r = scipy.optimize.brentq(excess, 1e-12, hi, xtol=1e-15, rtol=1e-15)
+            lo, hi = hi, 2.0 * hi
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if excess(mid) < 0 else (lo, mid)
+        log_r = 0.5 * (lo + hi)
         return length * np.expm1(k * log_r) / np.expm1(n * log_r)
 
     def _wake_core(self, grid: np.ndarray) -> float:
