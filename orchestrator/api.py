@@ -214,22 +214,24 @@ class Result:
             report.write_vtu(folder / "shape.vtu", c, self.positions, self.gauss, self.dp)
         if self.history:
             report.write_history(folder / "history.csv", self.history)
-            report.figure_convergence(folder / "convergence.png", self.history, "convergence path: " + title)
+            report.draw(report.figure_convergence, folder / "convergence.png", self.history,
+                        "convergence path: " + title)
         if c.analysis != "uniform-pressure":
             span = self.spanwise()
             report.write_csv(folder / "spanwise.csv", list(span), np.column_stack(list(span.values())).tolist())
             stations = (0.1, 0.3, 0.5, 0.7, 0.9)
-            report.figure_chordwise(folder / "chordwise_loading.png", c, self.positions, self.dp, stations,
-                                    "chordwise loading: " + title)
+            report.draw(report.figure_chordwise, folder / "chordwise_loading.png", c, self.positions, self.dp,
+                        stations, "chordwise loading: " + title)
         wake = self.relaxed_wake()
         if wake is not None:
             report.write_wake_vtu(folder / "wake.vtu", wake)
         if self.gauss is not None:
-            report.figure_stresses(folder / "stresses.png", c, self.gauss, "principal stresses: " + title)
-            report.figure_shape(folder / "shape.png", c, self.positions, "equilibrium shape: " + title)
+            report.draw(report.figure_stresses, folder / "stresses.png", c, self.gauss, "principal stresses: " + title)
+            report.draw(report.figure_shape, folder / "shape.png", c, self.positions, "equilibrium shape: " + title)
             if c.analysis == "aeroelastic":
-                report.figure_sections(folder / "sections.png", c, self.positions, (0.1, 0.3, 0.5, 0.7, 0.9),
-                                       "cross sections: " + title)
+                report.draw(report.figure_sections, folder / "sections.png", c, self.positions,
+                            (0.1, 0.3, 0.5, 0.7, 0.9), "cross sections: " + title)
+        report.wait_figures()
         self.time_split_s["reports"] = time.perf_counter() - t0
         report.write_json(folder / "results.json", self.summary())
 

@@ -30,6 +30,7 @@ from .velocity_stepping import CouplingError
 SQUARE_PI1 = (5.0, 10.0, 20.0, 40.0)
 ELLIPTIC_ASPECT_RATIOS = (4.0, 6.0, 8.0)
 K_SQUARE = {0.3: 0.287}  # shared reference, nu = 0.3
+FIGURE_WORKERS = min(2, os.cpu_count() or 1)   # processes that draw a run's figures (report.figure_workers)
 
 
 class Progress:
@@ -148,9 +149,9 @@ def run_square(case, options, args, out: Path) -> dict:
                      [(d["Pi1"], d["w_centre_over_c"], d["k"]) for d in sweep])
     p = np.linspace(4, 42, 100)
     curves = [(p, K_SQUARE[c.nu] / p, "k-", f"w/c = {K_SQUARE[c.nu]} / Pi1 (reference)")] if c.nu in K_SQUARE else []
-    report.figure_sweep(out / "deflection.png", [d["Pi1"] for d in sweep], [d["w_centre_over_c"] for d in sweep],
-                        "memwing (FMUs)", curves, "Pi1", "w / c",
-                        f"Fig. 4a: clamped square, {c.mesh.nc}x{c.mesh.ns}, nu = {c.nu:g}")
+    report.draw(report.figure_sweep, out / "deflection.png", [d["Pi1"] for d in sweep],
+                [d["w_centre_over_c"] for d in sweep], "memwing (FMUs)", curves, "Pi1", "w / c",
+                f"Fig. 4a: clamped square, {c.mesh.nc}x{c.mesh.ns}, nu = {c.nu:g}")
     data = dict(sweep[0], sweep=sweep)
     report.write_json(out / "results.json", data)
     return data
@@ -173,9 +174,9 @@ def run_elliptic(case, options, args, out: Path) -> dict:
     A = np.linspace(3, 9, 100)
     curves = [(A, vortex_lattice.helmbold_lift_slope(A), "k-", "Helmbold"),
               (A, vortex_lattice.lifting_line_lift_slope(A), "k--", "lifting line")]
-    report.figure_sweep(out / "lift_slope.png", [d["aspect_ratio"] for d in sweep], [d["CL_alpha"] for d in sweep],
-                        "memwing (FMU)", curves, "aspect ratio A", "CL_alpha [1/rad]",
-                        f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")
+    report.draw(report.figure_sweep, out / "lift_slope.png", [d["aspect_ratio"] for d in sweep],
+                [d["CL_alpha"] for d in sweep], "memwing (FMU)", curves, "aspect ratio A", "CL_alpha [1/rad]",
+                f"Fig. 4b: flat elliptic plates, {case.mesh.nc}x{case.mesh.ns}")
     data = {"case": "elliptic", "analysis": "rigid", "mesh": f"{case.mesh.nc}x{case.mesh.ns}", "Pi1": None,
             "alpha_deg": case.alpha_deg, "nu": case.nu, "CL": sweep[0]["CL"], "CDi": sweep[0]["CDi"],
             "CM_le": sweep[0]["CM_le"], "converged": True, "n_explicit_steps": 0,
@@ -404,7 +405,7 @@ def main(argv=None) -> int:
         print(f"memwing: {exc}", file=sys.stderr)
         return 2
     try:
-        with threadpool_limits(limits=args.blas_threads, user_api="blas"):
+        with threadpool_limits(limits=args.blas_threads, user_api="blas"), report.figure_workers(FIGURE_WORKERS):
             data = runner(args)(case, options, args, results.path)
         interrupt.check()
         results.publish()

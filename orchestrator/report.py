@@ -128,6 +128,72 @@ def pyplot():
     return plt
 
 
+# -- figure workers -------------------------------------------------------------------
+# Importing matplotlib takes 0.7 s and the five figures of a run about 1.1 s (24 x 24 sail),
+# as long as a quarter of that run's solve. Worker processes started before the solve
+# import it while the solve runs on the other core, and then draw the figures side by side.
+
+_workers = None     # the ProcessPoolExecutor of the open figure_workers block, if any
+_drawing = []       # (future, figure, args) sent to it and not yet waited for
+
+
+def _worker_start():
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C and stops the pool
+    pyplot()
+
+
+@contextlib.contextmanager
+def figure_workers(n: int = 2):
+    """Draw the figures of :func:`draw` inside the block in ``n`` worker processes (spawned
+    now, so that they import matplotlib while the block computes); the block ends when they
+    are drawn, and no worker is left after it."""
+    global _workers
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start)
+    for _ in range(n):           # one task each, so that all n start at once
+        pool.submit(int)
+    _workers = pool
+    try:
+        yield
+        wait_figures()
+    finally:
+        _workers = None
+        _drawing.clear()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def draw(figure, *args) -> None:
+    """``figure(*args)`` (one of the figure_* functions): in a figure worker if a
+    :func:`figure_workers` block is open, else here; :func:`wait_figures` waits for it."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    if _workers is not None:
+        try:
+            _drawing.append((_workers.submit(figure, *args), figure, args))
+            return
+        except BrokenProcessPool:     # a worker died before: the rest are drawn here
+            pass
+    figure(*args)
+
+
+def wait_figures() -> None:
+    """Wait for the figures sent to workers, raising the first figure's error; a figure
+    whose worker died (BrokenProcessPool) is drawn here instead."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    jobs = list(_drawing)
+    _drawing.clear()
+    for future, figure, args in jobs:
+        try:
+            future.result()
+        except BrokenProcessPool:
+            figure(*args)
+
+
 # -- files ----------------------------------------------------------------------------
 
 def write_loads(path, case, positions, dp) -> None:

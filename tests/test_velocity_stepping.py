@@ -271,7 +271,8 @@ def test_a_result_folder_holds_one_whole_run(tmp_path, fmu_root, monkeypatch):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli.report, "figure_shape", interrupted)     # after some files are written
+    # after some files are written, with the convergence figure in a figure worker
+    monkeypatch.setattr(cli.api.Result, "spanwise", interrupted)
     with pytest.raises(KeyboardInterrupt):
         cli.main(args + ["--alpha", "20"])
     assert json.loads((out / "results.json").read_text()) == first
