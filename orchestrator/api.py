@@ -123,6 +123,7 @@ class Result:
     notes: list = field(default_factory=list)
     options: Options | None = None
     aero_parameters: dict = field(default_factory=dict)   # the aero FMU's own options set by name
+    levels: list = field(default_factory=list)   # the coarser lattices of mesh sequencing (level_summary)
 
     CL = property(lambda self: self.coefficients.get("CL"))
     CDi = property(lambda self: self.coefficients.get("CDi"))
@@ -160,6 +161,14 @@ class Result:
         lattice = VortexLattice(c.mesh.nc, c.mesh.ns, wake="relaxed", **options)
         return lattice.solve(self.positions, c.V_final, c.alpha, c.rho, S_ref=c.S_ref, c_ref=c.c_ref).wake
 
+    def level_summary(self) -> dict:
+        """This run as a coarser level of mesh sequencing: its mesh, counts, coefficients, time."""
+        c = self.case
+        return {"mesh": f"{c.mesh.nc}x{c.mesh.ns}", "converged": self.converged,
+                "n_explicit_steps": self.n_explicit_steps, "n_implicit_iterations": self.n_implicit_iterations,
+                "rollbacks": self.rollbacks, **{k: self.coefficients.get(k) for k in COEFFICIENTS},
+                "wall_time_s": sum(self.time_split_s.values())}
+
     def summary(self) -> dict:
         """What results.json holds (docs/usage.md lists every key)."""
         c, last = self.case, (self.history[-1] if self.history else {})
@@ -180,6 +189,7 @@ class Result:
             "bending_stiffness": c.bending_stiffness,
             "boundary_conditions": c.notes, "supports": c.constraints, "rollbacks": self.rollbacks,
             "notes": self.notes, "max_camber_z_over_c": float(np.abs(self.displacement[:, 2]).max() / c.c_ref),
+            "levels": self.levels,
         }
         if self.options is not None:
             s = self.options.settings
@@ -272,19 +282,29 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
         start = run_case(resolve_case(case_or_file, coarse, overrides)[0], options, None, fmu_dir,
                          progress, aero_parameters, start=start)
         if not start.converged:
-            raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge")
-        levels.append(f"{coarse[0]}x{coarse[1]}")
-    t_levels = time.perf_counter() - t0
-    result = run_case(case, options, aero, fmu_dir, progress, aero_parameters, start=start)
+            raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge",
+                                [row for level in levels for row in level.history] + start.history)
+        levels.append(start)
+    t_levels, coarse_rows = time.perf_counter() - t0, [row for level in levels for row in level.history]
+    try:
+        result = run_case(case, options, aero, fmu_dir, progress, aero_parameters, start=start)
+    except CouplingError as exc:      # its path, from the coarsest level on
+        exc.history = coarse_rows + exc.history
+        raise
     if levels:
         result.time_split_s = {"sequence": t_levels, **result.time_split_s}
-        result.notes.insert(0, f"mesh sequencing: solved {', '.join(levels)} first, each from the one before")
+        result.history = coarse_rows + result.history
+        result.levels = [level.level_summary() for level in levels]
+        meshes = ", ".join(level["mesh"] for level in result.levels)
+        result.notes.insert(0, f"mesh sequencing: solved {meshes} first, each from the one before")
     return result
 
 
-SEQUENCE_ABOVE = 1024     # panels: finer lattices are sequenced by default (measured: the 32x32
-                          # sail 50 s with 8x8, 16x16 first against 69 s from rest; 48x48 231 s
-                          # against 481 s, which needed a second ramp)
+SEQUENCE_ABOVE = 256      # panels: finer lattices are sequenced by default. Measured (whole runs, the
+                          # FMUs built; from rest -> sequenced): the sail 32x32 37.7 -> 20.6 s, 24x24
+                          # 10.6 -> 8.7 s, at alpha 10 44.2 -> 12.7 s, Pi1 8 24.7 -> 19.3 s, 20x20 10.6 ->
+                          # 9.1 s; the rectangular wing 24x24 11.6 -> 9.0 s (Pi1 5: 15.1 -> 16.0 s); at
+                          # 16x16 and 12x12 about even (sail 7.5 -> 7.7 s, 6.7 -> 7.1 s)
 SEQUENCE_COARSEST = 256   # panels: the coarsest level of an automatic sequence has at most this many
 SPEED_OF_SOUND_AIR = 340.3   # m/s at 15 deg C
 GAS_DENSITY = 10.0           # kg/m3: below this the fluid is taken for air (water is 1000)

@@ -345,8 +345,8 @@ def figure_chordwise(path, case, positions, dp, stations, title):
 
 def figure_convergence(path, history, title):
     """The convergence path of the velocity stepping (paper Fig. 6b), with the explicit
-    step sizes, the implicit phases (shaded), the rollbacks (red) and the ramps taken again
-    (purple)."""
+    step sizes, the implicit phases (shaded), the rollbacks (red), the ramps taken again
+    (purple) and, with mesh sequencing, where each lattice starts (green)."""
     plt = pyplot()
     n = np.arange(1, len(history) + 1)
     fig, (ax, ax_dv, ax3) = plt.subplots(3, 1, figsize=(7, 8), sharex=True, height_ratios=[2, 1, 1])
@@ -355,9 +355,13 @@ def figure_convergence(path, history, title):
     ramps = [k for k, e in events if not e.startswith("rollback")]
     done = [k for k, r in enumerate(history) if not r.get("event")]
     ax.semilogy(n[done], [max(history[k]["R_U"], 1e-17) for k in done], "k-", lw=1, label="R_U (Eq. 8)")
-    phase = [r["phase"] for r in history]
-    starts = [k for k in range(len(phase)) if phase[k] == "implicit" and (k == 0 or phase[k - 1] != "implicit")]
+    phase, mesh = [r["phase"] for r in history], [r.get("mesh") for r in history]
+    levels = [k for k in range(1, len(mesh)) if mesh[k] != mesh[k - 1]]
+    starts = [k for k in range(len(phase))
+              if phase[k] == "implicit" and (k == 0 or phase[k - 1] != "implicit" or k in levels)]
     for a in (ax, ax_dv, ax3):
+        for k in levels:
+            a.axvline(k + 0.5, color="tab:green", lw=1)
         for k in starts:       # the implicit phases shaded, up to the next ramp (or the end)
             end = next((j for j in ramps if j > k + 1), len(history))
             a.axvspan(k + 1, end, color="0.93", lw=0)
@@ -366,7 +370,10 @@ def figure_convergence(path, history, title):
         for k in ramps:
             a.axvline(k, color="tab:purple", ls="--", lw=1)
     for k in starts:
-        ax.text(k + 1, ax.get_ylim()[1], " implicit", va="top", fontsize=8, color="0.4")
+        if k not in levels:      # a level's start is labelled with its mesh below
+            ax.text(k + 1, ax.get_ylim()[1], " implicit", va="top", fontsize=8, color="0.4")
+    for k in ([0] + levels) if levels else ():
+        ax.text(k + 1, ax.get_ylim()[0], f" {mesh[k]}", va="bottom", fontsize=8, color="tab:green")
     ax.set_ylabel("R_U")
     if "CL" in history[0]:
         ax2 = ax.twinx()

@@ -279,17 +279,20 @@ class Exchange:
 
 
 class Recorder:
-    """The history rows, each passed on to ``progress`` (a callable) as it is made."""
+    """The history rows, each passed on to ``progress`` (a callable) as it is made; each row
+    starts with the lattice ``mesh`` ("NCxNS") it was made on."""
 
-    def __init__(self, progress=None):
+    def __init__(self, progress=None, mesh: str = ""):
         self.rows: list[dict] = []
         self.progress = progress
+        self.mesh = mesh
 
     def record(self, **row) -> dict:
         bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
         if bad and row.get("event") is None:
             raise StepFailed(f"non-finite {', '.join(bad)} at {row['phase']} step {row['step']} "
                              f"iteration {row['iteration']}")
+        row = {"mesh": self.mesh, **row}
         self.rows.append(row)
         if self.progress is not None:
             self.progress(row)
@@ -480,7 +483,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     if not math.isfinite(V_final) or V_final <= 0:
         raise ValueError(f"V_final must be positive and finite, got {V_final!r}")
     nc, ns = check_grids(structure, aero)
-    exchange, recorder = Exchange(structure, aero), Recorder(progress)
+    exchange, recorder = Exchange(structure, aero), Recorder(progress, f"{nc}x{ns}")
     initial = (exchange.x if undeformed is None else np.asarray(undeformed, dtype=float)).reshape(ns + 1, nc + 1, 3).copy()
     # The interface data are weighted by the square roots of the initial panel areas: the
     # accelerator's least squares and the interface residual then measure pressure fields

@@ -79,7 +79,8 @@ def test_mesh_sequencing_finds_the_same_equilibrium(tmp_path):
 def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
     from orchestrator.api import auto_sequence
 
-    assert auto_sequence(24, 24) == [] and auto_sequence(32, 32) == []      # the paper's meshes: from rest
+    assert auto_sequence(16, 16) == [] and auto_sequence(8, 32) == []       # up to 256 panels: from rest
+    assert auto_sequence(24, 24) == [(12, 12)] and auto_sequence(32, 32) == [(16, 16)]
     assert auto_sequence(48, 48) == [(12, 12), (24, 24)]
     assert auto_sequence(64, 64) == [(16, 16), (32, 32)]
     assert auto_sequence(100, 100) == [(13, 13), (25, 25), (50, 50)]
@@ -88,6 +89,7 @@ def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
 
 @pytest.mark.slow
 def test_command_sequence_option(tmp_path, capsys):
+    import csv
     import json
 
     from orchestrator import cli
@@ -97,6 +99,15 @@ def test_command_sequence_option(tmp_path, capsys):
                      "--fmu-dir", str(tmp_path)]) == 0
     data = json.loads((out / "results.json").read_text())
     assert data["n_explicit_steps"] == 0 and "sequence" in data["time_split_s"]
+    # the path of every level: the coarse level's ramp and implicit phase, then the fine one's
+    (level,) = data["levels"]
+    assert level["mesh"] == "4x4" and level["converged"] and level["n_explicit_steps"] == 200
+    rows = list(csv.DictReader((out / "history.csv").open()))
+    meshes = [r["mesh"] for r in rows]
+    n_coarse = meshes.count("4x4")
+    assert meshes == ["4x4"] * n_coarse + ["8x8"] * (len(rows) - n_coarse) and n_coarse > 200
+    assert {r["phase"] for r in rows[n_coarse:]} == {"implicit"}
+    assert len(data["residual_history"]) == len(rows)
     cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
     assert data["CL"] == pytest.approx(cold.CL, rel=1e-8)
     with pytest.raises(SystemExit):
