@@ -148,15 +148,20 @@ def _worker_start():
 def figure_workers(n: int = 2):
     """Draw the figures of :func:`draw` inside the block in ``n`` worker processes (spawned
     now, so that they import matplotlib while the block computes); the block ends when they
-    are drawn, and no worker is left after it."""
+    are drawn, and no worker is left after it. Where no process can be started, the
+    figures are drawn in this one."""
     global _workers
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start)
-    for _ in range(n):           # one task each, so that all n start at once
-        pool.submit(int)
-    _workers = pool
+    try:
+        for _ in range(n):           # one task each, so that all n start at once
+            pool.submit(int)
+        _workers = pool
+    except (OSError, BrokenProcessPool):
+        pass
     try:
         yield
         wait_figures()

@@ -60,3 +60,15 @@ def test_a_figure_that_fails_raises_its_error(tmp_path):
         with report.figure_workers(1):
             report.draw(figure_fails, tmp_path / "f.txt", "this")
     assert report._workers is None and not report._drawing
+
+
+def test_figures_are_drawn_here_where_no_process_can_start(tmp_path, monkeypatch):
+    import concurrent.futures
+
+    def refuse(self, *args, **kwargs):
+        raise OSError("no processes in this sandbox")
+
+    monkeypatch.setattr(concurrent.futures.ProcessPoolExecutor, "submit", refuse)
+    with report.figure_workers(2):
+        report.draw(figure_text, tmp_path / "f.txt", "here")
+    assert (tmp_path / "f.txt").read_text() == f"here {os.getpid()}"
