@@ -5,8 +5,9 @@
 
 For each mesh it runs ``memwing run CASE --mesh M`` as a separate process (once first to
 build the FMUs, then ``--repeats`` times) and prints: elements, the whole-process wall time
-(median and range), the coupled solve's time and its split (build/load, solve with its
-aerodynamics / structure / exchange, reports), the peak resident memory of the process,
+(median and range), the coarser levels of mesh sequencing and their time, the coupled
+solve's time and its split (build/load, solve with its aerodynamics / structure /
+exchange, reports), the peak resident memory of the process,
 implicit iterations, CL, CDi, CM_le, and a machine yardstick (a dense 1000 x 1000 LU in this
 process, best of 5), so figures from a drifting machine can be compared by their ratio.
 ``--lattice-panels N`` also times one full lattice solve on a flat N-panel rectangle
@@ -57,6 +58,13 @@ def whole_run(case, mesh, out, fmu_dir, options=()):
     return wall, usage.ru_maxrss * 1024, json.loads((out / "results.json").read_text())
 
 
+def _levels(data, split) -> str:
+    """The coarser levels of mesh sequencing and their time, e.g. "12x12: 2.20"; "-" if none."""
+    if not data.get("levels"):
+        return "-"
+    return f"{','.join(level['mesh'] for level in data['levels'])}: {split['sequence']:.2f}"
+
+
 def lattice_against_lu(n_panels: int) -> dict:
     """Seconds of a full direct solve, a bare LU + solve and a krylov solve; its iterations
     and largest dp difference from the direct solve (relative to the largest dp)."""
@@ -97,8 +105,8 @@ def main(argv=None) -> int:
     options = args.options.split()
     fmu_dir = args.fmu_dir or Path(tempfile.mkdtemp(prefix="memwing-scale-"))
     print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")
-    header = ("mesh", "elements", "wall median [s]", "range", "build+load", "solve", "aero", "structure",
-              "exchange", "reports", "peak RSS [MB]", "implicit", "CL", "CDi", "CM_le")
+    header = ("mesh", "elements", "wall median [s]", "range", "coarser levels [s]", "build+load", "solve", "aero",
+              "structure", "exchange", "reports", "peak RSS [MB]", "implicit", "CL", "CDi", "CM_le")
     print(" | ".join(header))
     with tempfile.TemporaryDirectory(prefix="memwing-scale-out-") as tmp:
         for mesh in args.meshes.split(","):
@@ -110,7 +118,7 @@ def main(argv=None) -> int:
             t, s = data["time_split_s"], data["solve_split_s"]
             nc, ns = (int(v) for v in mesh.lower().split("x"))
             print(" | ".join([mesh, str(nc * ns), f"{statistics.median(walls):.2f}",
-                              f"{min(walls):.2f}-{max(walls):.2f}", f"{t['build_and_load']:.2f}",
+                              f"{min(walls):.2f}-{max(walls):.2f}", _levels(data, t), f"{t['build_and_load']:.2f}",
                               f"{t['solve']:.2f}", f"{s['aerodynamics']:.2f}", f"{s['structure']:.2f}",
                               f"{s['exchange']:.2f}", f"{t['reports']:.2f}", f"{rss / 2**20:.0f}",
                               str(data["n_implicit_iterations"]), f"{data['CL']:.6f}", f"{data['CDi']:.6f}",

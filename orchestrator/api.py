@@ -167,7 +167,8 @@ class Result:
         return {"mesh": f"{c.mesh.nc}x{c.mesh.ns}", "converged": self.converged,
                 "n_explicit_steps": self.n_explicit_steps, "n_implicit_iterations": self.n_implicit_iterations,
                 "rollbacks": self.rollbacks, **{k: self.coefficients.get(k) for k in COEFFICIENTS},
-                "wall_time_s": sum(self.time_split_s.values())}
+                "wall_time_s": sum(self.time_split_s.values()), "time_split_s": self.time_split_s,
+                "solve_split_s": self.solve_split_s}
 
     def summary(self) -> dict:
         """What results.json holds (docs/usage.md lists every key)."""
