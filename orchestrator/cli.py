@@ -431,7 +431,8 @@ def main(argv=None) -> int:
               + (" (solve: " + ", ".join(f"{k} {v:.2f} s" for k, v in solve.items()) + ")" if solve else ""))
     krylov = data.get("krylov_iterations")
     if krylov:
-        print(f"lattice: {len(krylov)} solves by GMRES on the last LU, {sum(krylov)} iterations "
+        levels = " (every level of the sequence)" if data.get("levels") else ""
+        print(f"lattice: {len(krylov)} solves by GMRES on the last LU{levels}, {sum(krylov)} iterations "
               f"({min(krylov)}-{max(krylov)} each)")
     for note in data.get("notes") or ():
         print(f"note: {note}")
