@@ -57,7 +57,8 @@ class Progress:
             where = f"implicit iteration {row['iteration']:>3}"
         cl = f" CL={row['CL']:.5f}" if "CL" in row else ""
         rollbacks = f" rollbacks={row['rollbacks']}" if row["rollbacks"] else ""
-        line = (f"{self.label}: {where} V={row['V_inf']:.3g} m/s R_U={row['R_U']:.2e}{cl}{rollbacks} "
+        mesh = f" {row['mesh']}" if row.get("mesh") else ""    # the level of a mesh sequence
+        line = (f"{self.label}{mesh}: {where} V={row['V_inf']:.3g} m/s R_U={row['R_U']:.2e}{cl}{rollbacks} "
                 f"({now - self.t0:.1f} s)")
         self.stream.write(("\r" + line + "\x1b[K") if self.interactive else line + "\n")
         self.stream.flush()
