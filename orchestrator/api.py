@@ -273,28 +273,46 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
                fmu_dir=None, progress=None, aero_parameters=None, start=None) -> Result:
     """:func:`run` with ``case`` (resolved from ``case_or_file`` and ``overrides``) and the
     options resolved: the coarser levels of ``sequence``, then ``case`` from the last."""
-    if sequence == "auto":
-        automatic = aero is None and not isinstance(case_or_file, cases.Case) and start is None
-        sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if automatic else []
+    automatic = sequence == "auto"
+    if automatic:
+        own = aero is None and not isinstance(case_or_file, cases.Case) and start is None
+        sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if own else []
     sequence = [tuple(m) for m in sequence]
     check_sequence(sequence, aero, case_or_file)
-    t0, levels = time.perf_counter(), []
-    for coarse in sequence:
-        start = run_case(resolve_case(case_or_file, coarse, overrides)[0], options, None, fmu_dir,
-                         progress, aero_parameters, start=start)
-        if not start.converged:
-            raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge",
-                                [row for level in levels for row in level.history] + start.history)
-        levels.append(start)
-    t_levels, coarse_rows = time.perf_counter() - t0, [row for level in levels for row in level.history]
+    t0, levels, fallback = time.perf_counter(), [], None
+
+    def path():        # the finished levels' history rows, coarsest first
+        return [row for level in levels for row in level.history]
+
+    try:
+        for coarse in sequence:
+            level = run_case(resolve_case(case_or_file, coarse, overrides)[0], options, None, fmu_dir,
+                             progress, aero_parameters, start=start)
+            if not level.converged:
+                raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge",
+                                    level.history)
+            levels.append(level)
+            start = level
+    except CouplingError as exc:
+        if not automatic:
+            exc.history = path() + exc.history
+            raise
+        # a sequence memwing chose itself must not cost the run: this lattice ramps from rest
+        fallback = (f"mesh sequencing: the {coarse[0]}x{coarse[1]} level failed ({exc}); this lattice "
+                    "ramped from rest instead")
+        levels, start = [], None
+    t_levels = time.perf_counter() - t0
     try:
         result = run_case(case, options, aero, fmu_dir, progress, aero_parameters, start=start)
     except CouplingError as exc:      # its path, from the coarsest level on
-        exc.history = coarse_rows + exc.history
+        exc.history = path() + exc.history
         raise
-    if levels:
+    if sequence:
         result.time_split_s = {"sequence": t_levels, **result.time_split_s}
-        result.history = coarse_rows + result.history
+    if fallback:
+        result.notes.insert(0, fallback)
+    if levels:
+        result.history = path() + result.history
         result.levels = [level.level_summary() for level in levels]
         meshes = ", ".join(level["mesh"] for level in result.levels)
         result.notes.insert(0, f"mesh sequencing: solved {meshes} first, each from the one before")
@@ -307,6 +325,8 @@ SEQUENCE_ABOVE = 256      # panels: finer lattices are sequenced by default. Mea
                           # 9.1 s; the rectangular wing 24x24 11.6 -> 9.0 s (Pi1 5: 15.1 -> 16.0 s); at
                           # 16x16 and 12x12 about even (sail 7.5 -> 7.7 s, 6.7 -> 7.1 s)
 SEQUENCE_COARSEST = 256   # panels: the coarsest level of an automatic sequence has at most this many
+SEQUENCE_MIN_SIDE = 4     # panels: no automatic level has fewer along a side (a chord of one or two
+                          # panels is no lattice to start a wing from)
 SPEED_OF_SOUND_AIR = 340.3   # m/s at 15 deg C
 GAS_DENSITY = 10.0           # kg/m3: below this the fluid is taken for air (water is 1000)
 INCOMPRESSIBLE_MACH = 0.3    # where compressibility starts to matter (about 5 % in the pressures)
@@ -325,13 +345,16 @@ def check_sequence(sequence, aero=None, case_or_file=None) -> None:
 def auto_sequence(nc: int, ns: int) -> list[tuple[int, int]]:
     """The coarser lattices solved first for an nc x ns one: none up to SEQUENCE_ABOVE
     panels, else successive halvings (rounded up) down to the first of at most
-    SEQUENCE_COARSEST panels, coarsest first (48x48: 12x12, 24x24)."""
+    SEQUENCE_COARSEST panels, coarsest first (48x48: 12x12, 24x24), and none with a side
+    below SEQUENCE_MIN_SIDE panels (8x200: 4x100)."""
     if nc * ns <= SEQUENCE_ABOVE:
         return []
     levels = [(nc, ns)]
     while levels[-1][0] * levels[-1][1] > SEQUENCE_COARSEST:
-        a, b = levels[-1]
-        levels.append((-(-a // 2), -(-b // 2)))
+        a, b = (-(-side // 2) for side in levels[-1])
+        if min(a, b) < SEQUENCE_MIN_SIDE:
+            break
+        levels.append((a, b))
     return levels[:0:-1]
 
 

@@ -25,12 +25,13 @@ from build_fmus import parse_mesh, parse_override
 from memwing import cases, vortex_lattice
 
 from . import acceleration, api, interrupt, report
+from .sweep import usable_cpus
 from .velocity_stepping import CouplingError
 
 SQUARE_PI1 = (5.0, 10.0, 20.0, 40.0)
 ELLIPTIC_ASPECT_RATIOS = (4.0, 6.0, 8.0)
 K_SQUARE = {0.3: 0.287}  # shared reference, nu = 0.3
-FIGURE_WORKERS = min(2, os.cpu_count() or 1)   # processes that draw a run's figures (report.figure_workers)
+FIGURE_WORKERS = 2          # processes that draw a run's figures (report.figure_workers), at most the usable cores
 
 
 class Progress:
@@ -57,7 +58,7 @@ class Progress:
             where = f"implicit iteration {row['iteration']:>3}"
         cl = f" CL={row['CL']:.5f}" if "CL" in row else ""
         rollbacks = f" rollbacks={row['rollbacks']}" if row["rollbacks"] else ""
-        mesh = f" {row['mesh']}" if row.get("mesh") else ""    # the level of a mesh sequence
+        mesh = f" {row['mesh']}" if row.get("mesh") else ""    # the lattice (a level of a mesh sequence)
         line = (f"{self.label}{mesh}: {where} V={row['V_inf']:.3g} m/s R_U={row['R_U']:.2e}{cl}{rollbacks} "
                 f"({now - self.t0:.1f} s)")
         self.stream.write(("\r" + line + "\x1b[K") if self.interactive else line + "\n")
@@ -297,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mesh sequencing: solve these coarser lattices first (NCxNS,NCxNS,..., coarsest "
                         "first), each from the one before, and start this one from the last with the implicit "
                         f"phase only; auto: above {api.SEQUENCE_ABOVE} panels, halvings down to at most "
-                        f"{api.SEQUENCE_COARSEST} (48x48: 12x12,24x24), none without --aero")
+                        f"{api.SEQUENCE_COARSEST} (48x48: 12x12,24x24; a failed level: from rest), none "
+                        "with --aero")
     add_model_options(r)
     add_master_options(r)
     add_case_options(r)
@@ -406,7 +408,7 @@ def main(argv=None) -> int:
         print(f"memwing: {exc}", file=sys.stderr)
         return 2
     try:
-        with threadpool_limits(limits=args.blas_threads, user_api="blas"), report.figure_workers(FIGURE_WORKERS):
+        with threadpool_limits(limits=args.blas_threads, user_api="blas"), report.figure_workers(min(FIGURE_WORKERS, usable_cpus())):
             data = runner(args)(case, options, args, results.path)
         interrupt.check()
         results.publish()

@@ -33,11 +33,13 @@ UMASK = _umask()
 
 
 @contextlib.contextmanager
-def atomic(path: Path, mode: str = "w"):
+def atomic(path: Path, mode: str = "w", make_folder: bool = True):
     """Open a temporary file next to ``path`` and move it into place only on success, with
-    the permissions the umask gives a new file (mkstemp's are 0600)."""
+    the permissions the umask gives a new file (mkstemp's are 0600); ``make_folder``:
+    create its folder if missing (else that is an error)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if make_folder:
+        path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     try:
         with os.fdopen(fd, mode) as f:
@@ -113,9 +115,11 @@ def write_csv(path, header, rows) -> None:
 
 
 def write_png(path, fig) -> None:
+    """The figure as a PNG into an existing folder: a figure worker still drawing when its
+    run is abandoned must not make the discarded result folder again."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=130, bbox_inches="tight")
-    with atomic(path, "wb") as f:
+    with atomic(path, "wb", make_folder=False) as f:
         f.write(buffer.getvalue())
 
 
@@ -138,9 +142,6 @@ _drawing = []       # (future, figure, args) sent to it and not yet waited for
 
 
 def _worker_start():
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C and stops the pool
     pyplot()
 
 
@@ -152,23 +153,34 @@ def figure_workers(n: int = 2):
     figures are drawn in this one."""
     global _workers
     import multiprocessing
+    import signal
+    import threading
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start)
+    # The workers are started with Ctrl-C ignored, which they keep (Python leaves an ignored
+    # SIGINT ignored): the terminal sends it to them too, and the parent stops the pool.
+    main = threading.current_thread() is threading.main_thread()
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    pool = None
     try:
+        pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start)
         for _ in range(n):           # one task each, so that all n start at once
             pool.submit(int)
         _workers = pool
-    except (OSError, BrokenProcessPool):
+    except (OSError, NotImplementedError, BrokenProcessPool):   # no semaphores or processes here
         pass
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, handler)
     try:
         yield
         wait_figures()
     finally:
         _workers = None
         _drawing.clear()
-        pool.shutdown(wait=True, cancel_futures=True)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def draw(figure, *args) -> None:
@@ -364,11 +376,12 @@ def figure_convergence(path, history, title):
     levels = [k for k in range(1, len(mesh)) if mesh[k] != mesh[k - 1]]
     starts = [k for k in range(len(phase))
               if phase[k] == "implicit" and (k == 0 or phase[k - 1] != "implicit" or k in levels)]
+    ends = sorted(ramps + [k + 0.5 for k in levels])
     for a in (ax, ax_dv, ax3):
         for k in levels:
             a.axvline(k + 0.5, color="tab:green", lw=1)
-        for k in starts:       # the implicit phases shaded, up to the next ramp (or the end)
-            end = next((j for j in ramps if j > k + 1), len(history))
+        for k in starts:       # the implicit phases shaded, up to the next ramp or level (or the end)
+            end = next((j for j in ends if j > k + 1), len(history))
             a.axvspan(k + 1, end, color="0.93", lw=0)
         for k in rolled:
             a.axvline(k, color="tab:red", lw=0.6, alpha=0.7)

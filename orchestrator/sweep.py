@@ -364,7 +364,8 @@ def run_point(task: dict) -> dict:
 # -- the cluster ----------------------------------------------------------------------------
 
 def usable_cpus() -> int:
-    return len(os.sched_getaffinity(0))
+    """The cores this process may run on (its affinity where the platform has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 @contextlib.contextmanager

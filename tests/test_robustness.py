@@ -23,7 +23,7 @@ def test_sail_32x32_converges_with_defaults_to_the_strongly_relaxed_answer(tmp_p
     """Before the structure's step control the 32x32 sail folded a panel at implicit
     iteration 1; with every Newton increment relaxed by 0.1 it converged to CL 1.0134,
     CM_le -0.1607 (quoted to those digits)."""
-    code, data = run(tmp_path, fmu_root, "sail", "32x32")
+    code, data = run(tmp_path, fmu_root, "sail", "32x32", "--sequence", "none")    # from rest, as then
     assert code == 0 and data["converged"] and data["residual_history"][-1] < 1e-10
     assert data["CL"] == pytest.approx(1.0134, abs=1e-4)
     assert data["CM_le"] == pytest.approx(-0.1607, abs=1e-4)

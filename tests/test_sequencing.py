@@ -85,6 +85,33 @@ def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
     assert auto_sequence(64, 64) == [(16, 16), (32, 32)]
     assert auto_sequence(100, 100) == [(13, 13), (25, 25), (50, 50)]
     assert auto_sequence(48, 24) == [(12, 6), (24, 12)]
+    # no level with a side below four panels: a flat wing halves along its span only so far
+    assert auto_sequence(8, 200) == [(4, 100)] and auto_sequence(6, 100) == []
+
+
+def test_an_automatic_sequence_whose_coarse_level_fails_ramps_from_rest(tmp_path, monkeypatch):
+    from orchestrator import api
+    from orchestrator.velocity_stepping import CouplingError
+
+    monkeypatch.setattr(api, "SEQUENCE_ABOVE", 16)
+    monkeypatch.setattr(api, "SEQUENCE_COARSEST", 16)
+    assert api.auto_sequence(8, 8) == [(4, 4)]
+    real = api.run_case
+
+    def coarse_fails(case, *args, **kwargs):
+        if case.mesh.nc == 4:
+            raise CouplingError("no equilibrium on the coarse level", [{"mesh": "4x4"}])
+        return real(case, *args, **kwargs)
+
+    monkeypatch.setattr(api, "run_case", coarse_fails)
+    result = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    assert result.converged and result.n_explicit_steps > 0 and not result.levels
+    assert "the 4x4 level failed (no equilibrium on the coarse level)" in result.notes[0]
+    assert {row["mesh"] for row in result.history} == {"8x8"} and "sequence" in result.time_split_s
+    # a sequence asked for fails the run, with the path that failed
+    with pytest.raises(CouplingError, match="no equilibrium on the coarse level") as failed:
+        memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    assert failed.value.history == [{"mesh": "4x4"}]
 
 
 @pytest.mark.slow
@@ -107,7 +134,7 @@ def test_command_sequence_option(tmp_path, capsys):
     n_coarse = meshes.count("4x4")
     assert meshes == ["4x4"] * n_coarse + ["8x8"] * (len(rows) - n_coarse) and n_coarse > 200
     assert {r["phase"] for r in rows[n_coarse:]} == {"implicit"}
-    assert len(data["residual_history"]) == len(rows)
+    assert len(data["residual_history"]) == len([r for r in rows if not r["event"]])
     cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
     assert data["CL"] == pytest.approx(cold.CL, rel=1e-8)
     with pytest.raises(SystemExit):

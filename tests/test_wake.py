@@ -57,6 +57,12 @@ def test_wake_stations_grow_geometrically_from_the_trailing_edge_panels_to_the_w
     roots = np.roots(coefficients)
     r = max(z.real for z in roots if abs(z.imag) < 1e-9 and z.real > 1 + 1e-9)
     assert ratio == pytest.approx(np.full(n - 1, r), rel=1e-12)
+    # a long wake of few segments: a ratio beyond e, where the bracket is doubled first
+    far = VortexLattice(m.nc, m.ns, wake="relaxed", wake_panels=4, wake_length=100.0)
+    ds = np.diff(far.wake_stations(m.nodes, c_ref=1.0))
+    r = max(z.real for z in np.roots([first, 0, 0, -100.0, 100.0 - first]) if abs(z.imag) < 1e-9 and z.real > 1)
+    assert r > np.e and ds[0] == pytest.approx(first, rel=1e-12)
+    assert ds[1:] / ds[:-1] == pytest.approx(np.full(3, r), rel=1e-12) and ds.sum() == pytest.approx(100.0)
     # panels long enough to reach the length in n equal segments: equal segments
     short = lattice.wake_stations(m.nodes, c_ref=first * n / length / 2)
     assert np.diff(short) == pytest.approx(np.full(n, np.diff(short)[0]), rel=1e-14)
