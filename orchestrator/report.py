@@ -141,10 +141,6 @@ _workers = None     # the ProcessPoolExecutor of the open figure_workers block, 
 _drawing = []       # (future, figure, args) sent to it and not yet waited for
 
 
-def _worker_start():
-    pyplot()
-
-
 @contextlib.contextmanager
 def figure_workers(n: int = 2):
     """Draw the figures of :func:`draw` inside the block in ``n`` worker processes (spawned
@@ -164,7 +160,7 @@ def figure_workers(n: int = 2):
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     pool = None
     try:
-        pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start)
+        pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=pyplot)
         for _ in range(n):           # one task each, so that all n start at once
             pool.submit(int)
         _workers = pool

@@ -131,7 +131,7 @@ def test_paper_wrinkled_tangent_is_the_secant():
 def test_pressure_stiffness_matches_finite_difference_of_load():
     M = state_with("taut", 3)
     dp = np.linspace(0.5, 2.0, M.mesh.n_panels)
-    x = M._element_positions()
+    x = M._material_state()[0]          # element nodes (ne, 4, 3)
     Kp = element.pressure_stiffness(x, dp).transpose(0, 1, 3, 2, 4).reshape(-1, 12, 12)  # rows (k, i)
     h = 1e-6
     for e in (0, 4):
@@ -146,7 +146,7 @@ def test_pressure_stiffness_matches_finite_difference_of_load():
 
 def test_pressure_load_sums_to_pressure_times_current_area():
     M = state_with("taut", 4)
-    x = M._element_positions()
+    x = M._material_state()[0]          # element nodes (ne, 4, 3)
     R = element.pressure_load(x, np.full(len(x), 3.0)).reshape(-1, 4, 3).sum(axis=1)
     # a bilinear patch's vector area is (d1 x d2)/2 for its diagonals d1, d2
     area_vec = 0.5 * np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 1])

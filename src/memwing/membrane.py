@@ -329,10 +329,6 @@ class Membrane:
         """Current node positions ^t x = ^0 x + ^t u (Eq. 2d)."""
         return self.mesh.nodes + self.u
 
-    def _element_positions(self, u=None):
-        u = self.u if u is None else u
-        return (self.mesh.nodes + u)[self.mesh.quads]
-
     def _check_pressure(self, dp):
         dp = np.asarray(dp, dtype=float)
         if dp.shape not in ((), (1,), (self.mesh.n_panels,)):
@@ -359,8 +355,9 @@ class Membrane:
         cached = self._cached_state
         if cached is not None and cached[0] == key and np.array_equal(cached[1], u):
             return cached[2]
-        x = self._element_positions(u)
-        G = deformation_gradient(u[self.mesh.quads], self.geometry)   # du/dX: no cancellation in E
+        ue = u[self.mesh.quads]
+        x = self.mesh.nodes[self.mesh.quads] + ue
+        G = deformation_gradient(ue, self.geometry)   # du/dX: no cancellation in E
         F = self.geometry.F0 + G
         e = green_strain(G, self.geometry)
         state = x, F, e, wrinkle.respond(self.material_strain(e), self.E, self.nu, self.consistent)
