@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from memwing import mesh
+from memwing import biot_savart
 from memwing.biot_savart import Filaments
 from memwing import loads
 from memwing.vortex_lattice import VELOCITY_POINTS, VortexLattice
@@ -47,13 +48,19 @@ def direct_segment(p, a, b):
 
 
 # --------------------------------------------------------------------------- kernel
+# both paths of the Biot–Savart kernel: NumPy's expanded products and numba's compiled loops
+KERNELS = [False, pytest.param(True, marks=pytest.mark.skipif(
+    biot_savart.compiled_kernels() is None, reason="numba does not work here"))]
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
 @pytest.mark.parametrize("step", [1, 2])
-def test_kernel_matches_textbook_biot_savart(step):
+def test_kernel_matches_textbook_biot_savart(step, compiled):
     rng = np.random.default_rng(1)
     x = rng.normal(size=(4, 3, 3)) + 10.0  # away from the origin: the kernel centres itself
     u = np.array([1.0, 0.3, -0.2]) / np.linalg.norm([1.0, 0.3, -0.2])
     p = 3 * rng.normal(size=(6, 3)) + 10.0
-    fil = Filaments(x, u, core=0.0, step=step, chunk_bytes=8 * 12 * 2)  # two-row blocks
+    fil = Filaments(x, u, core=0.0, step=step, chunk_bytes=8 * 12 * 2, compiled=compiled)  # two-row blocks
     along, across, legs = rng.normal(size=(3, 3)), rng.normal(size=(4 // step, 2)), rng.normal(size=3)
     far = 1e6  # the semi-infinite legs as very long segments
     a = np.concatenate([x[:-1].reshape(-1, 3), x[::step, :-1].reshape(-1, 3), x[-1]])
@@ -69,7 +76,8 @@ def test_kernel_matches_textbook_biot_savart(step):
     assert np.allclose(wash, np.einsum("psk,pk->ps", direct_segment(p, a, b), n), rtol=0, atol=1e-9)
 
 
-def test_kernel_closed_forms_and_core():
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_kernel_closed_forms_and_core(compiled):
     # segment -L..L seen from distance d at its middle; semi-infinite leg from its start plane
     d, L = 0.3, 10.0
     x = np.array([[[-L, 0, 0], [-L, 50, 0]], [[L, 0, 0], [L, 50, 0]]])
@@ -78,13 +86,13 @@ def test_kernel_closed_forms_and_core():
         return fil.velocity(np.atleast_2d(p), np.array([[along, 0.0]]), np.zeros((2, 1)),
                             np.array([leg, 0.0]))
 
-    exact = Filaments(x, [1.0, 0, 0], core=0.0)
+    exact = Filaments(x, [1.0, 0, 0], core=0.0, compiled=compiled)
     v_segment = 2 * L / np.hypot(L, d) / (4 * np.pi * d)
     assert np.allclose(velocity(exact, [0, d, 0], along=1.0), [0, 0, v_segment], rtol=1e-12)
     assert np.allclose(velocity(exact, [L, d, 0], leg=1.0), [0, 0, 1 / (4 * np.pi * d)], rtol=1e-12)
     # on the filament: finite and zero; near it: d / (2 pi (d^2 + core^2))
     core = 1e-3
-    cored = Filaments(x, [1.0, 0, 0], core=core)
+    cored = Filaments(x, [1.0, 0, 0], core=core, compiled=compiled)
     for on in ([0.0, 0, 0], [3 * L, 0, 0]):
         assert np.allclose(velocity(cored, on, along=1.0, leg=1.0), 0.0)
     for dist in (0.1 * core, d):
@@ -92,7 +100,8 @@ def test_kernel_closed_forms_and_core():
         assert np.allclose(v, [0, -dist / (2 * np.pi * (dist**2 + core**2)), 0], rtol=1e-3)
 
 
-def test_kernel_is_invariant_under_rotation_and_translation():
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_kernel_is_invariant_under_rotation_and_translation(compiled):
     rng = np.random.default_rng(2)
     x, p = rng.normal(size=(4, 3, 3)), 2 * rng.normal(size=(5, 3))
     n = rng.normal(size=(5, 3))
@@ -104,11 +113,85 @@ def test_kernel_is_invariant_under_rotation_and_translation():
 
     def wash(x, u, p, n):
         got = []
-        Filaments(x, u, core=1e-6).normal_wash(p, n, lambda r, d, *w: got.extend(np.ravel(v) for v in w))
+        Filaments(x, u, core=1e-6, compiled=compiled).normal_wash(
+            p, n, lambda r, d, *w: got.extend(np.ravel(v) for v in w))
         return np.concatenate(got)
 
     assert np.allclose(wash(x @ R.T + shift, R @ u, p @ R.T + shift, n @ R.T), wash(x, u, p, n),
                        rtol=1e-9, atol=1e-12)
+
+
+def _textbook_wash(p, n, a, b, core):
+    """Washes of unit segments a -> b along n at p in extended precision, cored like the kernel."""
+    p, n, a, b = (np.asarray(v, dtype=np.longdouble) for v in (p, n, a, b))
+    r1, r2 = p[:, None] - a[None], p[:, None] - b[None]
+    ra, rb = np.sqrt((r1 * r1).sum(-1)), np.sqrt((r2 * r2).sum(-1))
+    den = ra * rb * (ra * rb + (r1 * r2).sum(-1)) + 0.5 * core**2 * ((b - a) ** 2).sum(-1)
+    return ((np.cross(r1, r2) * n[:, None]).sum(-1) * (ra + rb) / den / (4 * np.pi)).astype(float)
+
+
+@pytest.mark.skipif(biot_savart.compiled_kernels() is None, reason="numba does not work here")
+def test_compiled_kernel_is_accurate_next_to_a_segment():
+    """Points 1e-5 m off the mid-points of a row of 100 segments (cambered, 10 m from the
+    origin): the compiled kernel's washes equal an extended-precision evaluation to 3e-11
+    of the largest (measured 9e-12), where the expanded products lose 1.5e-7."""
+    m = mesh.rectangle(1.0, 1.0, 100, 100)
+    x = m.nodes + [10.0, 10.0, 0.0]
+    x[:, 2] += 0.05 * np.sin(np.pi * m.nodes[:, 0])
+    grid = m.grid(x)
+    a, b = grid[:-1, 40].reshape(-1, 3), grid[1:, 40].reshape(-1, 3)   # the spanwise row of nodes i = 40
+    p = 0.5 * (a + b)[::7] + [0.0, 0.0, 1e-5]
+    n = np.tile([0.3, 0.0, 1.0], (len(p), 1)) / np.hypot(0.3, 1.0)
+    expected = _textbook_wash(p, n, a, b, 1e-6)
+    for compiled, tol in ((True, 3e-11), (False, 1e-6)):
+        got = []
+        Filaments(grid[:, 40:41].transpose(1, 0, 2), [1.0, 0, 0], 1e-6, compiled=compiled).normal_wash(
+            p, n, lambda r, d, along, across, legs: got.append(across.reshape(len(across), -1).copy()))
+        err = np.abs(np.concatenate(got) - expected).max() / np.abs(expected).max()
+        assert err < tol, (compiled, err)
+
+
+@pytest.mark.skipif(biot_savart.compiled_kernels() is None, reason="numba does not work here")
+@pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
+def test_compiled_and_numpy_lattices_agree(monkeypatch, velocity_at):
+    """The whole solve on a cambered, twisted wing with dihedral: the two kernels give the
+    same pressures and coefficients (to the expanded products' accuracy)."""
+    m, x = twisted_wing(8, 16)
+    lattice = VortexLattice(m.nc, m.ns, velocity_at=velocity_at)
+    compiled = lattice.solve(x, 12.0, np.radians(5))
+    monkeypatch.setattr(biot_savart, "compiled_kernels", lambda: None)
+    plain = lattice.solve(x, 12.0, np.radians(5))
+    assert np.abs(compiled.dp - plain.dp).max() < 1e-9 * np.abs(plain.dp).max()
+    for key in ("CL", "CDi", "CL_near", "CD_near", "CM_le"):
+        assert getattr(compiled, key) == pytest.approx(getattr(plain, key), rel=1e-10, abs=1e-12)
+
+
+def test_kernel_without_numba(monkeypatch):
+    """Where numba does not import the NumPy path runs; asking for the compiled one says why,
+    and a numba that imports but cannot compile falls back with a warning."""
+    import sys
+
+    import memwing
+
+    monkeypatch.setitem(sys.modules, "numba", None)      # import numba: ImportError
+    monkeypatch.delitem(sys.modules, "memwing.biot_savart_compiled", raising=False)
+    monkeypatch.delattr(memwing, "biot_savart_compiled", raising=False)
+    monkeypatch.setattr(biot_savart, "compiled_kernels", biot_savart.compiled_kernels.__wrapped__)
+    x = np.zeros((2, 2, 3)) + [[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, 0]]]
+    assert biot_savart.compiled_kernels() is None
+    assert Filaments(x, [1.0, 0, 0], 0.0)._compiled is None
+    with pytest.raises(ImportError, match="need numba"):
+        Filaments(x, [1.0, 0, 0], 0.0, compiled=True)
+    monkeypatch.undo()
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("cannot cache function: no locator available")
+
+    kernels = pytest.importorskip("memwing.biot_savart_compiled")
+    monkeypatch.setattr(biot_savart, "compiled_kernels", biot_savart.compiled_kernels.__wrapped__)
+    monkeypatch.setattr(kernels, "velocity", broken)
+    with pytest.warns(RuntimeWarning, match="no locator available"):
+        assert biot_savart.compiled_kernels() is None
 
 
 # --------------------------------------------------------------------------- Eq. 10a consistency

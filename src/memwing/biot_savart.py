@@ -28,11 +28,18 @@ eps (extent / distance)^2 in relative accuracy (1e-10 at a thousandth of the ext
 Points are processed in row blocks (each (rows x grid points) temporary at most
 ``chunk_bytes``; a worker holds about six), one thread per worker, each with its own reused
 work arrays, so memory stays bounded whatever the lattice size.
+
+Where numba imports, the same law runs compiled (:mod:`memwing.biot_savart_compiled`,
+``compiled=None``, the default; ``False``: this NumPy path; ``True``: compiled or an
+error): each pair formed directly, without the expansion and its loss of accuracy, and
+without (points x filaments) temporaries but the row blocks' washes; 3-6 times faster.
 """
 
 from __future__ import annotations
 
+import functools
 import os
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -42,6 +49,27 @@ FOUR_PI = 4.0 * np.pi
 # here are cut into column tiles below it, so that the worker threads do not contend for
 # the BLAS thread pool (which made assembly several times slower on 2 cores).
 BLAS_SERIAL = 2**18
+
+
+@functools.cache
+def compiled_kernels():
+    """The module of compiled kernels, or None where numba does not import. Where it imports
+    but cannot compile or cache (no writable cache folder, an unsupported platform), the NumPy
+    path runs instead, with a warning naming why."""
+    try:
+        from . import biot_savart_compiled as kernels
+    except ImportError:
+        return None
+    try:   # compile (or load from numba's cache) now, on a grid of 2 x 2 points
+        square = Filaments(np.eye(3)[:2, None] + [[[0, 0, 0], [0, 1, 0]]], [1.0, 0, 0], 0.0,
+                           compiled=kernels)
+        square.velocity(np.ones((1, 3)), np.ones(2), np.ones(2), np.ones(2))
+        square.normal_wash(np.ones((1, 3)), np.ones((1, 3)), lambda *washes: None)
+    except Exception as exc:  # noqa: BLE001 - any failure of numba: fall back, say why
+        warnings.warn(f"compiled Biot–Savart kernels unavailable ({type(exc).__name__}: {exc}); "
+                      "using the NumPy path", RuntimeWarning, stacklevel=2)
+        return None
+    return kernels
 
 
 def _rows5(p: np.ndarray) -> np.ndarray:
@@ -72,7 +100,8 @@ class Filaments:
     """Unit-strength filaments on a grid of points (A, B, 3); see the module docstring."""
 
     def __init__(self, points, u, core: float, step: int = 1, chunk_bytes: int = 2**21,
-                 workers: int | None = None, across_rows: int | None = None):
+                 workers: int | None = None, across_rows: int | None = None,
+                 compiled: bool | None = None):
         x = np.asarray(points, dtype=float)
         self.shape = x.shape[:2]
         self.step = step
@@ -93,18 +122,33 @@ class Filaments:
         self.rows = max(1, int(chunk_bytes) // (8 * self._x5.shape[1]))
         self.workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                    else os.cpu_count())
+        if compiled is None or compiled is True:
+            self._compiled = compiled_kernels()
+            if compiled and self._compiled is None:
+                raise ImportError("compiled Biot–Savart kernels need numba, which does not work here")
+        else:   # False, or the kernels module itself (its first compilation)
+            self._compiled = compiled or None
+        if self._compiled is not None:
+            self._X = np.ascontiguousarray(x.reshape(-1, 3).T)
+            self._across_starts = np.arange(self._across_rows.start, self._across_rows.stop,
+                                            step, dtype=np.int64) * self.shape[1]
+            self._cores = (self._along.core.ravel(), self._across.core.ravel())
 
-    def _blocks(self, n_points: int, fn):
-        """Call fn(rows, work) over row blocks, each thread with its own work arrays. The
-        blocks are of equal size, as many as the workers (or a multiple), so that no worker
-        waits for another's extra block (576 points: 4 x 144 rows instead of 218, 218, 140)."""
-        n_blocks = -(-n_points // self.rows)
+    def _compiled_args(self):
+        return (self._X, self.shape[1], self._across_starts, *self._cores, self.u, self._leg_core)
+
+    def _blocks(self, n_points: int, fn, sizes, rows: int | None = None):
+        """Call fn(rows, work) over row blocks, each thread with its own work arrays, one
+        (rows, s) array per entry s of ``sizes``. The blocks are of equal size, as many as the
+        workers (or a multiple), so that no worker waits for another's extra block (576
+        points: 4 x 144 rows instead of 218, 218, 140); at most ``rows`` (default: a
+        ``chunk_bytes`` temporary per grid point) rows each."""
+        n_blocks = -(-n_points // (rows or self.rows))
         if n_blocks > 1:
             n_blocks = -(-n_blocks // self.workers) * self.workers
         rows = -(-n_points // n_blocks)
         blocks = [slice(k, min(k + rows, n_points)) for k in range(0, n_points, rows)]
         m = min(rows, n_points)
-        sizes = [self._x5.shape[1]] + 3 * [self._along.size] + 3 * [self._across.size]
 
         def run(part):
             work = [np.empty((m, s)) for s in sizes]
@@ -169,6 +213,8 @@ class Filaments:
         n = np.asarray(n, dtype=float)
         n = n[None] if n.ndim == 2 else n
         n_a, n_b = self.shape
+        if self._compiled is not None:
+            return self._compiled_wash(p, n, combine)
 
         def block(r, work):
             pr, m = p[r], len(p[r])
@@ -182,7 +228,28 @@ class Filaments:
                 leg = k_leg * (np.einsum("ij,ij->i", w, pr)[:, None] - w @ self._legs.T)
                 combine(r, d, washes[0].reshape(m, n_a - 1, n_b), washes[1].reshape(m, -1, n_b - 1), leg)
 
-        self._blocks(len(p), block)
+        self._blocks(len(p), block, self._numpy_work)
+
+    @property
+    def _numpy_work(self):
+        return [self._x5.shape[1]] + 3 * [self._along.size] + 3 * [self._across.size]
+
+    def _compiled_wash(self, p, n, combine):
+        """normal_wash by the compiled kernel: per row block the washes along every direction,
+        then ``combine`` for each, in the worker threads."""
+        (n_a, n_b), n_dir = self.shape, len(n)
+        sizes = (self._along.size, self._across.size, n_b)
+
+        def block(r, work):
+            m = r.stop - r.start
+            along, across, legs = (w.reshape(m, n_dir, s) for w, s in zip(work, sizes))
+            self._compiled.normal_wash(p[r], np.ascontiguousarray(n[:, r]), *self._compiled_args(),
+                                       np.empty(self._X.shape[1]), along, across, legs)
+            for d in range(n_dir):
+                combine(r, d, along[:, d].reshape(m, n_a - 1, n_b), across[:, d].reshape(m, -1, n_b - 1),
+                        legs[:, d])
+
+        self._blocks(len(p), block, [n_dir * s for s in sizes])
 
     def velocity(self, p, along, across, legs, on_across=None) -> np.ndarray:
         """Velocity (M, 3) at points p from filaments of strengths ``along`` (A-1, B),
@@ -192,6 +259,8 @@ class Filaments:
         bound-vortex mid-point), left out: its velocity there is zero, which the core would
         turn into 0 * (1 / core^2), i.e. noise."""
         p = np.asarray(p, dtype=float) - self.origin
+        if self._compiled is not None:
+            return self._compiled_velocity(p, along, across, legs, on_across)
         weights = [np.ascontiguousarray((seg.cross6 * np.ravel(g)).T)
                    for seg, g in ((self._along, along), (self._across, across))]
         leg_weights = np.column_stack([np.ones(len(legs)), self._legs]) * legs[:, None] / FOUR_PI
@@ -206,7 +275,20 @@ class Filaments:
             h = k_leg @ leg_weights
             v[r] = np.cross(pr, g[:, :3]) + g[:, 3:] + np.cross(self.u, pr * h[:, :1] - h[:, 1:])
 
-        self._blocks(len(p), block)
+        self._blocks(len(p), block, self._numpy_work)
+        return v
+
+    def _compiled_velocity(self, p, along, across, legs, on_across):
+        """velocity by the compiled kernel: no temporaries, so one block per worker."""
+        skip = np.full(len(p), -1, dtype=np.int64) if on_across is None else np.asarray(on_across, np.int64)
+        strengths = [np.ascontiguousarray(np.ravel(s), dtype=float) for s in (along, across, legs)]
+        v = np.empty((len(p), 3))
+
+        def block(r, work):
+            self._compiled.velocity(p[r], *self._compiled_args(), np.empty(self._X.shape[1]), *strengths,
+                                    skip[r], v[r])
+
+        self._blocks(len(p), block, [], rows=-(-len(p) // self.workers))
         return v
 
 

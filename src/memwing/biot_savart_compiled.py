@@ -1,0 +1,121 @@
+"""Compiled (numba) kernels of :class:`memwing.biot_savart.Filaments`: the same Biot–Savart
+law (that module's docstring), each (point, segment) pair formed directly in registers,
+r1 = p - a, r2 = p - b, instead of NumPy's expanded products over (points x filaments).
+
+Each point's distances to the grid points are computed once and shared by the segments
+that end there (in ``dist``, a work array of one entry per grid point), as in the NumPy
+path. No (points x filaments) temporaries: ``velocity`` sums over the filaments per point,
+``normal_wash`` writes one row block's washes. The direct form is also the more accurate:
+near a segment the expansion's cancellations cost up to 1e-7 relative at 100 x 100 panels,
+the direct form 1e-11. The kernels release the GIL: the caller's threads run row blocks
+side by side, as they do NumPy's. Every inner loop indexes its arrays by its own counter
+only (views start where the segments do), so that LLVM vectorizes it: an index such as
+s + B may be negative for all it knows, and numba's wraparound check then keeps the loop
+scalar (three times slower).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+INV_FOUR_PI = 0.25 / np.pi
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def _distances(px, py, pz, X, dist):
+    X0, X1, X2 = X[0], X[1], X[2]
+    for g in range(X.shape[1]):
+        dx, dy, dz = px - X0[g], py - X1[g], pz - X2[g]
+        dist[g] = np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def _segment_wash(px, py, pz, nx, ny, nz, X, dist, a, b, n, core, out):
+    """out[s] = velocity along n at p of the unit segment from grid point a + s to b + s."""
+    a0, a1, a2, da = X[0, a:], X[1, a:], X[2, a:], dist[a:]
+    b0, b1, b2, db = X[0, b:], X[1, b:], X[2, b:], dist[b:]
+    for s in range(n):
+        ax, ay, az = px - a0[s], py - a1[s], pz - a2[s]
+        bx, by, bz = px - b0[s], py - b1[s], pz - b2[s]
+        cn = (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz
+        ra, rb = da[s], db[s]
+        rab = ra * rb
+        out[s] = INV_FOUR_PI * cn * (ra + rb) / (rab * (rab + ax * bx + ay * by + az * bz) + core[s])
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def _segment_velocity(px, py, pz, X, dist, a, b, n, core, strength):
+    """Velocity at p of the segments from grid points a + s to b + s of the strengths."""
+    a0, a1, a2, da = X[0, a:], X[1, a:], X[2, a:], dist[a:]
+    b0, b1, b2, db = X[0, b:], X[1, b:], X[2, b:], dist[b:]
+    vx = vy = vz = 0.0
+    for s in range(n):
+        ax, ay, az = px - a0[s], py - a1[s], pz - a2[s]
+        bx, by, bz = px - b0[s], py - b1[s], pz - b2[s]
+        ra, rb = da[s], db[s]
+        rab = ra * rb
+        k = strength[s] * (ra + rb) / (rab * (rab + ax * bx + ay * by + az * bz) + core[s])
+        vx += k * (ay * bz - az * by)
+        vy += k * (az * bx - ax * bz)
+        vz += k * (ax * by - ay * bx)
+    return vx, vy, vz
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def normal_wash(p, n, X, B, across_starts, core_along, core_across, u, leg_core,
+                dist, along, across, legs):
+    """Velocity along n[d, m] at p[m] (m, 3) per unit strength: of the along segments
+    f -> f + B (f < G - B) into along[m, d], of the across segments of the rows starting at
+    across_starts into across[m, d] (row-major), of the legs from the last B grid points
+    into legs[m, d]. X: grid points (3, G); dist: work array (G,)."""
+    G = X.shape[1]
+    n_along = G - B
+    for i in range(p.shape[0]):
+        px, py, pz = p[i, 0], p[i, 1], p[i, 2]
+        _distances(px, py, pz, X, dist)
+        for d in range(n.shape[0]):
+            nx, ny, nz = n[d, i, 0], n[d, i, 1], n[d, i, 2]
+            _segment_wash(px, py, pz, nx, ny, nz, X, dist, 0, B, n_along, core_along, along[i, d])
+            for r in range(across_starts.shape[0]):
+                k = r * (B - 1)
+                _segment_wash(px, py, pz, nx, ny, nz, X, dist, across_starts[r], across_starts[r] + 1,
+                              B - 1, core_across[k:], across[i, d, k:])
+            # (u x r).n = (n x u).r
+            wx, wy, wz = ny * u[2] - nz * u[1], nz * u[0] - nx * u[2], nx * u[1] - ny * u[0]
+            c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
+            out = legs[i, d]
+            for j in range(B):
+                rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]
+                out[j] = INV_FOUR_PI * (wx * rx + wy * ry + wz * rz) / (
+                    dc[j] * (dc[j] - (u[0] * rx + u[1] * ry + u[2] * rz)) + leg_core)
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def velocity(p, X, B, across_starts, core_along, core_across, u, leg_core, dist,
+             along, across, legs, skip, v):
+    """v[m] = velocity at p[m] (m, 3) of the along, across and leg filaments (layout of
+    :func:`normal_wash`) of strengths ``along``, ``across`` and ``legs``; skip[m] >= 0: an
+    across segment (flat index) left out at p[m]."""
+    G = X.shape[1]
+    n_along = G - B
+    for i in range(p.shape[0]):
+        px, py, pz = p[i, 0], p[i, 1], p[i, 2]
+        _distances(px, py, pz, X, dist)
+        vx, vy, vz = _segment_velocity(px, py, pz, X, dist, 0, B, n_along, core_along, along)
+        for r in range(across_starts.shape[0]):
+            k = r * (B - 1)
+            weights = across[k:k + B - 1].copy()
+            if k <= skip[i] < k + B - 1:
+                weights[skip[i] - k] = 0.0
+            wx, wy, wz = _segment_velocity(px, py, pz, X, dist, across_starts[r], across_starts[r] + 1,
+                                           B - 1, core_across[k:], weights)
+            vx, vy, vz = vx + wx, vy + wy, vz + wz
+        c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
+        for j in range(B):
+            rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]
+            k = legs[j] / (dc[j] * (dc[j] - (u[0] * rx + u[1] * ry + u[2] * rz)) + leg_core)
+            vx += k * (u[1] * rz - u[2] * ry)
+            vy += k * (u[2] * rx - u[0] * rz)
+            vz += k * (u[0] * ry - u[1] * rx)
+        v[i, 0], v[i, 1], v[i, 2] = INV_FOUR_PI * vx, INV_FOUR_PI * vy, INV_FOUR_PI * vz
