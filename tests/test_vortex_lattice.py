@@ -121,6 +121,48 @@ def test_kernel_is_invariant_under_rotation_and_translation(compiled):
                        rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("compiled", KERNELS)
+@pytest.mark.parametrize("step, rows", [(1, 3), (2, 2), (2, 1)])
+def test_ring_wash_matches_textbook_loops(step, rows, compiled):
+    """Filaments.ring_wash: each ring the closed loop of its segments, the last row's
+    horseshoes running on to infinity (legs as very long segments), a skipped segment left
+    out of both rings it bounds."""
+    rng = np.random.default_rng(5)
+    A, B = 5, 4
+    x = rng.normal(size=(A, B, 3)) + [[[2.0 * a, 1.5 * b, 0.0] for b in range(B)] for a in range(A)]
+    u = np.array([1.0, 0.1, 0.2]) / np.linalg.norm([1.0, 0.1, 0.2])
+    p = rng.normal(size=(7, 3)) * 3 + [4.0, 2.0, 0.0]
+    n = rng.normal(size=(2, 7, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    skip = np.array([-1, 0, 2, -1, 1, -1, 2])
+    fil = Filaments(x, u, core=0.0, step=step, across_rows=rows, chunk_bytes=8 * 20 * 3, compiled=compiled)
+    got = fil.ring_wash(p, n, skip)
+    far = x[-1] + 1e6 * u
+    starts = [step * r for r in range(rows)]
+    for r in range(rows):
+        for j in range(B - 1):
+            a0 = starts[r]
+            a1 = starts[r + 1] if r + 1 < rows else A - 1
+            seg_a, seg_b, keys = [x[a0, j]], [x[a0, j + 1]], [r * (B - 1) + j]   # across (r, j)
+            for a in range(a0, a1):                                                # out along j+1
+                seg_a.append(x[a, j + 1]), seg_b.append(x[a + 1, j + 1]), keys.append(-1)
+            if r + 1 < rows:                                                       # across (r+1, j) reversed
+                seg_a.append(x[a1, j + 1]), seg_b.append(x[a1, j]), keys.append((r + 1) * (B - 1) + j)
+            else:                                                                  # the legs
+                seg_a += [x[A - 1, j + 1], far[j]]
+                seg_b += [far[j + 1], x[A - 1, j]]
+                keys += [-1, -1]
+            for a in range(a1 - 1, a0 - 1, -1):                                    # back along j
+                seg_a.append(x[a + 1, j]), seg_b.append(x[a, j]), keys.append(-1)
+            w = direct_segment(p, np.array(seg_a), np.array(seg_b))                # (7, S, 3)
+            keys = np.array(keys)
+            w[(keys[None, :] == skip[:, None]) & (keys[None, :] >= 0)] = 0.0
+            expected = np.einsum("psk,dpk->dp", w, n)
+            assert np.allclose(got[:, :, r * (B - 1) + j], expected, rtol=0, atol=1e-9), (r, j)
+    with pytest.raises(ValueError, match="skip"):
+        fil.ring_wash(p, n, np.full(7, rows * (B - 1)))
+
+
 def _textbook_wash(p, n, a, b, core):
     """Washes of unit segments a -> b along n at p in extended precision, cored like the kernel."""
     p, n, a, b = (np.asarray(v, dtype=np.longdouble) for v in (p, n, a, b))

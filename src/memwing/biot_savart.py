@@ -65,6 +65,7 @@ def compiled_kernels():
                            compiled=kernels)
         square.velocity(np.ones((1, 3)), np.ones(2), np.ones(2), np.ones(2))
         square.normal_wash(np.ones((1, 3)), np.ones((1, 3)), lambda *washes: None)
+        square.ring_wash(np.ones((1, 3)), np.ones((1, 3)))
     except Exception as exc:  # noqa: BLE001 - any failure of numba: fall back, say why
         warnings.warn(f"compiled Biot–Savart kernels unavailable ({type(exc).__name__}: {exc}); "
                       "using the NumPy path", RuntimeWarning, stacklevel=2)
@@ -229,6 +230,51 @@ class Filaments:
                 combine(r, d, washes[0].reshape(m, n_a - 1, n_b), washes[1].reshape(m, -1, n_b - 1), leg)
 
         self._blocks(len(p), block, self._numpy_work)
+
+    def ring_wash(self, p, n, skip=None) -> np.ndarray:
+        """(D, M, R (B-1)): the velocity along n (as in :meth:`normal_wash`) at points p per
+        unit circulation of each ring of the grid, R its across rows, in the order r (B-1) + j.
+        Ring (r, j) is the closed loop of across segment (r, j), line j+1 from across row r
+        to the next, across segment (r+1, j) reversed and line j back; the last row's rings
+        run on to infinity along the rest of their lines and the legs (horseshoes).
+        ``skip[m]`` >= 0: the flat index of an across segment left out at p[m] (a point on it:
+        its velocity there is zero)."""
+        n = np.asarray(n, dtype=float)
+        n = n[None] if n.ndim == 2 else n
+        n_b = self.shape[1]
+        n_rows = self._across.size // (n_b - 1)
+        out = np.empty((len(n), len(p), n_rows * (n_b - 1)))
+        skip = np.full(len(p), -1, dtype=np.int64) if skip is None else np.asarray(skip, dtype=np.int64)
+        if skip.shape != (len(p),) or skip.size and not -1 <= skip.min() <= skip.max() < self._across.size:
+            raise ValueError(f"skip needs one across-segment index in [-1, {self._across.size}) per point")
+        if self._compiled is not None:
+            q = np.asarray(p, dtype=float) - self.origin
+            n_points, n_segments = self._X.shape[1], self._along.size + self._across.size + n_b
+
+            def block(r, work):
+                for d in range(len(n)):
+                    self._compiled.ring_wash(q[r], np.ascontiguousarray(n[d:d + 1, r]), *self._compiled_args(),
+                                             skip[r], np.empty(n_points), np.empty(n_segments),
+                                             np.empty((n_rows, n_b)), out[d:d + 1, r])
+
+            self._blocks(len(p), block, [], rows=-(-len(p) // self.workers))
+            return out
+        step = self.step
+
+        def combine(r, d, along, across, legs):
+            m, on = len(legs), np.flatnonzero(skip[r] >= 0)
+            across[on, skip[r][on] // (n_b - 1), skip[r][on] % (n_b - 1)] = 0.0
+            pieces = np.empty((m, n_rows, n_b))   # each line from one across row to the next
+            np.add.reduce(along[:, :step * (n_rows - 1)].reshape(m, n_rows - 1, step, n_b), axis=2,
+                          out=pieces[:, :-1])
+            np.add(along[:, step * (n_rows - 1):].sum(axis=1), legs, out=pieces[:, -1])
+            ring = out[d, r].reshape(m, n_rows, n_b - 1)
+            np.subtract(pieces[:, :, 1:], pieces[:, :, :-1], out=ring)
+            ring += across
+            ring[:, :-1] -= across[:, 1:]
+
+        self.normal_wash(p, n, combine)
+        return out
 
     @property
     def _numpy_work(self):

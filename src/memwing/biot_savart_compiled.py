@@ -5,7 +5,8 @@ r1 = p - a, r2 = p - b, instead of NumPy's expanded products over (points x fila
 Each point's distances to the grid points are computed once and shared by the segments
 that end there (in ``dist``, a work array of one entry per grid point), as in the NumPy
 path. No (points x filaments) temporaries: ``velocity`` sums over the filaments per point,
-``normal_wash`` writes one row block's washes. The direct form is also the more accurate:
+``ring_wash`` combines one point's washes into its rings' at once, ``normal_wash`` writes
+one row block's washes. The direct form is also the more accurate:
 near a segment the expansion's cancellations cost up to 1e-7 relative at 100 x 100 panels,
 the direct form 1e-11. The kernels release the GIL: the caller's threads run row blocks
 side by side, as they do NumPy's. Every inner loop indexes its arrays by its own counter
@@ -63,32 +64,78 @@ def _segment_velocity(px, py, pz, X, dist, a, b, n, core, strength):
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def _point_wash(px, py, pz, nx, ny, nz, X, B, across_starts, core_along, core_across, u, leg_core,
+                dist, along, across, legs):
+    """The washes along n at p of every along, across and leg filament (one point)."""
+    n_along = X.shape[1] - B
+    _segment_wash(px, py, pz, nx, ny, nz, X, dist, 0, B, n_along, core_along, along)
+    for r in range(across_starts.shape[0]):
+        k = r * (B - 1)
+        _segment_wash(px, py, pz, nx, ny, nz, X, dist, across_starts[r], across_starts[r] + 1,
+                      B - 1, core_across[k:], across[k:])
+    # (u x r).n = (n x u).r
+    wx, wy, wz = ny * u[2] - nz * u[1], nz * u[0] - nx * u[2], nx * u[1] - ny * u[0]
+    c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
+    for j in range(B):
+        rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]
+        legs[j] = INV_FOUR_PI * (wx * rx + wy * ry + wz * rz) / (
+            dc[j] * (dc[j] - (u[0] * rx + u[1] * ry + u[2] * rz)) + leg_core)
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
 def normal_wash(p, n, X, B, across_starts, core_along, core_across, u, leg_core,
                 dist, along, across, legs):
     """Velocity along n[d, m] at p[m] (m, 3) per unit strength: of the along segments
     f -> f + B (f < G - B) into along[m, d], of the across segments of the rows starting at
     across_starts into across[m, d] (row-major), of the legs from the last B grid points
     into legs[m, d]. X: grid points (3, G); dist: work array (G,)."""
-    G = X.shape[1]
-    n_along = G - B
     for i in range(p.shape[0]):
         px, py, pz = p[i, 0], p[i, 1], p[i, 2]
         _distances(px, py, pz, X, dist)
         for d in range(n.shape[0]):
-            nx, ny, nz = n[d, i, 0], n[d, i, 1], n[d, i, 2]
-            _segment_wash(px, py, pz, nx, ny, nz, X, dist, 0, B, n_along, core_along, along[i, d])
-            for r in range(across_starts.shape[0]):
-                k = r * (B - 1)
-                _segment_wash(px, py, pz, nx, ny, nz, X, dist, across_starts[r], across_starts[r] + 1,
-                              B - 1, core_across[k:], across[i, d, k:])
-            # (u x r).n = (n x u).r
-            wx, wy, wz = ny * u[2] - nz * u[1], nz * u[0] - nx * u[2], nx * u[1] - ny * u[0]
-            c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
-            out = legs[i, d]
+            _point_wash(px, py, pz, n[d, i, 0], n[d, i, 1], n[d, i, 2], X, B, across_starts, core_along,
+                        core_across, u, leg_core, dist, along[i, d], across[i, d], legs[i, d])
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
+def ring_wash(p, n, X, B, across_starts, core_along, core_across, u, leg_core, skip,
+              dist, segments, pieces, out):
+    """out[d, m, r (B-1) + j]: velocity along n[d, m] at p[m] (m, 3) per unit circulation of
+    the ring (r, j) of :meth:`memwing.biot_savart.Filaments.ring_wash`; skip[m] >= 0: an
+    across segment (flat index) left out at p[m]. Work arrays: ``dist`` (G,), ``segments``
+    (one entry per filament), ``pieces`` (across rows, B)."""
+    n_along, n_rows = X.shape[1] - B, across_starts.shape[0]
+    n_across = n_rows * (B - 1)
+    along, across, legs = segments[:n_along], segments[n_along:n_along + n_across], segments[n_along + n_across:]
+    for i in range(p.shape[0]):
+        px, py, pz = p[i, 0], p[i, 1], p[i, 2]
+        _distances(px, py, pz, X, dist)
+        for d in range(n.shape[0]):
+            _point_wash(px, py, pz, n[d, i, 0], n[d, i, 1], n[d, i, 2], X, B, across_starts, core_along,
+                        core_across, u, leg_core, dist, along, across, legs)
+            if skip[i] >= 0:
+                across[skip[i]] = 0.0
+            # the piece of each line from one across row to the next (the last: to infinity)
+            pieces[:] = 0.0
+            row = 0
+            for a in range(n_along // B):
+                if row + 1 < n_rows and a * B >= across_starts[row + 1]:
+                    row += 1
+                piece, seg = pieces[row], along[a * B:]
+                for j in range(B):
+                    piece[j] += seg[j]
+            piece = pieces[n_rows - 1]
             for j in range(B):
-                rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]
-                out[j] = INV_FOUR_PI * (wx * rx + wy * ry + wz * rz) / (
-                    dc[j] * (dc[j] - (u[0] * rx + u[1] * ry + u[2] * rz)) + leg_core)
+                piece[j] += legs[j]
+            # ring (r, j): across r, out along line j + 1, across r + 1 reversed, back along line j
+            for r in range(n_rows):
+                piece, bound, ring = pieces[r], across[r * (B - 1):], out[d, i, r * (B - 1):]
+                for j in range(B - 1):
+                    ring[j] = piece[j + 1] - piece[j] + bound[j]
+                if r + 1 < n_rows:
+                    bound = across[(r + 1) * (B - 1):]
+                    for j in range(B - 1):
+                        ring[j] -= bound[j]
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)

@@ -403,30 +403,12 @@ class VortexLattice:
     def _ring_wash(self, geo: _Geometry, points, directions, own_bound=None) -> np.ndarray:
         """(D, M, Np): velocity along ``directions`` (D, M, 3) at ``points`` (M, 3) per unit
         ring circulation, columns in ring order q. ``own_bound[m]`` = (i, j) of a bound
-        segment that point m lies on, left out (its velocity there is zero)."""
-        nc, ns, n_wake = self.nc, self.ns, geo.n_wake
-        a = np.empty((len(directions), len(points), self.n_panels))
-
-        def combine(r, d, side, bound, leg):
-            # side (m, 2nc-1+n_wake, ns+1), bound (m, nc, ns), leg (m, ns+1): the pieces from
-            # Q_i to Q_{i+1} on each line, and from Q_{nc-1} to infinity
-            if own_bound is not None:
-                bound[np.arange(len(bound)), own_bound[r, 0], own_bound[r, 1]] = 0.0
-            pieces = np.empty((len(bound), nc, ns + 1))
-            if n_wake == 0:
-                np.add(side[:, 0:-1:2], side[:, 1::2], out=pieces[:, :-1])
-                np.add(side[:, -1], leg, out=pieces[:, -1])
-            else:   # the last piece runs on through the wake segments
-                np.add(side[:, 0:2 * nc - 2:2], side[:, 1:2 * nc - 1:2], out=pieces[:, :-1])
-                np.add(side[:, 2 * nc - 2:].sum(axis=1), leg, out=pieces[:, -1])
-            # ring (i, j): out along line j+1, bound i+1 reversed, back along line j, bound i
-            out = a[d, r].reshape(-1, nc, ns)
-            np.subtract(pieces[:, :, 1:], pieces[:, :, :-1], out=out)
-            out += bound
-            out[:, :-1] -= bound[:, 1:]
-
-        geo.filaments.normal_wash(points, directions, combine)
-        return a
+        segment that point m lies on, left out (its velocity there is zero). The rings of the
+        filament grid are the lattice's: ring (i, j) runs along bound i, down side line j+1 to
+        bound i+1, back along it and up line j; those of the last row (i = nc-1) run on
+        through the wake to infinity."""
+        skip = None if own_bound is None else own_bound[:, 0] * self.ns + own_bound[:, 1]
+        return geo.filaments.ring_wash(points, directions, skip)
 
     def _ring_influence(self, geo: _Geometry) -> np.ndarray:
         order = self._ring_order()
