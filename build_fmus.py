@@ -7,7 +7,8 @@
 Each FMU carries the whole case (lattice nodes, node sets, supports, material, flow) in
 ``resources/memwing_case.json`` and a copy of the ``memwing`` package in
 ``resources/memwing_lib`` (used only when the host's Python cannot import memwing), so it
-runs in any Python with numpy and scipy. The FMUs' start values are the case's values.
+runs in any Python with numpy and scipy (with numba too, the lattice's Biot–Savart runs
+compiled). The FMUs' start values are the case's values.
 
 ``--ssp`` also writes, for an independent co-simulation engine such as libcosim,
 ``<aero>.ssp`` archives (SystemStructure.ssd + the two FMUs) that couple

@@ -32,7 +32,8 @@ work arrays, so memory stays bounded whatever the lattice size.
 Where numba imports, the same law runs compiled (:mod:`memwing.biot_savart_compiled`,
 ``compiled=None``, the default; ``False``: this NumPy path; ``True``: compiled or an
 error): each pair formed directly, without the expansion and its loss of accuracy, and
-without (points x filaments) temporaries but the row blocks' washes; 3-6 times faster.
+without (points x filaments) temporaries; on 2 cores 4 times faster for the rings of 144
+to 2,500 panels and 6 times for 10,000, 2.3-7 times for the velocities.
 """
 
 from __future__ import annotations
