@@ -54,19 +54,22 @@ BLAS_SERIAL = 2**18
 
 @functools.cache
 def compiled_kernels():
-    """The module of compiled kernels, or None where numba does not import. Where it imports
-    but cannot compile or cache (no writable cache folder, an unsupported platform), the NumPy
-    path runs instead, with a warning naming why."""
+    """The module of compiled kernels, or None where numba is not installed. Where it is but
+    cannot import, compile or cache (a NumPy it does not support, no writable cache folder),
+    the NumPy path runs instead, with a warning naming why."""
     try:
         from . import biot_savart_compiled as kernels
-    except ImportError:
-        return None
-    try:   # compile (or load from numba's cache) now, on a grid of 2 x 2 points
+
+        # compile (or load from numba's cache) now, on a grid of 2 x 2 points
         square = Filaments(np.eye(3)[:2, None] + [[[0, 0, 0], [0, 1, 0]]], [1.0, 0, 0], 0.0,
                            compiled=kernels)
         square.velocity(np.ones((1, 3)), np.ones(2), np.ones(2), np.ones(2))
         square.normal_wash(np.ones((1, 3)), np.ones((1, 3)), lambda *washes: None)
         square.ring_wash(np.ones((1, 3)), np.ones((1, 3)))
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("numba", "llvmlite"):
+            raise
+        return None
     except Exception as exc:  # noqa: BLE001 - any failure of numba: fall back, say why
         warnings.warn(f"compiled Biot–Savart kernels unavailable ({type(exc).__name__}: {exc}); "
                       "using the NumPy path", RuntimeWarning, stacklevel=2)
