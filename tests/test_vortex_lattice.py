@@ -122,7 +122,7 @@ def test_kernel_is_invariant_under_rotation_and_translation(compiled):
 
 
 @pytest.mark.parametrize("compiled", KERNELS)
-@pytest.mark.parametrize("step, rows", [(1, 3), (2, 2), (2, 1)])
+@pytest.mark.parametrize("step, rows", [(1, 3), (2, 2), (2, 1), (2, 3)])
 def test_ring_wash_matches_textbook_loops(step, rows, compiled):
     """Filaments.ring_wash: each ring the closed loop of its segments, the last row's
     horseshoes running on to infinity (legs as very long segments), a skipped segment left
@@ -159,7 +159,7 @@ def test_ring_wash_matches_textbook_loops(step, rows, compiled):
             w[(keys[None, :] == skip[:, None]) & (keys[None, :] >= 0)] = 0.0
             expected = np.einsum("psk,dpk->dp", w, n)
             assert np.allclose(got[:, :, r * (B - 1) + j], expected, rtol=0, atol=1e-9), (r, j)
-    with pytest.raises(ValueError, match="skip"):
+    with pytest.raises(ValueError, match="left-out segment needs one across-segment index"):
         fil.ring_wash(p, n, np.full(7, rows * (B - 1)))
 
 
@@ -174,66 +174,137 @@ def _textbook_wash(p, n, a, b, core):
 
 @pytest.mark.skipif(biot_savart.compiled_kernels() is None, reason="numba does not work here")
 def test_compiled_kernel_is_accurate_next_to_a_segment():
-    """Points 1e-5 m off the mid-points of a row of 100 segments (cambered, 10 m from the
-    origin): the compiled kernel's washes equal an extended-precision evaluation to 3e-11
-    of the largest (measured 9e-12), where the expanded products lose 1.5e-7."""
+    """Points 1e-5 m off the mid-points of a cambered chordwise line of 100 segments, 10 m
+    from the origin: the compiled kernel's washes equal an extended-precision evaluation to
+    1e-10 of the largest (measured 2.9e-11: the cancellation in |r1| |r2| + r1.r2 beside a
+    segment, which both forms share), the expanded products to 1e-6 (measured 4.1e-7)."""
     m = mesh.rectangle(1.0, 1.0, 100, 100)
     x = m.nodes + [10.0, 10.0, 0.0]
     x[:, 2] += 0.05 * np.sin(np.pi * m.nodes[:, 0])
-    grid = m.grid(x)
-    a, b = grid[:-1, 40].reshape(-1, 3), grid[1:, 40].reshape(-1, 3)   # the spanwise row of nodes i = 40
+    line = m.grid(x)[40:41]                          # (1, 101, 3): the chordwise line j = 40
+    a, b = line[0, :-1], line[0, 1:]
+    assert np.ptp(a[:, 2]) > 0.04                    # cambered
     p = 0.5 * (a + b)[::7] + [0.0, 0.0, 1e-5]
-    n = np.tile([0.3, 0.0, 1.0], (len(p), 1)) / np.hypot(0.3, 1.0)
+    n = np.tile([0.1, 1.0, 0.2], (len(p), 1)) / np.linalg.norm([0.1, 1.0, 0.2])  # across the line
     expected = _textbook_wash(p, n, a, b, 1e-6)
-    for compiled, tol in ((True, 3e-11), (False, 1e-6)):
-        got = []
-        Filaments(grid[:, 40:41].transpose(1, 0, 2), [1.0, 0, 0], 1e-6, compiled=compiled).normal_wash(
-            p, n, lambda r, d, along, across, legs: got.append(across.reshape(len(across), -1).copy()))
-        err = np.abs(np.concatenate(got) - expected).max() / np.abs(expected).max()
+    for compiled, tol in ((True, 1e-10), (False, 1e-6)):
+        got = {}
+        Filaments(line, [1.0, 0, 0], 1e-6, compiled=compiled).normal_wash(
+            p, n, lambda r, d, along, across, legs: got.__setitem__(r.start, across.reshape(len(across), -1).copy()))
+        wash = np.concatenate([got[k] for k in sorted(got)])
+        err = np.abs(wash - expected).max() / np.abs(expected).max()
         assert err < tol, (compiled, err)
 
 
 @pytest.mark.skipif(biot_savart.compiled_kernels() is None, reason="numba does not work here")
-@pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
-def test_compiled_and_numpy_lattices_agree(monkeypatch, velocity_at):
-    """The whole solve on a cambered, twisted wing with dihedral: the two kernels give the
-    same pressures and coefficients (to the expanded products' accuracy)."""
+@pytest.mark.parametrize("velocity_at, options", [
+    ("midpoint", {}), ("control_point", {}), ("midpoint", {"wake": "relaxed", "wake_sweeps": 2})])
+def test_compiled_and_numpy_lattices_agree(monkeypatch, velocity_at, options):
+    """The whole solve on a cambered, twisted wing with dihedral (a relaxed wake's too, and
+    the velocity matrix of a reuse factorization): the two kernels give the same pressures
+    and coefficients (to the expanded products' accuracy)."""
     m, x = twisted_wing(8, 16)
-    lattice = VortexLattice(m.nc, m.ns, velocity_at=velocity_at)
-    compiled = lattice.solve(x, 12.0, np.radians(5))
+    lattice = VortexLattice(m.nc, m.ns, velocity_at=velocity_at, **options)
+    compiled = lattice.solve(x, 12.0, np.radians(5), prepare_reuse=True)
     monkeypatch.setattr(biot_savart, "compiled_kernels", lambda: None)
-    plain = lattice.solve(x, 12.0, np.radians(5))
+    plain = lattice.solve(x, 12.0, np.radians(5), prepare_reuse=True)
     assert np.abs(compiled.dp - plain.dp).max() < 1e-9 * np.abs(plain.dp).max()
+    velocity = compiled.factorization.velocity
+    assert np.abs(velocity - plain.factorization.velocity).max() < 1e-9 * np.abs(velocity).max()
+    assert np.abs(compiled.wake - plain.wake).max() < 1e-9
     for key in ("CL", "CDi", "CL_near", "CD_near", "CM_le"):
         assert getattr(compiled, key) == pytest.approx(getattr(plain, key), rel=1e-10, abs=1e-12)
 
 
+# the NumPy path evaluates the left-out segment's 1 / 0 (and 0 * inf) before it zeroes it
+@pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_kernel_without_core_leaves_out_a_points_own_segment(compiled):
+    """With no core, a force point exactly on its bound segment (dyadic coordinates) would
+    meet 0 / 0 there: that segment is left out, and the answer is finite."""
+    x = np.zeros((3, 5, 3)) + np.arange(5)[None, :, None] * [0, 1.0, 0] + np.arange(3)[:, None, None] * [0.5, 0, 0]
+    fil = Filaments(x, [1.0, 0, 0], 0.0, step=2, compiled=compiled)
+    on = np.array([[0.0, 1.5, 0.0], [1.0, 2.5, 0.0]])   # mid-points of across segments 1 and 6
+    v = fil.velocity(on, np.ones(10), np.ones(8), np.ones(5), on_across=[1, 6])
+    assert np.all(np.isfinite(v))
+    rings = fil.ring_wash(on, np.tile([0.0, 0.0, 1.0], (2, 1)), skip=[1, 6])
+    assert np.all(np.isfinite(rings))
+    result = VortexLattice(4, 4, core=0.0).solve(mesh.rectangle(1.0, 4.0, 4, 4).nodes, 10.0, np.radians(5))
+    assert np.all(np.isfinite(result.dp)) and np.isfinite(result.CL_near)
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_kernel_refuses_mismatched_shapes(compiled):
+    x = np.zeros((3, 4, 3)) + np.arange(4)[None, :, None] * [0, 1.0, 0] + np.arange(3)[:, None, None] * [1.0, 0, 0]
+    fil = Filaments(x, [1.0, 0, 0], 1e-6, compiled=compiled)
+    p = np.array([[0.5, 0.5, 0.3], [1.5, 2.5, -0.2]])
+    strengths = np.ones(8), np.ones(9), np.ones(4)
+    with pytest.raises(ValueError, match="directions must be of shape"):
+        fil.ring_wash(p, np.ones((1, 3)))
+    with pytest.raises(ValueError, match="directions must be of shape"):
+        fil.normal_wash(p, np.ones((3, 3, 3)), lambda *w: None)
+    with pytest.raises(ValueError, match="points must be of shape"):
+        fil.velocity(p[:, :2], *strengths)
+    with pytest.raises(ValueError, match="legs strengths: 3 values for 4 filaments"):
+        fil.velocity(p, np.ones(8), np.ones(9), np.ones(3))
+    for on_across in ([0], [0, 9]):
+        with pytest.raises(ValueError, match="left-out segment"):
+            fil.velocity(p, *strengths, on_across=on_across)
+    assert fil.velocity(np.empty((0, 3)), *strengths).shape == (0, 3)
+    assert fil.ring_wash(np.empty((0, 3)), np.empty((0, 3))).shape == (1, 0, 9)
+    # -1: no segment left out
+    assert np.array_equal(fil.velocity(p, *strengths, on_across=[-1, -1]), fil.velocity(p, *strengths))
+    with pytest.raises(TypeError, match="compiled must be None, True or False"):
+        Filaments(x, [1.0, 0, 0], 1e-6, compiled=1)
+
+
+def test_compiled_kernels_run_where_numba_is_installed():
+    """Where numba is installed the compiled kernels must work: a fallback there would
+    otherwise skip every compiled test with the suite still passing."""
+    import importlib.util
+
+    if importlib.util.find_spec("numba") is None:
+        pytest.skip("numba is not installed")
+    assert biot_savart.compiled_kernels() is not None, biot_savart._UNAVAILABLE["reason"]
+
+
 def test_kernel_without_numba(monkeypatch):
-    """Where numba does not import the NumPy path runs; asking for the compiled one says why,
-    and a numba that imports but cannot compile falls back with a warning."""
+    """Where numba is not installed the NumPy path runs and asking for the compiled one says
+    why; a numba that imports but cannot compile falls back with a warning, and asking for
+    it then gives that reason; a fault of memwing's own is not hidden by the fallback."""
     import sys
 
     import memwing
 
-    monkeypatch.setitem(sys.modules, "numba", None)      # import numba: ImportError
+    x = np.zeros((2, 2, 3)) + [[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, 0]]]
+    monkeypatch.setitem(sys.modules, "numba", None)      # import numba: ModuleNotFoundError
     monkeypatch.delitem(sys.modules, "memwing.biot_savart_compiled", raising=False)
     monkeypatch.delattr(memwing, "biot_savart_compiled", raising=False)
     monkeypatch.setattr(biot_savart, "compiled_kernels", biot_savart.compiled_kernels.__wrapped__)
-    x = np.zeros((2, 2, 3)) + [[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, 0]]]
     assert biot_savart.compiled_kernels() is None
     assert Filaments(x, [1.0, 0, 0], 0.0)._compiled is None
-    with pytest.raises(ImportError, match="need numba"):
+    with pytest.raises(ImportError, match="numba is not installed"):
         Filaments(x, [1.0, 0, 0], 0.0, compiled=True)
     monkeypatch.undo()
+
+    kernels = pytest.importorskip("memwing.biot_savart_compiled")
+    monkeypatch.setattr(biot_savart, "compiled_kernels", biot_savart.compiled_kernels.__wrapped__)
 
     def broken(*args, **kwargs):
         raise RuntimeError("cannot cache function: no locator available")
 
-    kernels = pytest.importorskip("memwing.biot_savart_compiled")
-    monkeypatch.setattr(biot_savart, "compiled_kernels", biot_savart.compiled_kernels.__wrapped__)
     monkeypatch.setattr(kernels, "velocity", broken)
     with pytest.warns(RuntimeWarning, match="no locator available"):
         assert biot_savart.compiled_kernels() is None
+    with pytest.warns(RuntimeWarning), pytest.raises(ImportError, match="no locator available"):
+        Filaments(x, [1.0, 0, 0], 0.0, compiled=True)
+
+    def buggy(*args, **kwargs):
+        raise TypeError("a bug of memwing's own")
+
+    monkeypatch.setattr(kernels, "velocity", buggy)
+    with pytest.raises(TypeError, match="memwing's own"):
+        biot_savart.compiled_kernels()
 
 
 # --------------------------------------------------------------------------- Eq. 10a consistency

@@ -33,7 +33,7 @@ Where numba imports, the same law runs compiled (:mod:`memwing.biot_savart_compi
 ``compiled=None``, the default; ``False``: this NumPy path; ``True``: compiled or an
 error): each pair formed directly, without the expansion and its loss of accuracy, and
 without (points x filaments) temporaries; on 2 cores 4 times faster for the rings of 144
-to 2,500 panels and 6 times for 10,000, 2.3-7 times for the velocities.
+to 2,500 panels and 6 times for 10,000, 2.3-8 times for the velocities (8 at 10,000).
 """
 
 from __future__ import annotations
@@ -50,28 +50,39 @@ FOUR_PI = 4.0 * np.pi
 # here are cut into column tiles below it, so that the worker threads do not contend for
 # the BLAS thread pool (which made assembly several times slower on 2 cores).
 BLAS_SERIAL = 2**18
+# the least (point, filament) pairs a compiled block is given: about 0.5 ms of work at 2 ns a
+# pair, against about 0.1-0.2 ms to start a worker thread and wait for it
+MIN_BLOCK_PAIRS = 2**18
+
+
+# why the compiled kernels do not run here ("" while they do, or before the first try)
+_UNAVAILABLE = {"reason": ""}
 
 
 @functools.cache
 def compiled_kernels():
     """The module of compiled kernels, or None where numba is not installed. Where it is but
     cannot import, compile or cache (a NumPy it does not support, no writable cache folder),
-    the NumPy path runs instead, with a warning naming why."""
+    the NumPy path runs instead, with a warning naming why; the answer is kept for the
+    process."""
     try:
         from . import biot_savart_compiled as kernels
 
         # compile (or load from numba's cache) now, on a grid of 2 x 2 points
-        square = Filaments(np.eye(3)[:2, None] + [[[0, 0, 0], [0, 1, 0]]], [1.0, 0, 0], 0.0,
-                           compiled=kernels)
+        square = Filaments(np.eye(3)[:2, None] + [[[0, 0, 0], [0, 1, 0]]], [1.0, 0, 0], 0.0, compiled=False)
+        square._compiled = kernels
         square.velocity(np.ones((1, 3)), np.ones(2), np.ones(2), np.ones(2))
         square.normal_wash(np.ones((1, 3)), np.ones((1, 3)), lambda *washes: None)
         square.ring_wash(np.ones((1, 3)), np.ones((1, 3)))
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("numba", "llvmlite"):
-            raise
-        return None
-    except Exception as exc:  # noqa: BLE001 - any failure of numba: fall back, say why
-        warnings.warn(f"compiled Biot–Savart kernels unavailable ({type(exc).__name__}: {exc}); "
+    except Exception as exc:
+        if isinstance(exc, ModuleNotFoundError) and exc.name == "numba":
+            _UNAVAILABLE["reason"] = "numba is not installed"
+            return None
+        if not (isinstance(exc, (ImportError, OSError, RuntimeError))
+                or type(exc).__module__.startswith(("numba", "llvmlite"))):
+            raise   # a fault of memwing's own, not of numba: not hidden behind the fallback
+        _UNAVAILABLE["reason"] = f"{type(exc).__name__}: {exc}"
+        warnings.warn(f"compiled Biot–Savart kernels unavailable ({_UNAVAILABLE['reason']}); "
                       "using the NumPy path", RuntimeWarning, stacklevel=2)
         return None
     return kernels
@@ -127,17 +138,45 @@ class Filaments:
         self.rows = max(1, int(chunk_bytes) // (8 * self._x5.shape[1]))
         self.workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                    else os.cpu_count())
-        if compiled is None or compiled is True:
-            self._compiled = compiled_kernels()
-            if compiled and self._compiled is None:
-                raise ImportError("compiled Biot–Savart kernels need numba, which does not work here")
-        else:   # False, or the kernels module itself (its first compilation)
-            self._compiled = compiled or None
-        if self._compiled is not None:
-            self._X = np.ascontiguousarray(x.reshape(-1, 3).T)
-            self._across_starts = np.arange(self._across_rows.start, self._across_rows.stop,
-                                            step, dtype=np.int64) * self.shape[1]
-            self._cores = (self._along.core.ravel(), self._across.core.ravel())
+        if not (compiled is None or compiled is True or compiled is False):
+            raise TypeError(f"compiled must be None, True or False, got {compiled!r}")
+        self._compiled = None if compiled is False else compiled_kernels()
+        if compiled and self._compiled is None:
+            raise ImportError(f"compiled Biot–Savart kernels unavailable: {_UNAVAILABLE['reason']}")
+        # the compiled kernels' layout: grid points (3, G), flat starts of the across rows
+        self._X = np.ascontiguousarray(x.reshape(-1, 3).T)
+        self._across_starts = np.arange(self._across_rows.start, self._across_rows.stop,
+                                        step, dtype=np.int64) * self.shape[1]
+        self._cores = (self._along.core.ravel(), self._across.core.ravel())
+
+    def _points(self, p, n=None):
+        """p (M, 3) relative to the origin and, if given, the directions n as (D, M, 3)."""
+        p = np.asarray(p, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points must be of shape (M, 3), got {p.shape}")
+        if n is None:
+            return p - self.origin
+        n = np.asarray(n, dtype=float)
+        n = n[None] if n.ndim == 2 else n
+        if n.ndim != 3 or n.shape[1:] != p.shape:
+            raise ValueError(f"directions must be of shape (M, 3) or (D, M, 3) for {len(p)} points, got {n.shape}")
+        return p - self.origin, n
+
+    def _skip(self, skip, n_points: int) -> np.ndarray:
+        """Per point the flat index of an across segment left out, -1 for none (None: none)."""
+        if skip is None:
+            return np.full(n_points, -1, dtype=np.int64)
+        skip = np.ascontiguousarray(skip, dtype=np.int64)
+        if skip.shape != (n_points,) or skip.size and not -1 <= skip.min() <= skip.max() < self._across.size:
+            raise ValueError(f"a left-out segment needs one across-segment index in [-1, {self._across.size}) "
+                             f"per point ({n_points}), got shape {skip.shape}")
+        return skip
+
+    def _rows_per_thread(self, n_points: int, pairs_per_point: int) -> int:
+        """Rows of a block for the compiled kernels: one block per worker, but at least
+        MIN_BLOCK_PAIRS (point, filament) pairs in a block, so that a small call (a wake
+        node row, a coarse lattice) starts no thread it would wait for longer than it works."""
+        return max(-(-n_points // self.workers), -(-MIN_BLOCK_PAIRS // max(pairs_per_point, 1)))
 
     def _compiled_args(self):
         return (self._X, self.shape[1], self._across_starts, *self._cores, self.u, self._leg_core)
@@ -148,6 +187,8 @@ class Filaments:
         workers (or a multiple), so that no worker waits for another's extra block (576
         points: 4 x 144 rows instead of 218, 218, 140); at most ``rows`` (default: a
         ``chunk_bytes`` temporary per grid point) rows each."""
+        if n_points == 0:
+            return
         n_blocks = -(-n_points // (rows or self.rows))
         if n_blocks > 1:
             n_blocks = -(-n_blocks // self.workers) * self.workers
@@ -214,9 +255,7 @@ class Filaments:
         For each row block and direction d, ``combine(rows, d, along, across, legs)``
         receives the velocities along n[d] of every along (m, A-1, B) and across segment
         (m, across rows, B-1) and every leg (m, B); the arrays are reused after it returns."""
-        p = np.asarray(p, dtype=float) - self.origin
-        n = np.asarray(n, dtype=float)
-        n = n[None] if n.ndim == 2 else n
+        p, n = self._points(p, n)
         n_a, n_b = self.shape
         if self._compiled is not None:
             return self._compiled_wash(p, n, combine)
@@ -243,25 +282,23 @@ class Filaments:
         run on to infinity along the rest of their lines and the legs (horseshoes).
         ``skip[m]`` >= 0: the flat index of an across segment left out at p[m] (a point on it:
         its velocity there is zero)."""
-        n = np.asarray(n, dtype=float)
-        n = n[None] if n.ndim == 2 else n
+        q, n = self._points(p, n)
         n_b = self.shape[1]
+        if n_b < 2:
+            raise ValueError("rings need at least two lines (B >= 2)")
         n_rows = self._across.size // (n_b - 1)
-        out = np.empty((len(n), len(p), n_rows * (n_b - 1)))
-        skip = np.full(len(p), -1, dtype=np.int64) if skip is None else np.asarray(skip, dtype=np.int64)
-        if skip.shape != (len(p),) or skip.size and not -1 <= skip.min() <= skip.max() < self._across.size:
-            raise ValueError(f"skip needs one across-segment index in [-1, {self._across.size}) per point")
+        out = np.empty((len(n), len(q), n_rows * (n_b - 1)))
+        skip = self._skip(skip, len(q))
         if self._compiled is not None:
-            q = np.asarray(p, dtype=float) - self.origin
             n_points, n_segments = self._X.shape[1], self._along.size + self._across.size + n_b
 
-            def block(r, work):
+            def block(r, work):   # one direction at a time: each its own C-ordered output
                 for d in range(len(n)):
                     self._compiled.ring_wash(q[r], np.ascontiguousarray(n[d:d + 1, r]), *self._compiled_args(),
                                              skip[r], np.empty(n_points), np.empty(n_segments),
                                              np.empty((n_rows, n_b)), out[d:d + 1, r])
 
-            self._blocks(len(p), block, [], rows=-(-len(p) // self.workers))
+            self._blocks(len(q), block, [], rows=self._rows_per_thread(len(q), len(n) * n_segments))
             return out
         step = self.step
 
@@ -307,10 +344,16 @@ class Filaments:
 
         ``on_across[m]``: the flat index of an across segment that p[m] lies on (a
         bound-vortex mid-point), left out: its velocity there is zero, which the core would
-        turn into 0 * (1 / core^2), i.e. noise."""
-        p = np.asarray(p, dtype=float) - self.origin
+        turn into 0 * (1 / core^2), i.e. noise (-1: none)."""
+        p = self._points(p)
+        skip = self._skip(on_across, len(p))
+        along, across, legs = (np.ascontiguousarray(g, dtype=float).ravel() for g in (along, across, legs))
+        for name, g, size in (("along", along, self._along.size), ("across", across, self._across.size),
+                              ("legs", legs, self.shape[1])):
+            if g.size != size:
+                raise ValueError(f"{name} strengths: {g.size} values for {size} filaments")
         if self._compiled is not None:
-            return self._compiled_velocity(p, along, across, legs, on_across)
+            return self._compiled_velocity(p, along, across, legs, skip)
         weights = [np.ascontiguousarray((seg.cross6 * np.ravel(g)).T)
                    for seg, g in ((self._along, along), (self._across, across))]
         leg_weights = np.column_stack([np.ones(len(legs)), self._legs]) * legs[:, None] / FOUR_PI
@@ -319,8 +362,8 @@ class Filaments:
         def block(r, work):
             pr = p[r]
             (k_along, k_across, k_leg), _ = self._kernels(pr, work)
-            if on_across is not None:
-                k_across[np.arange(len(pr)), on_across[r]] = 0.0
+            on = np.flatnonzero(skip[r] >= 0)
+            k_across[on, skip[r][on]] = 0.0
             g = sum(_tiled_matvec(k, w) for k, w in ((k_along, weights[0]), (k_across, weights[1])))
             h = k_leg @ leg_weights
             v[r] = np.cross(pr, g[:, :3]) + g[:, 3:] + np.cross(self.u, pr * h[:, :1] - h[:, 1:])
@@ -328,17 +371,16 @@ class Filaments:
         self._blocks(len(p), block, self._numpy_work)
         return v
 
-    def _compiled_velocity(self, p, along, across, legs, on_across):
-        """velocity by the compiled kernel: no temporaries, so one block per worker."""
-        skip = np.full(len(p), -1, dtype=np.int64) if on_across is None else np.asarray(on_across, np.int64)
-        strengths = [np.ascontiguousarray(np.ravel(s), dtype=float) for s in (along, across, legs)]
+    def _compiled_velocity(self, p, along, across, legs, skip):
+        """velocity by the compiled kernel: no temporaries but a distance per grid point."""
         v = np.empty((len(p), 3))
+        n_segments = self._along.size + self._across.size + self.shape[1]
 
         def block(r, work):
-            self._compiled.velocity(p[r], *self._compiled_args(), np.empty(self._X.shape[1]), *strengths,
-                                    skip[r], v[r])
+            self._compiled.velocity(p[r], *self._compiled_args(), np.empty(self._X.shape[1]), along, across,
+                                    legs, skip[r], v[r])
 
-        self._blocks(len(p), block, [], rows=-(-len(p) // self.workers))
+        self._blocks(len(p), block, [], rows=self._rows_per_thread(len(p), n_segments))
         return v
 
 

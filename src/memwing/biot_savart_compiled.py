@@ -4,11 +4,12 @@ r1 = p - a, r2 = p - b, instead of NumPy's expanded products over (points x fila
 
 Each point's distances to the grid points are computed once and shared by the segments
 that end there (in ``dist``, a work array of one entry per grid point), as in the NumPy
-path. No (points x filaments) temporaries: ``velocity`` sums over the filaments per point,
-``ring_wash`` combines one point's washes into its rings' at once, ``normal_wash`` writes
-one row block's washes. The direct form is also the more accurate:
-near a segment the expansion's cancellations cost up to 1e-7 relative at 100 x 100 panels,
-the direct form 1e-11. The kernels release the GIL: the caller's threads run row blocks
+path (for each direction anew where a call has several). No (points x filaments)
+temporaries: ``velocity`` sums over the filaments per point, ``ring_wash`` combines one
+point's washes into its rings' while they are in cache, ``normal_wash`` writes one row
+block's washes. The direct form is also the more accurate: next to a segment the
+expansion's cancellations cost 4e-7 of the largest wash (points 1e-5 m off a cambered line
+of segments 10 m from the origin), the direct form 3e-11. The kernels release the GIL: the caller's threads run row blocks
 side by side, as they do NumPy's. Every inner loop indexes its arrays by its own counter
 only (views start where the segments do), so that LLVM vectorizes it: an index such as
 s + B may be negative for all it knows, and numba's wraparound check then keeps the loop
@@ -151,13 +152,16 @@ def velocity(p, X, B, across_starts, core_along, core_across, u, leg_core, dist,
         _distances(px, py, pz, X, dist)
         vx, vy, vz = _segment_velocity(px, py, pz, X, dist, 0, B, n_along, core_along, along)
         for r in range(across_starts.shape[0]):
-            k = r * (B - 1)
-            weights = across[k:k + B - 1].copy()
-            if k <= skip[i] < k + B - 1:
-                weights[skip[i] - k] = 0.0
-            wx, wy, wz = _segment_velocity(px, py, pz, X, dist, across_starts[r], across_starts[r] + 1,
-                                           B - 1, core_across[k:], weights)
+            # the row's segments before and after a left-out one (not evaluated at all: on
+            # its own line its kernel is 0 / 0 without a core)
+            k, a = r * (B - 1), across_starts[r]
+            cut = skip[i] - k if k <= skip[i] < k + B - 1 else B - 1
+            wx, wy, wz = _segment_velocity(px, py, pz, X, dist, a, a + 1, cut, core_across[k:], across[k:])
             vx, vy, vz = vx + wx, vy + wy, vz + wz
+            if cut < B - 2:
+                wx, wy, wz = _segment_velocity(px, py, pz, X, dist, a + cut + 1, a + cut + 2, B - 2 - cut,
+                                               core_across[k + cut + 1:], across[k + cut + 1:])
+                vx, vy, vz = vx + wx, vy + wy, vz + wz
         c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
         for j in range(B):
             rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]

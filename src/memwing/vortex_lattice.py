@@ -275,8 +275,10 @@ class VortexLattice:
     range), keeping near-singular cases (points on filament lines) finite.
     ``velocity_at``: where the total velocity of Eq. 10b is evaluated: "midpoint" of the
     bound segment (default, the usual practice) or "control_point" (the paper's choice).
-    ``chunk_bytes``: size of one (points x filament points) temporary of the Biot–Savart
-    kernel (about six per worker); ``workers``: threads (default: the usable CPUs).
+    ``chunk_bytes``: size of one (points x filament points) temporary of the NumPy
+    Biot–Savart kernel (about six per worker), and of the row blocks of segment washes the
+    compiled one hands the force-free wake; ``workers``: threads (default: the usable CPUs).
+    The Biot–Savart kernel is numba's where it works (:mod:`memwing.biot_savart`).
     """
 
     def __init__(self, nc: int, ns: int, wake: str = "freestream", core: float = 1e-6,
