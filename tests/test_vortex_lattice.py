@@ -199,15 +199,13 @@ def test_compiled_kernel_is_accurate_next_to_a_segment():
 @pytest.mark.skipif(biot_savart.compiled_kernels() is None, reason="numba does not work here")
 @pytest.mark.parametrize("velocity_at, options", [
     ("midpoint", {}), ("control_point", {}), ("midpoint", {"wake": "relaxed", "wake_sweeps": 2})])
-def test_compiled_and_numpy_lattices_agree(monkeypatch, velocity_at, options):
+def test_compiled_and_numpy_lattices_agree(velocity_at, options):
     """The whole solve on a cambered, twisted wing with dihedral (a relaxed wake's too, and
     the velocity matrix of a reuse factorization): the two kernels give the same pressures
     and coefficients (to the expanded products' accuracy)."""
     m, x = twisted_wing(8, 16)
-    lattice = VortexLattice(m.nc, m.ns, velocity_at=velocity_at, **options)
-    compiled = lattice.solve(x, 12.0, np.radians(5), prepare_reuse=True)
-    monkeypatch.setattr(biot_savart, "compiled_kernels", lambda: None)
-    plain = lattice.solve(x, 12.0, np.radians(5), prepare_reuse=True)
+    compiled, plain = (VortexLattice(m.nc, m.ns, velocity_at=velocity_at, compiled=c, **options)
+                       .solve(x, 12.0, np.radians(5), prepare_reuse=True) for c in (True, False))
     assert np.abs(compiled.dp - plain.dp).max() < 1e-9 * np.abs(plain.dp).max()
     velocity = compiled.factorization.velocity
     assert np.abs(velocity - plain.factorization.velocity).max() < 1e-9 * np.abs(velocity).max()
@@ -229,8 +227,22 @@ def test_kernel_without_core_leaves_out_a_points_own_segment(compiled):
     assert np.all(np.isfinite(v))
     rings = fil.ring_wash(on, np.tile([0.0, 0.0, 1.0], (2, 1)), skip=[1, 6])
     assert np.all(np.isfinite(rings))
-    result = VortexLattice(4, 4, core=0.0).solve(mesh.rectangle(1.0, 4.0, 4, 4).nodes, 10.0, np.radians(5))
+    result = VortexLattice(4, 4, core=0.0, compiled=compiled).solve(mesh.rectangle(1.0, 4.0, 4, 4).nodes,
+                                                                     10.0, np.radians(5))
     assert np.all(np.isfinite(result.dp)) and np.isfinite(result.CL_near)
+
+
+def test_lattice_takes_the_compiled_kernel_where_it_pays():
+    """By default small lattices take NumPy's kernel (numba's import would cost more than
+    it saves), large ones numba's where it works; either can be asked for."""
+    from memwing.vortex_lattice import COMPILED_FROM_PANELS
+
+    assert VortexLattice(24, 24).compiled is False and 24 * 24 < COMPILED_FROM_PANELS
+    assert VortexLattice(32, 32).compiled is None and 32 * 32 >= COMPILED_FROM_PANELS
+    assert VortexLattice(4, 4, compiled=True).compiled is True
+    assert VortexLattice(64, 64, compiled=False).compiled is False
+    with pytest.raises(TypeError, match="compiled must be None, True or False"):
+        VortexLattice(4, 4, compiled="yes")
 
 
 @pytest.mark.parametrize("compiled", KERNELS)

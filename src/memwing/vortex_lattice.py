@@ -116,6 +116,11 @@ METHODS = ("direct", "reuse", "krylov")
 # relative residual |b - A x| / |b| of a krylov solve: the backward error of the direct
 # LU solve is of order 1e-15 |A| |x|, so the two agree to about cond(A) 1e-13
 KRYLOV_RTOL = 1e-13
+# From this many panels on the compiled Biot–Savart kernels are the default: numba's import
+# and first load cost about 0.5 s a process (and 90 MB), which a lattice of 24 x 24 panels
+# does not win back (a whole run of the sail 1.03 times NumPy's) and one of 32 x 32 does
+# (0.92 times).
+COMPILED_FROM_PANELS = 1024
 
 
 class WakeNotConverged(RuntimeWarning):
@@ -234,7 +239,7 @@ class _Geometry:
     line: np.ndarray            # (ns+1, 2nc, 3) the side lines Q_0, x_1, ..., Q_{nc-1}, x_nc
     u: np.ndarray               # direction of the semi-infinite legs
     core: float                 # m, the lattice's core radius
-    options: dict               # chunk_bytes, workers of the Biot–Savart kernel
+    options: dict               # chunk_bytes, workers, compiled of the Biot–Savart kernel
     wake: np.ndarray | None = None  # (ns+1, n_wake+1, 3) relaxed wake lines, None: fixed legs from the TE
 
     @property
@@ -278,7 +283,9 @@ class VortexLattice:
     ``chunk_bytes``: size of one (points x filament points) temporary of the NumPy
     Biot–Savart kernel (about six per worker), and of the row blocks of segment washes the
     compiled one hands the force-free wake; ``workers``: threads (default: the usable CPUs).
-    The Biot–Savart kernel is numba's where it works (:mod:`memwing.biot_savart`).
+    ``compiled``: the Biot–Savart kernel (:mod:`memwing.biot_savart`): None (default) is
+    numba's where it works from :data:`COMPILED_FROM_PANELS` panels on and NumPy's below,
+    True numba's (or an error), False NumPy's.
     """
 
     def __init__(self, nc: int, ns: int, wake: str = "freestream", core: float = 1e-6,
@@ -287,7 +294,7 @@ class VortexLattice:
                  wake_length: float = WAKE_DEFAULTS["wake_length"],
                  wake_sweeps: int = WAKE_DEFAULTS["wake_sweeps"],
                  wake_tolerance: float = WAKE_DEFAULTS["wake_tolerance"],
-                 wake_core: float = WAKE_DEFAULTS["wake_core"]):
+                 wake_core: float = WAKE_DEFAULTS["wake_core"], compiled: bool | None = None):
         if int(nc) != nc or int(ns) != ns or nc < 1 or ns < 1:
             raise ValueError(f"nc and ns must be positive integers, got {nc!r}, {ns!r}")
         if wake not in WAKES:
@@ -310,6 +317,11 @@ class VortexLattice:
         self.wake_tolerance, self.wake_core = float(wake_tolerance), float(wake_core)
         self.chunk_bytes = int(chunk_bytes)
         self.workers = workers
+        if not (compiled is None or compiled is True or compiled is False):
+            raise TypeError(f"compiled must be None, True or False, got {compiled!r}")
+        # None: the compiled kernels (where numba works) only where they repay numba's cost
+        self.compiled = (compiled if compiled is not None or self.n_panels >= COMPILED_FROM_PANELS
+                         else False)
 
     @property
     def relaxed(self) -> bool:
@@ -354,7 +366,8 @@ class VortexLattice:
         wake = None if wake_offsets is None else g[:, -1:] + wake_offsets
         return _Geometry(g, quarter[:-1], quarter[1:], (le_mid + 0.75 * (te_mid - le_mid)).reshape(-1, 3),
                          n.reshape(-1, 3), area.ravel(), line, self._wake_direction(alpha),
-                         self.core * extent, {"chunk_bytes": self.chunk_bytes, "workers": self.workers}, wake)
+                         self.core * extent, {"chunk_bytes": self.chunk_bytes, "workers": self.workers,
+                                              "compiled": self.compiled}, wake)
 
     def _wake_direction(self, alpha: float) -> np.ndarray:
         return np.array([1.0, 0.0, 0.0]) if self.wake == "x" else freestream_direction(alpha)
