@@ -104,21 +104,26 @@ def _build_fmu(script: Path, dest: Path, project_files: list[Path]) -> Path:
     import pythonfmu.builder
     from pythonfmu import FmuBuilder
 
-    # pythonfmu pretty-prints modelDescription.xml through xml.dom.minidom, 8 of the 13.6 s
-    # that the three FMUs of a 50x50 lattice took to build (90,000 elements); ElementTree's
-    # indent writes the same document in a fraction of that.
-    fast = mock.patch.object(pythonfmu.builder, "parseString", _PrettyXml) \
-        if hasattr(pythonfmu.builder, "parseString") else contextlib.nullcontext()
+    # pythonfmu writes modelDescription.xml as parseString(tostring(tree)).toprettyxml():
+    # xml.dom.minidom's pretty-printing took 8 of the 13.6 s that the three FMUs of a 50x50
+    # lattice took to build (90,000 elements), and serializing the tree twice with a parse
+    # between another 4 s at 100x100; here the tree goes through as it is and ElementTree
+    # indents and writes it once.
+    fast = contextlib.ExitStack()
+    if hasattr(pythonfmu.builder, "parseString") and hasattr(pythonfmu.builder, "tostring"):
+        fast.enter_context(mock.patch.object(pythonfmu.builder, "tostring", lambda tree, *args, **kw: tree))
+        fast.enter_context(mock.patch.object(pythonfmu.builder, "parseString", _PrettyXml))
     with fast:
         return Path(FmuBuilder.build_FMU(script, dest=dest, project_files=project_files,
                                          canGetAndSetFMUstate=True, canSerializeFMUstate=True))
 
 
 class _PrettyXml:
-    """``minidom.parseString(data)`` as far as pythonfmu uses it: ``toprettyxml(encoding)``."""
+    """``minidom.parseString(tostring(tree))`` as far as pythonfmu uses it,
+    ``toprettyxml(encoding)``, from the tree itself."""
 
-    def __init__(self, data: bytes):
-        self.root = ElementTree.fromstring(data)
+    def __init__(self, root: ElementTree.Element):
+        self.root = root
 
     def toprettyxml(self, encoding: str = "UTF-8") -> bytes:
         ElementTree.indent(self.root, space="\t")

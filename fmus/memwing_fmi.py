@@ -292,6 +292,10 @@ class BufferedSlave(Fmi2Slave):
         return table
 
     def get_real(self, vrs):
+        if len(vrs) == 1 and 0 <= vrs[0] < len(self._real_of_vr) and self._real_of_vr[vrs[0]] >= 0:
+            # one variable (pythonfmu asks so for each start value when it builds the FMU:
+            # 150,000 times at 100 x 100), without the arrays of the general path
+            return [float(self._buf[self._real_of_vr[vrs[0]]])]
         idx = self._real_index(vrs)
         return np.where(idx >= 0, self._buf[np.maximum(idx, 0)], np.nan).tolist()
 

@@ -87,6 +87,10 @@ def test_model_description_follows_the_contract(built):
     assert float(a["V_inf"].start) == pytest.approx(case.V_final, rel=1e-15)
     assert float(a["S_ref"].start) == case.S_ref and float(a["rho"].start) == case.rho
     assert float(s[f"y[{n_nodes}]"].start) == case.mesh.nodes[-1, 1]
+    for c, axis in enumerate("xyz"):   # every start value of the arrays (one get_real each at build)
+        for v in (s, a):               # (written to 16 digits)
+            starts = [float(v[f"{axis}[{k + 1}]"].start) for k in range(n_nodes)]
+            assert starts == pytest.approx(case.mesh.nodes[:, c].tolist(), rel=1e-15, abs=1e-300)
     for name in ("residual", "n_taut", "n_wrinkled", "n_slack", "CL", "CDi", "CM_le"):
         assert name in s or name in a, name
     assert all(v.description for d in var.values() for v in d.values())
