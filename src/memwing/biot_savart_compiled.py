@@ -9,11 +9,13 @@ temporaries: ``velocity`` sums over the filaments per point, ``ring_wash`` combi
 point's washes into its rings' while they are in cache, ``normal_wash`` writes one row
 block's washes. The direct form is also the more accurate: next to a segment the
 expansion's cancellations cost 4e-7 of the largest wash (points 1e-5 m off a cambered line
-of segments 10 m from the origin), the direct form 3e-11. The kernels release the GIL: the caller's threads run row blocks
-side by side, as they do NumPy's. Every inner loop indexes its arrays by its own counter
-only (views start where the segments do), so that LLVM vectorizes it: an index such as
-s + B may be negative for all it knows, and numba's wraparound check then keeps the loop
-scalar (three times slower).
+of segments 10 m from the origin), the direct form 3e-11.
+
+The kernels release the GIL: the caller's threads run row blocks side by side, as they do
+NumPy's. ``error_model="numpy"`` lets LLVM vectorize the loops (numba's default gives ``/``
+Python's zero check, a branch per division, which kept them scalar: 4-8 ns a pair instead
+of 2), and every inner loop indexes views that start where its segments do by its own
+counter, without index arithmetic.
 """
 
 from __future__ import annotations
