@@ -150,6 +150,11 @@ class Filaments:
                                         step, dtype=np.int64) * self.shape[1]
         self._cores = (self._along.core.ravel(), self._across.core.ravel())
 
+    @property
+    def n_filaments(self) -> int:
+        """Along and across segments and legs."""
+        return self._along.size + self._across.size + self.shape[1]
+
     def _points(self, p, n=None):
         """p (M, 3) relative to the origin and, if given, the directions n as (D, M, 3)."""
         p = np.asarray(p, dtype=float)
@@ -291,15 +296,13 @@ class Filaments:
         out = np.empty((len(n), len(q), n_rows * (n_b - 1)))
         skip = self._skip(skip, len(q))
         if self._compiled is not None:
-            n_points, n_segments = self._X.shape[1], self._along.size + self._across.size + n_b
-
             def block(r, work):   # one direction at a time: each its own C-ordered output
                 for d in range(len(n)):
                     self._compiled.ring_wash(q[r], np.ascontiguousarray(n[d:d + 1, r]), *self._compiled_args(),
-                                             skip[r], np.empty(n_points), np.empty(n_segments),
+                                             skip[r], np.empty(self._X.shape[1]), np.empty(self.n_filaments),
                                              np.empty((n_rows, n_b)), out[d:d + 1, r])
 
-            self._blocks(len(q), block, [], rows=self._rows_per_thread(len(q), len(n) * n_segments))
+            self._blocks(len(q), block, [], rows=self._rows_per_thread(len(q), len(n) * self.n_filaments))
             return out
         step = self.step
 
@@ -375,13 +378,12 @@ class Filaments:
     def _compiled_velocity(self, p, along, across, legs, skip):
         """velocity by the compiled kernel: no temporaries but a distance per grid point."""
         v = np.empty((len(p), 3))
-        n_segments = self._along.size + self._across.size + self.shape[1]
 
         def block(r, work):
             self._compiled.velocity(p[r], *self._compiled_args(), np.empty(self._X.shape[1]), along, across,
                                     legs, skip[r], v[r])
 
-        self._blocks(len(p), block, [], rows=self._rows_per_thread(len(p), n_segments))
+        self._blocks(len(p), block, [], rows=self._rows_per_thread(len(p), self.n_filaments))
         return v
 
 

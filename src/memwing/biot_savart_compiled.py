@@ -34,18 +34,31 @@ def _distances(px, py, pz, X, dist):
         dist[g] = np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True, inline="always")
+def _pair(ax, ay, az, bx, by, bz, ra, rb, core):
+    """r1 x r2 and its factor (|r1| + |r2|) / (|r1| |r2| (|r1| |r2| + r1.r2) + core) for one
+    segment (the module docstring of memwing.biot_savart, without the 4 pi)."""
+    rab = ra * rb
+    k = (ra + rb) / (rab * (rab + ax * bx + ay * by + az * bz) + core)
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx, k
+
+
+@nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True, inline="always")
+def _leg(rx, ry, rz, rc, u, core):
+    """u x r and its factor 1 / (|r| (|r| - u.r) + core) for one semi-infinite leg."""
+    k = 1.0 / (rc * (rc - (u[0] * rx + u[1] * ry + u[2] * rz)) + core)
+    return u[1] * rz - u[2] * ry, u[2] * rx - u[0] * rz, u[0] * ry - u[1] * rx, k
+
+
 @nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
 def _segment_wash(px, py, pz, nx, ny, nz, X, dist, a, b, n, core, out):
     """out[s] = velocity along n at p of the unit segment from grid point a + s to b + s."""
     a0, a1, a2, da = X[0, a:], X[1, a:], X[2, a:], dist[a:]
     b0, b1, b2, db = X[0, b:], X[1, b:], X[2, b:], dist[b:]
     for s in range(n):
-        ax, ay, az = px - a0[s], py - a1[s], pz - a2[s]
-        bx, by, bz = px - b0[s], py - b1[s], pz - b2[s]
-        cn = (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz
-        ra, rb = da[s], db[s]
-        rab = ra * rb
-        out[s] = INV_FOUR_PI * cn * (ra + rb) / (rab * (rab + ax * bx + ay * by + az * bz) + core[s])
+        cx, cy, cz, k = _pair(px - a0[s], py - a1[s], pz - a2[s], px - b0[s], py - b1[s], pz - b2[s],
+                              da[s], db[s], core[s])
+        out[s] = INV_FOUR_PI * k * (cx * nx + cy * ny + cz * nz)
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
@@ -55,14 +68,12 @@ def _segment_velocity(px, py, pz, X, dist, a, b, n, core, strength):
     b0, b1, b2, db = X[0, b:], X[1, b:], X[2, b:], dist[b:]
     vx = vy = vz = 0.0
     for s in range(n):
-        ax, ay, az = px - a0[s], py - a1[s], pz - a2[s]
-        bx, by, bz = px - b0[s], py - b1[s], pz - b2[s]
-        ra, rb = da[s], db[s]
-        rab = ra * rb
-        k = strength[s] * (ra + rb) / (rab * (rab + ax * bx + ay * by + az * bz) + core[s])
-        vx += k * (ay * bz - az * by)
-        vy += k * (az * bx - ax * bz)
-        vz += k * (ax * by - ay * bx)
+        cx, cy, cz, k = _pair(px - a0[s], py - a1[s], pz - a2[s], px - b0[s], py - b1[s], pz - b2[s],
+                              da[s], db[s], core[s])
+        k *= strength[s]
+        vx += k * cx
+        vy += k * cy
+        vz += k * cz
     return vx, vy, vz
 
 
@@ -76,13 +87,10 @@ def _point_wash(px, py, pz, nx, ny, nz, X, B, across_starts, core_along, core_ac
         k = r * (B - 1)
         _segment_wash(px, py, pz, nx, ny, nz, X, dist, across_starts[r], across_starts[r] + 1,
                       B - 1, core_across[k:], across[k:])
-    # (u x r).n = (n x u).r
-    wx, wy, wz = ny * u[2] - nz * u[1], nz * u[0] - nx * u[2], nx * u[1] - ny * u[0]
     c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
     for j in range(B):
-        rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]
-        legs[j] = INV_FOUR_PI * (wx * rx + wy * ry + wz * rz) / (
-            dc[j] * (dc[j] - (u[0] * rx + u[1] * ry + u[2] * rz)) + leg_core)
+        cx, cy, cz, k = _leg(px - c0[j], py - c1[j], pz - c2[j], dc[j], u, leg_core)
+        legs[j] = INV_FOUR_PI * k * (cx * nx + cy * ny + cz * nz)
 
 
 @nb.njit(fastmath=True, error_model="numpy", cache=True, nogil=True)
@@ -166,9 +174,9 @@ def velocity(p, X, B, across_starts, core_along, core_across, u, leg_core, dist,
                 vx, vy, vz = vx + wx, vy + wy, vz + wz
         c0, c1, c2, dc = X[0, n_along:], X[1, n_along:], X[2, n_along:], dist[n_along:]
         for j in range(B):
-            rx, ry, rz = px - c0[j], py - c1[j], pz - c2[j]
-            k = legs[j] / (dc[j] * (dc[j] - (u[0] * rx + u[1] * ry + u[2] * rz)) + leg_core)
-            vx += k * (u[1] * rz - u[2] * ry)
-            vy += k * (u[2] * rx - u[0] * rz)
-            vz += k * (u[0] * ry - u[1] * rx)
+            cx, cy, cz, k = _leg(px - c0[j], py - c1[j], pz - c2[j], dc[j], u, leg_core)
+            k *= legs[j]
+            vx += k * cx
+            vy += k * cy
+            vz += k * cz
         v[i, 0], v[i, 1], v[i, 2] = INV_FOUR_PI * vx, INV_FOUR_PI * vy, INV_FOUR_PI * vz
