@@ -263,16 +263,17 @@ def error_text(exc: BaseException) -> str:
 def source_digest() -> str:
     """Digest of the sources that decide a point's numbers: memwing, the FMU slaves and their
     builder, and the master (orchestrator's api, fmu, velocity_stepping, acceleration), and
-    which Biot–Savart kernel runs (compiled or NumPy: they differ in the last digits)."""
+    which Biot–Savart and element kernels run (compiled or NumPy: they differ in the last digits)."""
     import build_fmus
     import memwing
-    from memwing.biot_savart import compiled_kernels
+    from memwing import biot_savart, membrane
 
     here = Path(__file__).parent
     files = (sorted(Path(memwing.__file__).parent.glob("*.py")) + sorted(Path(build_fmus.FMU_SOURCES).glob("*.py"))
              + [Path(build_fmus.__file__)]
              + [here / f"{m}.py" for m in ("api", "fmu", "velocity_stepping", "acceleration")])
-    h = hashlib.sha256(b"compiled" if compiled_kernels() else b"numpy")
+    h = hashlib.sha256(b"".join(b"compiled " if kernels() else b"numpy "
+                                for kernels in (biot_savart.compiled_kernels, membrane.compiled_kernels)))
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
@@ -299,7 +300,7 @@ def solve_point(task: dict) -> dict:
         pythonfmu_first()
         if task["source"] != source_digest():
             raise RuntimeError(f"this worker ({row['host']}) runs another memwing source version, or the "
-                               f"other Biot–Savart kernel (numba on one side only; {source_digest()}, the "
+                               f"other Biot–Savart and element kernels (numba on one side only; {source_digest()}, the "
                                f"client's {task['source']}): install the same one")
         with threadpool_limits(limits=1, user_api="blas"):
             result = api.run_case(task["case"], task["options"], task["aero"], task["fmu_dir"], None,

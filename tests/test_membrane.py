@@ -97,10 +97,11 @@ def finite_difference_tangent(M, h=1e-6):
     return Kfd
 
 
-def state_with(regime, seed):
+def state_with(regime, seed, **options):
     """A membrane displaced so every Gauss point lies well inside one wrinkle regime."""
     m = irregular_patch(seed=seed)
-    M = mb.Membrane(m, E, 0.3, D, {"le_root": "xyz"}, extra_constraints=((m.node(3, 0), "z"), (m.node(0, 3), "z")))
+    M = mb.Membrane(m, E, 0.3, D, {"le_root": "xyz"}, extra_constraints=((m.node(3, 0), "z"), (m.node(0, 3), "z")),
+                    **options)
     rng = np.random.default_rng(seed)
     X = m.nodes
     stretch = {"taut": (0.04, 0.03), "wrinkled": (0.05, -0.04), "slack": (-0.04, -0.05)}[regime]
@@ -112,12 +113,18 @@ def state_with(regime, seed):
     return M
 
 
+COMPILED = [False, pytest.param(True, marks=pytest.mark.skipif(
+    mb.compiled_kernels() is None, reason="numba does not work here"))]
+
+
+@pytest.mark.parametrize("compiled", COMPILED)
 @pytest.mark.parametrize("regime", ["taut", "wrinkled", "slack"])
 @pytest.mark.parametrize("seed", [1, 2])
-def test_tangent_matches_finite_difference_of_internal_force(regime, seed):
+def test_tangent_matches_finite_difference_of_internal_force(regime, seed, compiled):
     """K_L + K_NL = dF/du. In wrinkled regions the material tangent is the exact
-    derivative of the C_W stress (wrinkle.respond, consistent=True), not C_W itself."""
-    check_tangent(state_with(regime, seed), regime)
+    derivative of the C_W stress (wrinkle.respond, consistent=True), not C_W itself. The
+    compiled kernels' tangent against differences of their own internal force."""
+    check_tangent(state_with(regime, seed, compiled=compiled), regime)
 
 
 def test_paper_wrinkled_tangent_is_the_secant():
@@ -493,3 +500,98 @@ def test_a_crushed_sliver_is_explained():
     assert M._sliver_note(4, 1) == ""          # the middle panel is not a sliver
     M.u = np.stack([0.05 * m.nodes[:, 0], 0.05 * m.nodes[:, 1], 0 * m.nodes[:, 0]], axis=1)
     assert M._sliver_note(0, 1) == ""          # taut
+
+
+# -- compiled element kernels (memwing.element_compiled) --------------------------------
+
+needs_kernels = pytest.mark.skipif(mb.compiled_kernels() is None, reason="numba does not work here")
+
+
+def mixed_state(seed=7, **options):
+    """A cambered, irregular 6 x 6 patch stretched so that its Gauss points are taut,
+    wrinkled and slack, with a pretension on the material."""
+    m = irregular_patch(6, seed=seed)
+    M = mb.Membrane(m, E, 0.3, D, {"le_root": "xyz"}, **options)
+    X = m.nodes
+    u = np.zeros_like(X)
+    u[:, 0] = 0.05 * X[:, 0] * (X[:, 1] - 0.4)
+    u[:, 1] = 0.04 * X[:, 1] * (0.5 - X[:, 0])
+    u[:, 2] = 0.05 * np.sin(np.pi * X[:, 0]) * np.sin(2 * np.pi * X[:, 1])
+    M.u = u + 1e-3 * np.random.default_rng(seed).standard_normal(X.shape)
+    return M
+
+
+@needs_kernels
+@pytest.mark.parametrize("consistent", [True, False])
+def test_compiled_kernels_equal_the_numpy_routines(consistent):
+    """Every compiled routine against its NumPy twin on a state with all three regimes:
+    the same states bit for bit, the same arrays to rounding (measured 1e-16 .. 4e-16 of
+    the largest entry)."""
+    kernels = mb.compiled_kernels()
+    M = mixed_state(consistent=consistent, compiled=False)
+    geo = M.geometry
+    ue = M.u[M.mesh.quads]
+    x = M.mesh.nodes[M.mesh.quads] + ue
+    F, e = element.strain(ue, geo)
+    Fc, ec = kernels.strain(ue, geo)
+    close = lambda a, b: np.abs(a - b).max() <= 1e-14 * np.abs(b).max()   # noqa: E731
+    assert close(Fc, F) and close(ec, e)
+    r, rc = wrinkle.respond(e, E, 0.3, consistent), kernels.respond(e, E, 0.3, consistent)
+    assert np.array_equal(rc.state, r.state) and set(np.unique(r.state)) == {0, 1, 2}
+    assert close(rc.stress, r.stress) and close(rc.tangent, r.tangent)
+    assert close(kernels.internal_force(F, r.stress, geo), element.internal_force(F, r.stress, geo))
+    assert close(kernels.tangent_stiffness(F, r.stress, r.tangent, geo),
+                 element.tangent_stiffness(F, r.stress, r.tangent, geo))
+    dp = np.linspace(-1.0, 2.0, M.mesh.n_panels)
+    assert close(kernels.pressure_load(x, dp), element.pressure_load(x, dp))
+    assert close(kernels.pressure_stiffness(x, dp), element.pressure_stiffness(x, dp))
+
+
+@needs_kernels
+def test_compiled_membrane_takes_the_same_newton_path():
+    """A load-stepped clamped square and a pretensioned, prestrained system give the same
+    numbers either way, to rounding."""
+    states = []
+    for compiled in (False, True):
+        M = clamped_square(8, compiled=compiled)
+        h = mb.load_stepping(M, 20.0, n_steps=4, prestrain=1e-3)
+        P = mixed_state(pretension=1e-3, compiled=compiled)
+        states.append((M.u, np.array(h.residual), P.system(0.7, prestrain=2e-3)[0].toarray(), P.out_of_balance(0.7)))
+    for a, b in zip(*states):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
+
+
+def test_compiled_option_and_default_size_rule():
+    small = clamped_square(4)
+    assert small.kernels is mb.NUMPY_KERNELS            # below COMPILED_FROM_ELEMENTS
+    assert clamped_square(4, compiled=False).kernels is mb.NUMPY_KERNELS
+    with pytest.raises(TypeError, match="compiled must be None, True or False"):
+        clamped_square(4, compiled=1)
+    big = clamped_square(32)                             # 1,024 elements
+    assert big.kernels is (mb.compiled_kernels() or mb.NUMPY_KERNELS)
+
+
+def test_compiled_element_kernels_run_where_numba_is_installed():
+    """Where numba is installed the kernels must work (a fallback would skip their tests)."""
+    import importlib.util
+
+    from memwing.compiled import unavailable
+
+    if importlib.util.find_spec("numba") is None:
+        pytest.skip("numba is not installed")
+    assert mb.compiled_kernels() is not None, unavailable("element_compiled")
+
+
+def test_element_kernels_without_numba(monkeypatch):
+    """Without numba the NumPy routines run, and asking for the compiled ones says why."""
+    import sys
+
+    import memwing
+
+    monkeypatch.setitem(sys.modules, "numba", None)      # import numba: ModuleNotFoundError
+    monkeypatch.delitem(sys.modules, "memwing.element_compiled", raising=False)
+    monkeypatch.delattr(memwing, "element_compiled", raising=False)
+    monkeypatch.setattr(mb, "compiled_kernels", mb.compiled_kernels.__wrapped__)
+    assert clamped_square(32).kernels is mb.NUMPY_KERNELS
+    with pytest.raises(ImportError, match="numba is not installed"):
+        clamped_square(4, compiled=True)

@@ -5,6 +5,7 @@ import pytest
 
 from memwing import mesh
 from memwing import biot_savart
+from memwing.compiled import unavailable
 from memwing.biot_savart import Filaments
 from memwing import loads
 from memwing.vortex_lattice import VELOCITY_POINTS, VortexLattice
@@ -277,7 +278,7 @@ def test_compiled_kernels_run_where_numba_is_installed():
 
     if importlib.util.find_spec("numba") is None:
         pytest.skip("numba is not installed")
-    assert biot_savart.compiled_kernels() is not None, biot_savart._UNAVAILABLE["reason"]
+    assert biot_savart.compiled_kernels() is not None, unavailable("biot_savart_compiled")
 
 
 def test_kernel_without_numba(monkeypatch):

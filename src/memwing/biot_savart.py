@@ -41,10 +41,11 @@ from __future__ import annotations
 
 import functools
 import os
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+
+from .compiled import load as load_kernels, unavailable
 
 FOUR_PI = 4.0 * np.pi
 # OpenBLAS computes a product with m*n*k at most this on the calling thread; the products
@@ -56,37 +57,20 @@ BLAS_SERIAL = 2**18
 MIN_BLOCK_PAIRS = 2**18
 
 
-# why the compiled kernels do not run here ("" while they do, or before the first try)
-_UNAVAILABLE = {"reason": ""}
+def _warm_up(kernels) -> None:
+    """Compile (or load from numba's cache) every kernel, on a grid of 2 x 2 points."""
+    square = Filaments(np.eye(3)[:2, None] + [[[0, 0, 0], [0, 1, 0]]], [1.0, 0, 0], 0.0, compiled=False)
+    square._compiled = kernels
+    square.velocity(np.ones((1, 3)), np.ones(2), np.ones(2), np.ones(2))
+    square.normal_wash(np.ones((1, 3)), np.ones((1, 3)), lambda *washes: None)
+    square.ring_wash(np.ones((1, 3)), np.ones((1, 3)))
 
 
 @functools.cache
 def compiled_kernels():
-    """The module of compiled kernels, or None where numba is not installed. Where it is but
-    cannot import, compile or cache (a NumPy it does not support, no writable cache folder),
-    the NumPy path runs instead, with a warning naming why; the answer is kept for the
-    process."""
-    try:
-        from . import biot_savart_compiled as kernels
-
-        # compile (or load from numba's cache) now, on a grid of 2 x 2 points
-        square = Filaments(np.eye(3)[:2, None] + [[[0, 0, 0], [0, 1, 0]]], [1.0, 0, 0], 0.0, compiled=False)
-        square._compiled = kernels
-        square.velocity(np.ones((1, 3)), np.ones(2), np.ones(2), np.ones(2))
-        square.normal_wash(np.ones((1, 3)), np.ones((1, 3)), lambda *washes: None)
-        square.ring_wash(np.ones((1, 3)), np.ones((1, 3)))
-    except Exception as exc:
-        if isinstance(exc, ModuleNotFoundError) and exc.name == "numba":
-            _UNAVAILABLE["reason"] = "numba is not installed"
-            return None
-        if not (isinstance(exc, (ImportError, OSError, RuntimeError))
-                or type(exc).__module__.startswith(("numba", "llvmlite"))):
-            raise   # a fault of memwing's own, not of numba: not hidden behind the fallback
-        _UNAVAILABLE["reason"] = f"{type(exc).__name__}: {exc}"
-        warnings.warn(f"compiled Biot–Savart kernels unavailable ({_UNAVAILABLE['reason']}); "
-                      "using the NumPy path", RuntimeWarning, stacklevel=2)
-        return None
-    return kernels
+    """The module of compiled kernels, or None where they do not run (:func:`memwing.compiled.load`);
+    the answer is kept for the process."""
+    return load_kernels("biot_savart_compiled", _warm_up, "Biot–Savart kernels")
 
 
 def _rows5(p: np.ndarray) -> np.ndarray:
@@ -143,7 +127,8 @@ class Filaments:
             raise TypeError(f"compiled must be None, True or False, got {compiled!r}")
         self._compiled = None if compiled is False else compiled_kernels()
         if compiled and self._compiled is None:
-            raise ImportError(f"compiled Biot–Savart kernels unavailable: {_UNAVAILABLE['reason']}")
+            raise ImportError("compiled Biot–Savart kernels unavailable: "
+                              + unavailable("biot_savart_compiled"))
         # the compiled kernels' layout: grid points (3, G), flat starts of the across rows
         self._X = np.ascontiguousarray(x.reshape(-1, 3).T)
         self._across_starts = np.arange(self._across_rows.start, self._across_rows.stop,

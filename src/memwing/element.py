@@ -43,6 +43,7 @@ class Geometry:
     """Initial (t = 0) element geometry at the Gauss points."""
 
     dN_rows: np.ndarray  # (ne, 4, 18) dh_k / dX_a in the initial local frame, rows k, columns (gauss, a)
+    dN: np.ndarray       # (ne, 9, 4, 2) the same, by Gauss point (the compiled kernels' layout)
     dNdN: np.ndarray   # (ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b): 4.6 kB an element
     dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
     F0: np.ndarray     # (ne, 9, 3, 2) initial dX/dX_a: the local frame's e1, e2 for flat elements
@@ -74,7 +75,7 @@ def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
     F0 = np.einsum("eki,egka->egia", X, dN)
     dV = GAUSS_W * detJ * thickness
     dNdN = np.einsum("eg,egka,eglb->eklgab", dV, dN, dN).reshape(len(X), 16, 36)
-    return Geometry(dN_rows, dNdN, dV, F0, frame)
+    return Geometry(dN_rows, np.ascontiguousarray(dN), dNdN, dV, F0, frame)
 
 
 def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:
@@ -94,6 +95,13 @@ def green_strain(G: np.ndarray, geo: Geometry) -> np.ndarray:
     return np.stack([((F01 + 0.5 * G1) * G1).sum(-1),
                      ((F02 + 0.5 * G2) * G2).sum(-1),
                      (F01 * G2 + G1 * F02 + G1 * G2).sum(-1)], axis=-1)
+
+
+def strain(ue: np.ndarray, geo: Geometry):
+    """F = F0 + G (ne, 9, 3, 2) and the Green strain (ne, 9, 3) of element displacements
+    ue (ne, 4, 3): :func:`deformation_gradient` of ue is G = du/dX, then :func:`green_strain`."""
+    G = deformation_gradient(ue, geo)
+    return geo.F0 + G, green_strain(G, geo)
 
 
 def stress_matrix(S: np.ndarray) -> np.ndarray:

@@ -8,16 +8,18 @@ turns to a damped (Levenberg-Marquardt) step when that leaves too little of it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from . import wrinkle
+from . import element, wrinkle
 from .bending import bending_matrix
-from .element import (H_GAUSS, deformation_gradient, element_geometry, green_strain, internal_force, pressure_load,
-                      pressure_stiffness, tangent_stiffness)
+from .compiled import load as load_kernels, unavailable
+from .element import H_GAUSS, element_geometry
 from .mesh import Mesh, fold_defect, folded_panel, panel_normals
 
 PRESTRAIN_SCALE = 0.05
@@ -25,6 +27,36 @@ MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton
 MIN_STEP_LENGTH = 2.0**-20
 DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
 ISOTROPIC = np.array([1.0, 1.0, 0.0])   # an equal biaxial strain (1, 1, 0), Voigt
+# compiled element kernels by default from this many elements on, where the lattice's Biot–Savart
+# kernels start too (memwing.vortex_lattice.COMPILED_FROM_PANELS), so that numba's import and
+# load (0.5 s a process, 100 MB) pay for both. Whole runs, compiled / NumPy elements: the sail
+# 32x32 0.80 of the wall time (14.4 s against 18.0 s), 24x24 0.96 (spread 0.90-1.17, +108 MB).
+COMPILED_FROM_ELEMENTS = 1024
+
+# the element routines and the material law evaluated in NumPy (memwing.element, memwing.wrinkle)
+NUMPY_KERNELS = SimpleNamespace(strain=element.strain, respond=wrinkle.respond,
+                                internal_force=element.internal_force, tangent_stiffness=element.tangent_stiffness,
+                                pressure_load=element.pressure_load, pressure_stiffness=element.pressure_stiffness)
+
+
+def _warm_up(kernels) -> None:
+    """Compile (or load from numba's cache) every element kernel, on one flat element."""
+    X = np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]]])
+    geo = element_geometry(X, 1e-3)
+    F, e = kernels.strain(np.zeros((1, 4, 3)), geo)
+    for consistent in (True, False):
+        r = kernels.respond(e, 1e9, 0.3, consistent)
+    kernels.internal_force(F, r.stress, geo)
+    kernels.tangent_stiffness(F, r.stress, r.tangent, geo)
+    kernels.pressure_load(X, np.ones(1))
+    kernels.pressure_stiffness(X, np.ones(1))
+
+
+@functools.cache
+def compiled_kernels():
+    """memwing.element_compiled, or None where it does not run (:func:`memwing.compiled.load`);
+    the answer is kept for the process."""
+    return load_kernels("element_compiled", _warm_up, "membrane element kernels")
 
 
 class ConvergenceError(RuntimeError):
@@ -138,6 +170,10 @@ class Membrane:
     gives E d^3 / (12 (1 - nu^2))): a plate term on the deflection of a flat membrane
     (:mod:`memwing.bending`), constant in the displacements, in the tangent and the internal
     force. 0 (default) is the paper's pure membrane.
+    ``compiled`` evaluates the element routines and the material law by their compiled twins
+    (:mod:`memwing.element_compiled`, the same equations to rounding) if True, in NumPy if
+    False, and if None (default) compiled from COMPILED_FROM_ELEMENTS elements on where
+    numba runs (:mod:`memwing.compiled`).
     """
 
     mesh: Mesh
@@ -152,9 +188,12 @@ class Membrane:
     tangent_reuse: float = 0.0
     pretension: float = 0.0
     bending: float = 0.0
+    compiled: bool | None = None
 
     def __post_init__(self):
         wrinkle.check_material(self.E, self.nu)
+        if not (self.compiled is None or self.compiled is True or self.compiled is False):
+            raise TypeError(f"compiled must be None, True or False, got {self.compiled!r}")
         check_tangent_reuse(self.tangent_reuse)
         self.pretension = check_pretension(self.pretension)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
@@ -165,6 +204,11 @@ class Membrane:
                              "film's own is memwing.bending.film_stiffness(E, nu, thickness))")
         quads = self.mesh.quads
         self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
+        wanted = len(quads) >= COMPILED_FROM_ELEMENTS if self.compiled is None else self.compiled
+        kernels = compiled_kernels() if wanted else None
+        if self.compiled and kernels is None:
+            raise ImportError("compiled membrane element kernels unavailable: " + unavailable("element_compiled"))
+        self.kernels = kernels or NUMPY_KERNELS   # strain, respond, internal_force, ... (either module's)
         if self.span is None:
             self.span = float(np.ptp(self.mesh.nodes[:, 1]))
         if not self.span > 0:
@@ -357,10 +401,8 @@ class Membrane:
             return cached[2]
         ue = u[self.mesh.quads]
         x = self.mesh.nodes[self.mesh.quads] + ue
-        G = deformation_gradient(ue, self.geometry)   # du/dX: no cancellation in E
-        F = self.geometry.F0 + G
-        e = green_strain(G, self.geometry)
-        state = x, F, e, wrinkle.respond(self.material_strain(e), self.E, self.nu, self.consistent)
+        F, e = self.kernels.strain(ue, self.geometry)   # from du/dX: no cancellation in E
+        state = x, F, e, self.kernels.respond(self.material_strain(e), self.E, self.nu, self.consistent)
         self._cached_state = (key, np.array(u, dtype=float), state)
         return state
 
@@ -368,7 +410,7 @@ class Membrane:
         """Assembled internal force F on the free DOFs at displacement u (Eq. A2c), the
         bending's K_b U included."""
         _, F, _, resp = self._material_state(u)
-        return self.assemble_vector(internal_force(F, resp.stress, self.geometry)) + self._bending_force(u)
+        return self.assemble_vector(self.kernels.internal_force(F, resp.stress, self.geometry)) + self._bending_force(u)
 
     def _bending_force(self, u=None):
         """K_b U at displacement u; 0 without bending.
@@ -387,12 +429,13 @@ class Membrane:
         """R - F on the free DOFs at displacement u, the right-hand side of Eq. (6)."""
         x, F, _, resp = self._material_state(u)
         dp = self._check_pressure(dp)
-        return (self.assemble_vector(pressure_load(x, dp) - internal_force(F, resp.stress, self.geometry))
+        k = self.kernels
+        return (self.assemble_vector(k.pressure_load(x, dp) - k.internal_force(F, resp.stress, self.geometry))
                 - self._bending_force(u))
 
     def load(self, dp, u=None) -> np.ndarray:
         """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
-        return self.assemble_vector(pressure_load(self._material_state(u)[0], self._check_pressure(dp)))
+        return self.assemble_vector(self.kernels.pressure_load(self._material_state(u)[0], self._check_pressure(dp)))
 
     def system(self, dp, u=None, prestrain: float = 0.0):
         """Tangent K = K_L + K_NL (- dR/du) and out-of-balance force R - F at u (Eq. 6).
@@ -406,12 +449,12 @@ class Membrane:
         x, F, e, resp = self._material_state(u)
         if prestrain:
             prestrained = self.material_strain(e, prestrain)
-            resp_k = wrinkle.respond(prestrained, self.E, self.nu, self.consistent)
+            resp_k = self.kernels.respond(prestrained, self.E, self.nu, self.consistent)
         else:
             resp_k = resp
-        Ke = tangent_stiffness(F, resp_k.stress, resp_k.tangent, self.geometry)
+        Ke = self.kernels.tangent_stiffness(F, resp_k.stress, resp_k.tangent, self.geometry)
         if self.load_stiffness:
-            Ke -= pressure_stiffness(x, dp)
+            Ke -= self.kernels.pressure_stiffness(x, dp)
         return self.assemble_matrix(Ke), self.out_of_balance(dp, u)
 
     @staticmethod
