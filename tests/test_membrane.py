@@ -113,7 +113,7 @@ def state_with(regime, seed, **options):
     return M
 
 
-COMPILED = [False, pytest.param(True, marks=pytest.mark.skipif(
+COMPILED = [pytest.param(False, id="numpy"), pytest.param(True, id="compiled", marks=pytest.mark.skipif(
     mb.compiled_kernels() is None, reason="numba does not work here"))]
 
 
@@ -509,7 +509,7 @@ needs_kernels = pytest.mark.skipif(mb.compiled_kernels() is None, reason="numba 
 
 def mixed_state(seed=7, **options):
     """A cambered, irregular 6 x 6 patch stretched so that its Gauss points are taut,
-    wrinkled and slack, with a pretension on the material."""
+    wrinkled and slack (options go to the Membrane, e.g. a pretension)."""
     m = irregular_patch(6, seed=seed)
     M = mb.Membrane(m, E, 0.3, D, {"le_root": "xyz"}, **options)
     X = m.nodes
@@ -561,6 +561,36 @@ def test_compiled_membrane_takes_the_same_newton_path():
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
 
 
+@needs_kernels
+def test_compiled_wrappers_check_their_input():
+    """numba checks no bounds: the wrappers broadcast dp as NumPy does and refuse arrays of
+    another element count; a NaN strain stays NaN (no fast-math 'no NaN'), a compiled
+    membrane pickles."""
+    import pickle
+
+    kernels = mb.compiled_kernels()
+    M = mixed_state(compiled=True)
+    x = M._material_state()[0]
+    full = np.full(len(x), 0.8)
+    for dp in (0.8, np.array([0.8])):
+        np.testing.assert_array_equal(kernels.pressure_load(x, dp), kernels.pressure_load(x, full))
+        np.testing.assert_array_equal(kernels.pressure_stiffness(x, dp), kernels.pressure_stiffness(x, full))
+    with pytest.raises(ValueError):
+        kernels.pressure_load(x, np.ones(len(x) + 1))
+    with pytest.raises(ValueError, match="ue must have shape"):
+        kernels.strain(np.ones((len(x) + 5, 4, 3)), M.geometry)
+    F, e = kernels.strain(M.u[M.mesh.quads], M.geometry)
+    r = kernels.respond(e, E, 0.3)
+    with pytest.raises(ValueError, match="S must have shape"):
+        kernels.internal_force(F, r.stress[:-1], M.geometry)
+    with pytest.raises(ValueError, match="D must have shape"):
+        kernels.tangent_stiffness(F, r.stress, r.tangent[:, :3], M.geometry)
+    bad = np.array([[np.nan, 0.0, 0.0]])
+    got, numpy = kernels.respond(bad, E, 0.3), wrinkle.respond(bad, E, 0.3)
+    assert got.state[0] == numpy.state[0] == wrinkle.TAUT and np.isnan(got.stress[0, :2]).all()
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(M)).internal_force(), M.internal_force())
+
+
 def test_compiled_option_and_default_size_rule():
     small = clamped_square(4)
     assert small.kernels is mb.NUMPY_KERNELS            # below COMPILED_FROM_ELEMENTS
@@ -586,8 +616,9 @@ def test_element_kernels_without_numba(monkeypatch):
     """Without numba the NumPy routines run, and asking for the compiled ones says why."""
     import sys
 
-    import memwing
+    import memwing.compiled
 
+    monkeypatch.setattr(memwing.compiled, "UNAVAILABLE", {})
     monkeypatch.setitem(sys.modules, "numba", None)      # import numba: ModuleNotFoundError
     monkeypatch.delitem(sys.modules, "memwing.element_compiled", raising=False)
     monkeypatch.delattr(memwing, "element_compiled", raising=False)

@@ -287,9 +287,10 @@ def test_kernel_without_numba(monkeypatch):
     it then gives that reason; a fault of memwing's own is not hidden by the fallback."""
     import sys
 
-    import memwing
+    import memwing.compiled
 
     x = np.zeros((2, 2, 3)) + [[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, 0]]]
+    monkeypatch.setattr(memwing.compiled, "UNAVAILABLE", {})
     monkeypatch.setitem(sys.modules, "numba", None)      # import numba: ModuleNotFoundError
     monkeypatch.delitem(sys.modules, "memwing.biot_savart_compiled", raising=False)
     monkeypatch.delattr(memwing, "biot_savart_compiled", raising=False)
@@ -301,6 +302,7 @@ def test_kernel_without_numba(monkeypatch):
     monkeypatch.undo()
 
     kernels = pytest.importorskip("memwing.biot_savart_compiled")
+    monkeypatch.setattr(memwing.compiled, "UNAVAILABLE", {})
     monkeypatch.setattr(biot_savart, "compiled_kernels", biot_savart.compiled_kernels.__wrapped__)
 
     def broken(*args, **kwargs):

@@ -45,7 +45,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from .compiled import load as load_kernels, unavailable
+from .compiled import load as load_kernels, pick
 
 FOUR_PI = 4.0 * np.pi
 # OpenBLAS computes a product with m*n*k at most this on the calling thread; the products
@@ -123,12 +123,7 @@ class Filaments:
         self.rows = max(1, int(chunk_bytes) // (8 * self._x5.shape[1]))
         self.workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                    else os.cpu_count())
-        if not (compiled is None or compiled is True or compiled is False):
-            raise TypeError(f"compiled must be None, True or False, got {compiled!r}")
-        self._compiled = None if compiled is False else compiled_kernels()
-        if compiled and self._compiled is None:
-            raise ImportError("compiled Biot–Savart kernels unavailable: "
-                              + unavailable("biot_savart_compiled"))
+        self._compiled = pick(compiled, True, compiled_kernels, "biot_savart_compiled", "Biot–Savart kernels")
         # the compiled kernels' layout: grid points (3, G), flat starts of the across rows
         self._X = np.ascontiguousarray(x.reshape(-1, 3).T)
         self._across_starts = np.arange(self._across_rows.start, self._across_rows.stop,

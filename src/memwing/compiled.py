@@ -6,7 +6,9 @@ compiles it or loads it from numba's on-disk cache. Where numba is not installed
 path runs silently; where it is installed but cannot import, compile or cache (a NumPy it
 does not support, no writable cache folder) the NumPy path runs with a warning naming why,
 and :data:`UNAVAILABLE` keeps the reason for a caller that asks for the compiled path
-explicitly. A fault of memwing's own in a kernel is raised, not hidden by the fallback.
+explicitly. A Python exception of memwing's own code is raised, not hidden by the fallback
+(a kernel that numba cannot compile falls back like any numba fault; the tests that ask for
+the kernels where numba is installed catch that).
 """
 
 from __future__ import annotations
@@ -36,6 +38,23 @@ def load(name: str, warm_up, what: str):
         return None
     UNAVAILABLE.pop(name, None)
     return module
+
+
+def check_option(compiled) -> None:
+    """TypeError unless a ``compiled=`` option is None (by size), True or False."""
+    if not (compiled is None or compiled is True or compiled is False):
+        raise TypeError(f"compiled must be None, True or False, got {compiled!r}")
+
+
+def pick(compiled, by_default: bool, kernels, name: str, what: str):
+    """The kernels a ``compiled=`` option asks for: ``kernels()`` (None where they do not run)
+    if compiled is True, or None and ``by_default``; else None. ImportError with the reason if
+    True was asked for and they do not run here."""
+    check_option(compiled)
+    chosen = kernels() if (by_default if compiled is None else compiled) else None
+    if compiled and chosen is None:
+        raise ImportError(f"compiled {what} unavailable: {unavailable(name)}")
+    return chosen
 
 
 def unavailable(name: str) -> str:

@@ -9,7 +9,8 @@ over (elements x Gauss points) temporaries.
 * :func:`internal_force`: int B_L^T S dV (Eq. A2c).
 * :func:`tangent_stiffness`: K_L + K_NL (Eq. A2a-b, A3-A4) in node blocks: per Gauss point
   B_k^T D B_l + (dN_k S dN_l) I, B_k the 3 x 3 block of B_L for node k (rows E11, E22,
-  2 E12; columns x, y, z), only the blocks l >= k computed (the sum is symmetric) and mirrored.
+  2 E12; columns x, y, z), only the blocks l >= k computed and mirrored (the sum is symmetric
+  for the symmetric material tangents of the wrinkle law).
 * :func:`pressure_load`, :func:`pressure_stiffness`: the follower pressure (Eq. A2d, A4f)
   and its load stiffness.
 
@@ -33,57 +34,81 @@ _WH = np.ascontiguousarray(element._WH_ROWS)                       # (4, g) w_g 
 _WH_DR, _WH_DS = (np.ascontiguousarray(w.reshape(-1, 4, 4)) for w in (element._WH_DR, element._WH_DS))
 
 
+def _array(name: str, a, shape: tuple) -> np.ndarray:
+    """``a`` as a C-ordered, writable float64 array of ``shape`` (the one type each kernel is
+    compiled for: numba checks no bounds); ValueError naming ``name`` if it has another shape."""
+    a = np.asarray(a)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+    return np.require(a, dtype=np.float64, requirements=["C", "W"])
+
+
+def _pressures(dp, ne: int) -> np.ndarray:
+    """Panel pressures (ne,) from dp or a scalar, broadcast as NumPy does."""
+    return np.array(np.broadcast_to(np.asarray(dp, dtype=np.float64), (ne,)))
+
+
 def strain(ue: np.ndarray, geo: element.Geometry):
     """F (ne, g, 3, 2) and the Green strain (ne, g, 3) from element displacements ue (ne, 4, 3),
     as :func:`memwing.element.strain`."""
     ne, ng = geo.dV.shape
     F, e = np.empty((ne, ng, 3, 2)), np.empty((ne, ng, 3))
-    _strain(np.ascontiguousarray(ue, dtype=float), geo.dN, geo.F0, F, e)
+    _strain(_array("ue", ue, (ne, 4, 3)), geo.dN, geo.F0, F, e)
     return F, e
 
 
 def respond(e: np.ndarray, E: float, nu: float, consistent: bool = True) -> Response:
     """:func:`memwing.wrinkle.respond`."""
-    flat = np.ascontiguousarray(e, dtype=float).reshape(-1, 3)
-    S, D, state = np.empty_like(flat), np.empty((len(flat), 3, 3)), np.empty(len(flat), dtype=np.int8)
-    _respond(flat, float(E), float(nu), bool(consistent), S, D, state)
     shape = np.shape(e)[:-1]
+    if np.shape(e)[-1:] != (3,):
+        raise ValueError(f"strains e must be Voigt vectors (..., 3), got shape {np.shape(e)}")
+    flat = _array("e", np.reshape(e, (-1, 3)), (int(np.prod(shape)), 3))
+    S, D, state = np.empty_like(flat), np.empty((len(flat), 3, 3)), np.empty(len(flat), dtype=np.int8)
+    _respond(flat, float(E), float(nu), bool(consistent), _EDGE, TAUT, WRINKLED, SLACK, S, D, state)
     return Response(S.reshape(shape + (3,)), D.reshape(shape + (3, 3)), state.reshape(shape))
 
 
 def internal_force(F: np.ndarray, S: np.ndarray, geo: element.Geometry) -> np.ndarray:
     """:func:`memwing.element.internal_force`, (ne, 12)."""
-    out = np.empty((len(F), 4, 3))
-    _internal_force(F, np.ascontiguousarray(S), geo.dN, geo.dV, out)
+    ne, ng = geo.dV.shape
+    out = np.empty((ne, 4, 3))
+    _internal_force(_array("F", F, (ne, ng, 3, 2)), _array("S", S, (ne, ng, 3)), geo.dN, geo.dV, out)
     return out.reshape(-1, 12)
 
 
 def tangent_stiffness(F: np.ndarray, S: np.ndarray, D: np.ndarray, geo: element.Geometry) -> np.ndarray:
-    """:func:`memwing.element.tangent_stiffness`, (ne, 4, 4, 3, 3)."""
-    K = np.empty((len(F), 4, 4, 3, 3))
-    _tangent_stiffness(F, np.ascontiguousarray(S), np.ascontiguousarray(D), geo.dN, geo.dV, K)
+    """:func:`memwing.element.tangent_stiffness`, (ne, 4, 4, 3, 3), for a symmetric material
+    tangent D (what the wrinkle law gives): the blocks l < k are mirrored, not computed."""
+    ne, ng = geo.dV.shape
+    K = np.empty((ne, 4, 4, 3, 3))
+    _tangent_stiffness(_array("F", F, (ne, ng, 3, 2)), _array("S", S, (ne, ng, 3)), _array("D", D, (ne, ng, 3, 3)),
+                       geo.dN, geo.dV, K)
     return K
 
 
-def pressure_load(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
+def pressure_load(x: np.ndarray, dp) -> np.ndarray:
     """:func:`memwing.element.pressure_load`, (ne, 12)."""
+    x = _array("x", x, (len(x), 4, 3))
     out = np.empty((len(x), 4, 3))
-    _pressure_load(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(dp, dtype=float), _WH, _DH, out)
+    _pressure_load(x, _pressures(dp, len(x)), _WH, _DH, out)
     return out.reshape(-1, 12)
 
 
-def pressure_stiffness(x: np.ndarray, dp: np.ndarray) -> np.ndarray:
+def pressure_stiffness(x: np.ndarray, dp) -> np.ndarray:
     """:func:`memwing.element.pressure_stiffness`, (ne, 4, 4, 3, 3)."""
+    x = _array("x", x, (len(x), 4, 3))
     K = np.empty((len(x), 4, 4, 3, 3))
-    _pressure_stiffness(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(dp, dtype=float),
-                        _WH_DR, _WH_DS, _DH, K)
+    _pressure_stiffness(x, _pressures(dp, len(x)), _WH_DR, _WH_DS, _DH, K)
     return K
 
-_OPTIONS = dict(fastmath=True, error_model="numpy", cache=True, nogil=True)
+
+# fast-math without "no NaN / no infinity": a NaN strain stays NaN instead of reading as slack
+_OPTIONS = dict(fastmath={"contract", "arcp", "nsz", "reassoc"}, error_model="numpy", cache=True, nogil=True)
 
 
 @nb.njit(**_OPTIONS)
-def _respond(e, E, nu, consistent, S, D, state):
+def _respond(e, E, nu, consistent, edge, taut, wrinkled, slack, S, D, state):
+    # the wrinkle law's constants come as arguments: numba's cache does not see memwing.wrinkle change
     c_t = E / (1.0 - nu * nu)
     for p in range(e.shape[0]):
         a, b, c = e[p, 0], e[p, 1], 0.5 * e[p, 2]
@@ -95,9 +120,9 @@ def _respond(e, E, nu, consistent, S, D, state):
             for j in range(3):
                 D[p, i, j] = 0.0
         if e1 <= 0.0:
-            state[p] = SLACK
-        elif e2 < -nu * e1 - _EDGE * abs(e1):
-            state[p] = WRINKLED
+            state[p] = slack
+        elif e2 < -nu * e1 - edge * abs(e1):
+            state[p] = wrinkled
             theta = 0.5 * np.arctan2(c, half)
             cs, sn = np.cos(theta), np.sin(theta)
             n0, n1, n2 = cs * cs, sn * sn, cs * sn
@@ -117,7 +142,7 @@ def _respond(e, E, nu, consistent, S, D, state):
                 D[p, 0, 2] = D[p, 2, 0] = D[p, 1, 2] = D[p, 2, 1] = 0.25 * E * Q
                 D[p, 2, 2] = 0.25 * E
         else:
-            state[p] = TAUT
+            state[p] = taut
             D[p, 0, 0] = D[p, 1, 1] = c_t
             D[p, 0, 1] = D[p, 1, 0] = c_t * nu
             D[p, 2, 2] = c_t * 0.5 * (1.0 - nu)
@@ -170,9 +195,10 @@ def _tangent_stiffness(F, S, D, dN, dV, K):
 
 @nb.njit(**_OPTIONS)
 def _strain(ue, dN, F0, F, e):
+    G = np.empty((3, 2))
     for el in range(ue.shape[0]):
         for g in range(dN.shape[1]):
-            G = np.zeros((3, 2))
+            G[:] = 0.0
             for k in range(4):
                 d1, d2 = dN[el, g, k, 0], dN[el, g, k, 1]
                 for i in range(3):

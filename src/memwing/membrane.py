@@ -18,7 +18,7 @@ import scipy.sparse.linalg as spla
 
 from . import element, wrinkle
 from .bending import bending_matrix
-from .compiled import load as load_kernels, unavailable
+from .compiled import load as load_kernels, pick
 from .element import H_GAUSS, element_geometry
 from .mesh import Mesh, fold_defect, folded_panel, panel_normals
 
@@ -44,8 +44,7 @@ def _warm_up(kernels) -> None:
     X = np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]]])
     geo = element_geometry(X, 1e-3)
     F, e = kernels.strain(np.zeros((1, 4, 3)), geo)
-    for consistent in (True, False):
-        r = kernels.respond(e, 1e9, 0.3, consistent)
+    r = kernels.respond(e, 1e9, 0.3)
     kernels.internal_force(F, r.stress, geo)
     kernels.tangent_stiffness(F, r.stress, r.tangent, geo)
     kernels.pressure_load(X, np.ones(1))
@@ -54,9 +53,10 @@ def _warm_up(kernels) -> None:
 
 @functools.cache
 def compiled_kernels():
-    """memwing.element_compiled, or None where it does not run (:func:`memwing.compiled.load`);
-    the answer is kept for the process."""
-    return load_kernels("element_compiled", _warm_up, "membrane element kernels")
+    """The routines of NUMPY_KERNELS from memwing.element_compiled, or None where they do not
+    run (:func:`memwing.compiled.load`); the answer is kept for the process."""
+    module = load_kernels("element_compiled", _warm_up, "membrane element kernels")
+    return None if module is None else SimpleNamespace(**{name: getattr(module, name) for name in vars(NUMPY_KERNELS)})
 
 
 class ConvergenceError(RuntimeError):
@@ -192,8 +192,6 @@ class Membrane:
 
     def __post_init__(self):
         wrinkle.check_material(self.E, self.nu)
-        if not (self.compiled is None or self.compiled is True or self.compiled is False):
-            raise TypeError(f"compiled must be None, True or False, got {self.compiled!r}")
         check_tangent_reuse(self.tangent_reuse)
         self.pretension = check_pretension(self.pretension)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
@@ -204,10 +202,8 @@ class Membrane:
                              "film's own is memwing.bending.film_stiffness(E, nu, thickness))")
         quads = self.mesh.quads
         self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
-        wanted = len(quads) >= COMPILED_FROM_ELEMENTS if self.compiled is None else self.compiled
-        kernels = compiled_kernels() if wanted else None
-        if self.compiled and kernels is None:
-            raise ImportError("compiled membrane element kernels unavailable: " + unavailable("element_compiled"))
+        kernels = pick(self.compiled, len(quads) >= COMPILED_FROM_ELEMENTS, compiled_kernels, "element_compiled",
+                       "membrane element kernels")
         self.kernels = kernels or NUMPY_KERNELS   # strain, respond, internal_force, ... (either module's)
         if self.span is None:
             self.span = float(np.ptp(self.mesh.nodes[:, 1]))

@@ -105,6 +105,7 @@ import scipy.linalg
 
 from . import krylov
 from .biot_savart import Filaments
+from .compiled import check_option
 from .mesh import fold_defect, panel_normals
 
 WAKES = ("freestream", "x", "relaxed")
@@ -317,8 +318,7 @@ class VortexLattice:
         self.wake_tolerance, self.wake_core = float(wake_tolerance), float(wake_core)
         self.chunk_bytes = int(chunk_bytes)
         self.workers = workers
-        if not (compiled is None or compiled is True or compiled is False):
-            raise TypeError(f"compiled must be None, True or False, got {compiled!r}")
+        check_option(compiled)
         # None: the compiled kernels (where numba works) only where they repay numba's cost
         self.compiled = (compiled if compiled is not None or self.n_panels >= COMPILED_FROM_PANELS
                          else False)
