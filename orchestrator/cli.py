@@ -230,8 +230,8 @@ def add_model_options(p) -> None:
 
 def add_master_options(p) -> None:
     """The master's options (the [solver] table of a case file): --steps to --max-iterations."""
-    p.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size: the step "
-                   "halves after a failed step and grows back after good ones (default: 200)")
+    p.add_argument("--steps", type=int, help="explicit velocity steps at the largest step size, equal in V^2 (the "
+                   "load): the step halves after a failed step and grows back after good ones (default: 100)")
     p.add_argument("--acceleration", choices=sorted(acceleration.METHODS),
                    help="accelerator of the implicit phase on the exchanged pressures (default: iqn-ils)")
     p.add_argument("--relaxation", choices=sorted(acceleration.METHODS), dest="old_relaxation",

@@ -8,10 +8,16 @@ the step failed.
 * **Explicit phase**: velocity steps up to V_final, each one lattice solve and one Newton
   iteration of the structure with its pressures, under-relaxed by
   ``explicit_newton_relaxation`` (Eq. 2c; the structure's own ``relaxation`` returns for the
-  implicit phase). The step size is controlled like an
-  ODE integrator's: it starts at V_final / ``n_steps``, is halved after a failed step (an
-  FMU discarded it: a singular tangent, no step that keeps the membrane whole), and
-  doubled again, up to its start value, after ``steps_to_grow`` good steps in a row.
+  implicit phase). The steps are equal in V^2, i.e. in the dynamic pressure, the load:
+  what the implicit phase inherits is the lag of the last steps, and steps of V_final^2 /
+  ``n_steps`` end at V_final with dV = V_final / (2 n_steps), the step of twice as many
+  equal velocity steps (on the paper's four cases and sail and wing variants, 100 such steps
+  left the implicit phase exactly the iterations 200 equal velocity steps did, and the same
+  answer to 1e-10), while the early steps, where the load is small, are larger. The step
+  size is controlled like an ODE integrator's: it starts at V_final^2 / ``n_steps``, is
+  halved after a failed step (an FMU discarded it: a singular tangent, no step that keeps
+  the membrane whole), and doubled again, up to its start value, after ``steps_to_grow``
+  good steps in a row.
 * **Implicit phase** at V_final: the structure is brought into equilibrium with each set of
   pressures it is sent (up to ``structure_iterations`` Newton iterations, until the error
   of its state is estimated below ``structure_tol``: the last R_U, or R_U theta/(1 - theta)
@@ -58,7 +64,7 @@ from memwing.mesh import panel_normals, physical_defect
 from . import acceleration
 
 
-MIN_STEP_FRACTION = 2.0**-10    # the smallest velocity step, as a fraction of V_final / n_steps
+MIN_STEP_FRACTION = 2.0**-10    # the smallest step, as a fraction of the first (V_final^2 / n_steps in V^2)
 
 
 class CouplingError(RuntimeError):
@@ -86,7 +92,7 @@ class ImplicitFailed(CouplingError):
 class Settings:
     """Options of the master algorithm: one set for every case and mesh."""
 
-    n_steps: int = 200                 # explicit velocity steps at the largest step size
+    n_steps: int = 100                 # explicit velocity steps at the largest step size, equal in V^2 (the load)
     max_steps: int | None = None       # budget of explicit steps, rejected ones included (default 10 n_steps)
     tol: float = 1e-10                 # on R_U (Eq. 8)
     interface_tol: float = 1e-8        # on the relative interface residual of dp
@@ -332,18 +338,20 @@ class VelocityStepping:
         self.rollbacks += 1
 
     def explicit(self, n_steps: int) -> int:
-        """Velocity steps up to V_final, at most V_final / n_steps each; returns the number
-        of accepted steps."""
+        """Velocity steps up to V_final, equal in V^2 (module docstring) and at most
+        V_final^2 / n_steps each; returns the number of accepted steps."""
         s = self.settings
-        dV_max = self.V_final / n_steps
+        V2_final = self.V_final**2
+        d_max = V2_final / n_steps            # the largest step in V^2
         budget = s.max_steps or 10 * n_steps
-        ex, V, dV, step, good, tried = self.ex, 0.0, dV_max, 0, 0, 0
-        while V < self.V_final * (1 - 1e-12):
+        ex, V, V2, d, step, good, tried = self.ex, 0.0, 0.0, d_max, 0, 0, 0
+        while V2 < V2_final * (1 - 1e-12):
             if tried >= budget:
                 raise CouplingError(f"explicit phase: {budget} velocity steps tried, V = {V:.4g} of "
                                     f"{self.V_final:.4g} m/s reached")
             tried += 1
-            V_next = min(V + dV, self.V_final)
+            V2_next = min(V2 + d, V2_final)
+            V_next = self.V_final if V2_next == V2_final else math.sqrt(V2_next)
             checkpoint = ex.checkpoint()
             try:
                 dp, coefficients = ex.solve_aero(V_next)
@@ -358,16 +366,16 @@ class VelocityStepping:
                 self.recorder.record(**_row("explicit", step + 1, 1, V_next, V_next - V, None, None, None,
                                             self.coefficients, event=f"rollback: {exc}",
                                             rollbacks=self.rollbacks))
-                dV, good = 0.5 * dV, 0
-                if dV < MIN_STEP_FRACTION * dV_max:
+                d, good = 0.5 * d, 0
+                if d < MIN_STEP_FRACTION * d_max:
                     raise CouplingError(f"explicit phase: the step from V = {V:.4g} m/s fails even at "
-                                        f"{dV / dV_max:.2g} of the first step size: {exc}") from exc
+                                        f"{d / d_max:.2g} of the first step size: {exc}") from exc
                 continue
             finally:
                 ex.free(checkpoint)
-            V, step, good = V_next, step + 1, good + 1
-            if good >= s.steps_to_grow and dV < dV_max:
-                dV, good = min(2.0 * dV, dV_max), 0
+            V, V2, step, good = V_next, V2_next, step + 1, good + 1
+            if good >= s.steps_to_grow and d < d_max:
+                d, good = min(2.0 * d, d_max), 0
         return step
 
     def implicit(self, step: int):
@@ -521,7 +529,7 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
                 # the start with steps half as large
                 exchange.restore(start)
                 n_steps *= 2
-                recorder.record(**_row("explicit", 0, 0, 0.0, V_final / n_steps, None, None, None,
+                recorder.record(**_row("explicit", 0, 0, 0.0, V_final / math.sqrt(n_steps), None, None, None,
                                        loop.coefficients, event=f"ramp again with {n_steps} steps: {exc}",
                                        rollbacks=loop.rollbacks))
         defect = physical_defect(initial, exchange.x.reshape(ns + 1, nc + 1, 3), exchange.dp)

@@ -55,9 +55,9 @@ class ToyFMU:
 class ToyStructure(ToyFMU):
     model_name = "ToyStructure"
 
-    def __init__(self, limit=np.inf, fail_implicit=0, **kw):
+    def __init__(self, limit=np.inf, fail_implicit=0, limit_from=0.0, **kw):
         super().__init__(**kw)
-        self.limit, self.fail_implicit = limit, fail_implicit
+        self.limit, self.fail_implicit, self.limit_from = limit, fail_implicit, limit_from
         self.values.update(held=np.zeros(1), residual=np.ones(1), p=np.zeros(1))
 
     def get(self, name):
@@ -66,7 +66,7 @@ class ToyStructure(ToyFMU):
     def step(self, t, dt):
         dp = float(self.values["dp"][0])
         jump = abs(dp - float(self.values["p"][0]))
-        if jump > self.limit or (self.fail_implicit and t >= 1000):
+        if (jump > self.limit and float(self.values["p"][0]) >= self.limit_from) or (self.fail_implicit and t >= 1000):
             self.fail_implicit = max(self.fail_implicit - 1, 0)
             self.messages.append((3, f"jump {jump:.3g} would fold the toy"))
             raise RuntimeError("discard")
@@ -93,9 +93,11 @@ class ToyAero(ToyFMU):
 
 
 def test_explicit_steps_halve_after_a_failed_step_and_grow_back():
-    """dp = V^2: with 10 steps to V = 10 the largest jump would be 19; the toy refuses jumps
-    over 12, so the late steps are rolled back and halved, and grow back after good steps."""
-    structure = ToyStructure(limit=12.0)
+    """dp = V^2 and the steps are equal in V^2: with 10 steps to V = 10 every jump would be
+    10; from p = 40 on the toy refuses jumps over 8, so steps are rolled back and halved, and
+    grow back (and fail again) after good steps; the velocity steps dV shrink toward
+    V_final, the steps in V^2 do not."""
+    structure = ToyStructure(limit=8.0, limit_from=40.0)
     result = run(structure, ToyAero(structure), 10.0, Settings(n_steps=10, steps_to_grow=2))
     assert result.converged and result.rollbacks > 0
     explicit = [r for r in result.history if r["phase"] == "explicit"]
@@ -103,18 +105,30 @@ def test_explicit_steps_halve_after_a_failed_step_and_grow_back():
     assert len(rolled) == result.rollbacks and all("fold the toy" in r["event"] for r in rolled)
     accepted = [r for r in explicit if not r["event"]]
     assert accepted[-1]["V_inf"] == pytest.approx(10.0) and len(accepted) == result.n_explicit_steps > 10
-    assert max(r["R_U"] for r in accepted[1:]) <= 12.0
-    steps = [r["dV"] for r in accepted]
-    assert min(steps) < 1.0 and max(steps) == pytest.approx(1.0)     # halved, and back to V/n
-    assert np.isclose(np.diff([0.0] + [r["V_inf"] for r in accepted]), steps).all()
+    first = explicit.index(rolled[0])
+    assert max(r["R_U"] for r in explicit[first:] if not r["event"]) <= 8.0
+    V = np.array([0.0] + [r["V_inf"] for r in accepted])
+    assert np.allclose(np.diff(V), [r["dV"] for r in accepted])
+    steps = np.diff(V**2)
+    assert steps.min() == pytest.approx(5.0) and steps.max() == pytest.approx(10.0)   # halved, and back
     assert not structure.states       # every checkpoint freed
+
+
+def test_explicit_steps_are_equal_in_the_square_of_the_speed():
+    """Without failures: n_steps equal steps of V_final^2 / n_steps, the last dV = V_final / (2 n) to first order."""
+    structure = ToyStructure()
+    result = run(structure, ToyAero(structure), 10.0, Settings(n_steps=50))
+    V = np.array([0.0] + [r["V_inf"] for r in result.history if r["phase"] == "explicit"])
+    assert result.n_explicit_steps == 50 and V[-1] == 10.0
+    np.testing.assert_allclose(np.diff(V**2), 2.0, rtol=1e-12)
+    assert V[1] == pytest.approx(10.0 / np.sqrt(50)) and V[-1] - V[-2] == pytest.approx(10.0 / 100, rel=0.01)
 
 
 def test_without_fmu_state_the_fixed_schedule_runs_and_a_failure_stops_it():
     structure = ToyStructure(can_checkpoint=False)
     result = run(structure, ToyAero(structure, can_checkpoint=False), 10.0, Settings(n_steps=10))
     assert result.converged and result.n_explicit_steps == 10 and "no rollback" in result.notes[0]
-    structure = ToyStructure(limit=12.0, can_checkpoint=False)
+    structure = ToyStructure(limit=8.0, limit_from=40.0, can_checkpoint=False)
     with pytest.raises(CouplingError, match="fold the toy.*no rollback") as err:
         run(structure, ToyAero(structure, can_checkpoint=False), 10.0, Settings(n_steps=10))
     assert err.value.history

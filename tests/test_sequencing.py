@@ -128,11 +128,11 @@ def test_command_sequence_option(tmp_path, capsys):
     assert data["n_explicit_steps"] == 0 and "sequence" in data["time_split_s"]
     # the path of every level: the coarse level's ramp and implicit phase, then the fine one's
     (level,) = data["levels"]
-    assert level["mesh"] == "4x4" and level["converged"] and level["n_explicit_steps"] == 200
+    assert level["mesh"] == "4x4" and level["converged"] and level["n_explicit_steps"] == 100
     rows = list(csv.DictReader((out / "history.csv").open()))
     meshes = [r["mesh"] for r in rows]
     n_coarse = meshes.count("4x4")
-    assert meshes == ["4x4"] * n_coarse + ["8x8"] * (len(rows) - n_coarse) and n_coarse > 200
+    assert meshes == ["4x4"] * n_coarse + ["8x8"] * (len(rows) - n_coarse) and n_coarse > 100
     assert {r["phase"] for r in rows[n_coarse:]} == {"implicit"}
     assert len(data["residual_history"]) == len([r for r in rows if not r["event"]])
     cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
