@@ -1,7 +1,7 @@
 """End-to-end wall time of a coupled case through the FMUs, split into aerodynamics,
 structure and exchange (issue goal: the 24 x 24 sail under 5 s on 2 cores).
 
-    python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 200]
+    python benchmarks/bench_coupled.py [--case sail] [--mesh 24x24] [--steps 100]
         [--max-iterations 300] [--explicit-refactor-interval 20] [--blas-threads 1]
 
 Besides the split it counts the structure's Newton iterations and the lattice solves, and

@@ -51,7 +51,7 @@ class Progress:
             return
         self._last = now
         if row["phase"] == "explicit":
-            done = row["V_inf"] / self.V_final
+            done = (row["V_inf"] / self.V_final) ** 2     # the load's fraction: the steps are equal in V^2
             bar = "#" * int(30 * done)
             where = f"explicit [{bar:<30}] step {row['step']}"
         else:

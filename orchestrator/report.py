@@ -394,12 +394,14 @@ def figure_convergence(path, history, title):
         ax2.plot(n[done], [history[k]["CL"] for k in done], "tab:orange", lw=1)
         ax2.set_ylabel("C_L", color="tab:orange")
     explicit = [k for k in done if history[k]["phase"] == "explicit"]
-    steps = [history[k]["dV"] for k in explicit]
+    V = np.array([history[k]["V_inf"] for k in explicit])
+    V_end = V.max(initial=0.0) or 1.0
+    steps = list((V**2 - (V - [history[k]["dV"] for k in explicit]) ** 2) / V_end**2)   # the load step
     ax_dv.plot(n[explicit], steps, "k.", ms=2)
     if steps and max(steps) > 10 * min(steps):   # a log axis only where the sizes span a decade
         ax_dv.set_yscale("log")
     ax_dv.set_ylim(bottom=0 if ax_dv.get_yscale() == "linear" else None)
-    ax_dv.set_ylabel("velocity step [m/s]")
+    ax_dv.set_ylabel("step in V^2 / V_final^2")
     ax_dv.set_title(f"{len(rolled)} rollback(s) (red)" + (f", {len(ramps)} ramp(s) again (purple)" if ramps else ""),
                     fontsize=8, loc="right")
     for key, colour in (("n_taut", "k"), ("n_wrinkled", "tab:blue"), ("n_slack", "tab:red")):

@@ -11,9 +11,10 @@ the step failed.
   implicit phase). The steps are equal in V^2, i.e. in the dynamic pressure, the load:
   what the implicit phase inherits is the lag of the last steps, and steps of V_final^2 /
   ``n_steps`` end at V_final with dV = V_final / (2 n_steps), the step of twice as many
-  equal velocity steps (on the paper's four cases and sail and wing variants, 100 such steps
-  left the implicit phase exactly the iterations 200 equal velocity steps did, and the same
-  answer to 1e-10), while the early steps, where the load is small, are larger. The step
+  equal velocity steps (on the sail and the rectangular wing from 8x8 to 24x24, compliant
+  and at small angles, 100 such steps left every implicit phase the iterations 200 equal
+  velocity steps did, with the same answer to 1e-10), while the early steps, where the load
+  is small, are larger. The step
   size is controlled like an ODE integrator's: it starts at V_final^2 / ``n_steps``, is
   halved after a failed step (an FMU discarded it: a singular tangent, no step that keeps
   the membrane whole), and doubled again, up to its start value, after ``steps_to_grow``
@@ -345,12 +346,14 @@ class VelocityStepping:
         d_max = V2_final / n_steps            # the largest step in V^2
         budget = s.max_steps or 10 * n_steps
         ex, V, V2, d, step, good, tried = self.ex, 0.0, 0.0, d_max, 0, 0, 0
-        while V2 < V2_final * (1 - 1e-12):
+        while V2 < V2_final:
             if tried >= budget:
                 raise CouplingError(f"explicit phase: {budget} velocity steps tried, V = {V:.4g} of "
                                     f"{self.V_final:.4g} m/s reached")
             tried += 1
-            V2_next = min(V2 + d, V2_final)
+            V2_next = V2 + d
+            if V2_next >= V2_final * (1 - 1e-12):   # the last step ends at V_final, not ulps off it
+                V2_next = V2_final
             V_next = self.V_final if V2_next == V2_final else math.sqrt(V2_next)
             checkpoint = ex.checkpoint()
             try:
@@ -369,7 +372,7 @@ class VelocityStepping:
                 d, good = 0.5 * d, 0
                 if d < MIN_STEP_FRACTION * d_max:
                     raise CouplingError(f"explicit phase: the step from V = {V:.4g} m/s fails even at "
-                                        f"{d / d_max:.2g} of the first step size: {exc}") from exc
+                                        f"{d / d_max:.2g} of the first step size (in V^2): {exc}") from exc
                 continue
             finally:
                 ex.free(checkpoint)

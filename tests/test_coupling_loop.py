@@ -99,7 +99,8 @@ def test_explicit_steps_halve_after_a_failed_step_and_grow_back():
     V_final, the steps in V^2 do not."""
     structure = ToyStructure(limit=8.0, limit_from=40.0)
     result = run(structure, ToyAero(structure), 10.0, Settings(n_steps=10, steps_to_grow=2))
-    assert result.converged and result.rollbacks > 0
+    # 10, 20, 30, 40, then 45, 50 and a step of 10 again that fails, ... to 100: 6 rollbacks
+    assert result.converged and result.rollbacks == 6
     explicit = [r for r in result.history if r["phase"] == "explicit"]
     rolled = [r for r in explicit if r["event"]]
     assert len(rolled) == result.rollbacks and all("fold the toy" in r["event"] for r in rolled)
@@ -115,13 +116,17 @@ def test_explicit_steps_halve_after_a_failed_step_and_grow_back():
 
 
 def test_explicit_steps_are_equal_in_the_square_of_the_speed():
-    """Without failures: n_steps equal steps of V_final^2 / n_steps, the last dV = V_final / (2 n) to first order."""
-    structure = ToyStructure()
-    result = run(structure, ToyAero(structure), 10.0, Settings(n_steps=50))
-    V = np.array([0.0] + [r["V_inf"] for r in result.history if r["phase"] == "explicit"])
-    assert result.n_explicit_steps == 50 and V[-1] == 10.0
-    np.testing.assert_allclose(np.diff(V**2), 2.0, rtol=1e-12)
-    assert V[1] == pytest.approx(10.0 / np.sqrt(50)) and V[-1] - V[-2] == pytest.approx(10.0 / 100, rel=0.01)
+    """Without failures: n_steps equal steps of V_final^2 / n_steps (100 by default), the
+    last dV = V_final / (2 n) to first order, and the last step at V_final exactly (also
+    where the steps' sum falls a few ulps short of V_final^2)."""
+    assert Settings().n_steps == 100
+    for V_final, n in ((10.0, 50), (7.3, 100), (13.9, 200), (53.8, 100)):
+        structure = ToyStructure()
+        result = run(structure, ToyAero(structure), V_final, Settings(n_steps=n))
+        V = np.array([0.0] + [r["V_inf"] for r in result.history if r["phase"] == "explicit"])
+        assert result.n_explicit_steps == n and V[-1] == V_final
+        np.testing.assert_allclose(np.diff(V**2), V_final**2 / n, rtol=1e-9)
+        assert V[1] == pytest.approx(V_final / np.sqrt(n)) and V[-1] - V[-2] == pytest.approx(V_final / (2 * n), rel=0.01)
 
 
 def test_without_fmu_state_the_fixed_schedule_runs_and_a_failure_stops_it():
@@ -168,4 +173,5 @@ def test_an_implicit_phase_that_keeps_failing_ramps_again_with_twice_the_steps()
     result = run(_after(structure, 11), aero, 10.0, Settings(n_steps=10, structure_iterations=2))
     ramps = [r for r in result.history if r["event"] and r["event"].startswith("ramp again")]
     assert result.converged and len(ramps) == 1 and "20 steps" in ramps[0]["event"]
+    assert ramps[0]["dV"] == pytest.approx(10.0 / np.sqrt(20))      # the new ramp's first velocity step
     assert result.n_explicit_steps == 20 and not structure.states

@@ -69,8 +69,8 @@ def test_converged_answer_does_not_depend_on_the_path(fmu_root):
 
 
 def test_aitken_converges_where_plain_iteration_stalls(fmu_root):
-    """Rectangular wing 10x10 at Pi1 = 4 after only 50 velocity steps: plain iteration
-    stalls, Aitken converges."""
+    """Rectangular wing 10x10 at Pi1 = 4 after only 50 velocity steps (equal in V^2): plain
+    iteration stalls, Aitken converges."""
     plain = coupled_run(fmu_root, "rectangular", 10, Settings(n_steps=50, acceleration="constant", omega=1.0,
                                                                max_iterations=300, structure_iterations=1),
                         Pi1=4.0)[1]
