@@ -593,7 +593,7 @@ def test_compiled_wrappers_check_their_input():
 
 def test_compiled_option_and_default_size_rule():
     small = clamped_square(4)
-    assert small.kernels is mb.NUMPY_KERNELS            # below COMPILED_FROM_ELEMENTS
+    assert small.kernels is mb.NUMPY_KERNELS            # below memwing.compiled.COMPILED_FROM
     assert clamped_square(4, compiled=False).kernels is mb.NUMPY_KERNELS
     with pytest.raises(TypeError, match="compiled must be None, True or False"):
         clamped_square(4, compiled=1)

@@ -236,7 +236,7 @@ def test_kernel_without_core_leaves_out_a_points_own_segment(compiled):
 def test_lattice_takes_the_compiled_kernel_where_it_pays():
     """By default small lattices take NumPy's kernel (numba's import would cost more than
     it saves), large ones numba's where it works; either can be asked for."""
-    from memwing.vortex_lattice import COMPILED_FROM_PANELS
+    from memwing.compiled import COMPILED_FROM as COMPILED_FROM_PANELS
 
     assert VortexLattice(24, 24).compiled is False and 24 * 24 < COMPILED_FROM_PANELS
     assert VortexLattice(32, 32).compiled is None and 32 * 32 >= COMPILED_FROM_PANELS

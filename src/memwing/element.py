@@ -15,6 +15,7 @@ All routines are vectorized over elements and Gauss points: arrays are shaped
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -40,14 +41,23 @@ H_GAUSS, DH_GAUSS = shape_functions(GAUSS_RS)
 
 @dataclass(frozen=True)
 class Geometry:
-    """Initial (t = 0) element geometry at the Gauss points."""
+    """Initial (t = 0) element geometry at the Gauss points; the NumPy routines' layouts of
+    dN are derived from it on first use (the compiled kernels need neither)."""
 
-    dN_rows: np.ndarray  # (ne, 4, 18) dh_k / dX_a in the initial local frame, rows k, columns (gauss, a)
-    dN: np.ndarray       # (ne, 9, 4, 2) the same, by Gauss point (the compiled kernels' layout)
-    dNdN: np.ndarray   # (ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b): 4.6 kB an element
+    dN: np.ndarray     # (ne, 9, 4, 2) dh_k / dX_a in the initial local frame
     dV: np.ndarray     # (ne, 9) Gauss weight * det J * thickness (Eq. A5c)
     F0: np.ndarray     # (ne, 9, 3, 2) initial dX/dX_a: the local frame's e1, e2 for flat elements
     frame: np.ndarray  # (ne, 3, 3) rows e1, e2, n of each element's local frame
+
+    @cached_property
+    def dN_rows(self) -> np.ndarray:
+        """(ne, 4, 18) dN with rows k, columns (gauss, a)."""
+        return np.ascontiguousarray(self.dN.transpose(0, 2, 1, 3)).reshape(len(self.dN), 4, 18)
+
+    @cached_property
+    def dNdN(self) -> np.ndarray:
+        """(ne, 16, 36) dV dN_ka dN_lb, rows (k, l), columns (gauss, a, b): 4.6 kB an element."""
+        return np.einsum("eg,egka,eglb->eklgab", self.dV, self.dN, self.dN).reshape(len(self.dN), 16, 36)
 
 
 def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
@@ -70,12 +80,9 @@ def element_geometry(X: np.ndarray, thickness: float) -> Geometry:
         raise ValueError(
             f"degenerate or inverted element(s), Jacobian <= 0 at a Gauss point: {bad[:10].tolist()}"
         )
-    dN = np.einsum("gkb,egba->egka", DH_GAUSS, np.linalg.inv(J))
-    dN_rows = np.ascontiguousarray(dN.transpose(0, 2, 1, 3)).reshape(len(X), 4, 18)
+    dN = np.ascontiguousarray(np.einsum("gkb,egba->egka", DH_GAUSS, np.linalg.inv(J)))
     F0 = np.einsum("eki,egka->egia", X, dN)
-    dV = GAUSS_W * detJ * thickness
-    dNdN = np.einsum("eg,egka,eglb->eklgab", dV, dN, dN).reshape(len(X), 16, 36)
-    return Geometry(dN_rows, np.ascontiguousarray(dN), dNdN, dV, F0, frame)
+    return Geometry(dN, GAUSS_W * detJ * thickness, F0, frame)
 
 
 def deformation_gradient(x: np.ndarray, geo: Geometry) -> np.ndarray:

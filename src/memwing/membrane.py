@@ -18,7 +18,7 @@ import scipy.sparse.linalg as spla
 
 from . import element, wrinkle
 from .bending import bending_matrix
-from .compiled import load as load_kernels, pick
+from .compiled import COMPILED_FROM, load as load_kernels, pick
 from .element import H_GAUSS, element_geometry
 from .mesh import Mesh, fold_defect, folded_panel, panel_normals
 
@@ -27,11 +27,6 @@ MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton
 MIN_STEP_LENGTH = 2.0**-20
 DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
 ISOTROPIC = np.array([1.0, 1.0, 0.0])   # an equal biaxial strain (1, 1, 0), Voigt
-# compiled element kernels by default from this many elements on, where the lattice's Biot–Savart
-# kernels start too (memwing.vortex_lattice.COMPILED_FROM_PANELS), so that numba's import and
-# load (0.5 s a process, 100 MB) pay for both. Whole runs, compiled / NumPy elements: the sail
-# 32x32 0.80 of the wall time (14.4 s against 18.0 s), 24x24 0.96 (spread 0.90-1.17, +108 MB).
-COMPILED_FROM_ELEMENTS = 1024
 
 # the element routines and the material law evaluated in NumPy (memwing.element, memwing.wrinkle)
 NUMPY_KERNELS = SimpleNamespace(strain=element.strain, respond=wrinkle.respond,
@@ -172,7 +167,7 @@ class Membrane:
     force. 0 (default) is the paper's pure membrane.
     ``compiled`` evaluates the element routines and the material law by their compiled twins
     (:mod:`memwing.element_compiled`, the same equations to rounding) if True, in NumPy if
-    False, and if None (default) compiled from COMPILED_FROM_ELEMENTS elements on where
+    False, and if None (default) compiled from COMPILED_FROM (memwing.compiled) elements on where
     numba runs (:mod:`memwing.compiled`).
     """
 
@@ -202,7 +197,7 @@ class Membrane:
                              "film's own is memwing.bending.film_stiffness(E, nu, thickness))")
         quads = self.mesh.quads
         self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
-        kernels = pick(self.compiled, len(quads) >= COMPILED_FROM_ELEMENTS, compiled_kernels, "element_compiled",
+        kernels = pick(self.compiled, len(quads) >= COMPILED_FROM, compiled_kernels, "element_compiled",
                        "membrane element kernels")
         self.kernels = kernels or NUMPY_KERNELS   # strain, respond, internal_force, ... (either module's)
         if self.span is None:

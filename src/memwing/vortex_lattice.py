@@ -105,7 +105,7 @@ import scipy.linalg
 
 from . import krylov
 from .biot_savart import Filaments
-from .compiled import check_option
+from .compiled import COMPILED_FROM, check_option
 from .mesh import fold_defect, panel_normals
 
 WAKES = ("freestream", "x", "relaxed")
@@ -117,11 +117,6 @@ METHODS = ("direct", "reuse", "krylov")
 # relative residual |b - A x| / |b| of a krylov solve: the backward error of the direct
 # LU solve is of order 1e-15 |A| |x|, so the two agree to about cond(A) 1e-13
 KRYLOV_RTOL = 1e-13
-# From this many panels on the compiled Biot–Savart kernels are the default: numba's import
-# and first load cost about 0.5 s a process (and 90 MB), which a lattice of 24 x 24 panels
-# does not win back (a whole run of the sail 1.03 times NumPy's) and one of 32 x 32 does
-# (0.92 times).
-COMPILED_FROM_PANELS = 1024
 
 
 class WakeNotConverged(RuntimeWarning):
@@ -285,7 +280,7 @@ class VortexLattice:
     Biot–Savart kernel (about six per worker), and of the row blocks of segment washes the
     compiled one hands the force-free wake; ``workers``: threads (default: the usable CPUs).
     ``compiled``: the Biot–Savart kernel (:mod:`memwing.biot_savart`): None (default) is
-    numba's where it works from :data:`COMPILED_FROM_PANELS` panels on and NumPy's below,
+    numba's where it works from :data:`memwing.compiled.COMPILED_FROM` panels on and NumPy's below,
     True numba's (or an error), False NumPy's.
     """
 
@@ -320,7 +315,7 @@ class VortexLattice:
         self.workers = workers
         check_option(compiled)
         # None: the compiled kernels (where numba works) only where they repay numba's cost
-        self.compiled = (compiled if compiled is not None or self.n_panels >= COMPILED_FROM_PANELS
+        self.compiled = (compiled if compiled is not None or self.n_panels >= COMPILED_FROM
                          else False)
 
     @property
