@@ -597,7 +597,7 @@ def test_compiled_option_and_default_size_rule():
     assert clamped_square(4, compiled=False).kernels is mb.NUMPY_KERNELS
     with pytest.raises(TypeError, match="compiled must be None, True or False"):
         clamped_square(4, compiled=1)
-    big = clamped_square(32)                             # 1,024 elements
+    big = clamped_square(24)                             # 576 elements
     assert big.kernels is (mb.compiled_kernels() or mb.NUMPY_KERNELS)
 
 

@@ -238,8 +238,8 @@ def test_lattice_takes_the_compiled_kernel_where_it_pays():
     it saves), large ones numba's where it works; either can be asked for."""
     from memwing.compiled import COMPILED_FROM as COMPILED_FROM_PANELS
 
-    assert VortexLattice(24, 24).compiled is False and 24 * 24 < COMPILED_FROM_PANELS
-    assert VortexLattice(32, 32).compiled is None and 32 * 32 >= COMPILED_FROM_PANELS
+    assert VortexLattice(20, 20).compiled is False and 20 * 20 < COMPILED_FROM_PANELS
+    assert VortexLattice(24, 24).compiled is None and 24 * 24 >= COMPILED_FROM_PANELS
     assert VortexLattice(4, 4, compiled=True).compiled is True
     assert VortexLattice(64, 64, compiled=False).compiled is False
     with pytest.raises(TypeError, match="compiled must be None, True or False"):

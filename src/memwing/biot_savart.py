@@ -31,7 +31,7 @@ work arrays, so memory stays bounded whatever the lattice size.
 
 Where numba imports, the same law runs compiled (:mod:`memwing.biot_savart_compiled`;
 ``compiled=None``, the default; ``False``: this NumPy path; ``True``: compiled or an
-error; :class:`memwing.vortex_lattice.VortexLattice` takes it from 1,024 panels on): each
+error; :class:`memwing.vortex_lattice.VortexLattice` takes it from 500 panels on): each
 pair formed directly, without the expansion and its loss of accuracy, and without (points
 x filaments) temporaries; on 2 cores 4 times faster for the rings of 144 to 2,500 panels
 and 6 times for 10,000, 2.3-8 times for the velocities (8 at 10,000).

@@ -18,11 +18,11 @@ import warnings
 
 UNAVAILABLE: dict[str, str] = {}   # kernel module -> why it does not run here
 # The default size from which the lattice (panels) and the membrane (elements) take their
-# compiled kernels: numba's import and first load cost about 0.5 s a process and 100 MB,
-# paid once for both. Whole runs of the sail, compiled against NumPy: the lattice 1.03 of the
-# wall time at 24 x 24 and 0.92 at 32 x 32; the elements 0.96 (spread 0.90-1.17) at 24 x 24
-# and 0.80 at 32 x 32.
-COMPILED_FROM = 1024
+# compiled kernels: numba's import and first load cost about 0.5 s a process and 90 MB,
+# paid once for both. Whole runs of the sail with both compiled from this size on, against
+# NumPy's (paired, medians of 5): 16 x 16 0.99, 20 x 20 1.00, 24 x 24 0.93; with every level
+# of a sequenced run compiled, 12 x 12 alone 1.06 (so the coarse levels stay below it).
+COMPILED_FROM = 500
 
 
 def load(name: str, warm_up, what: str):
