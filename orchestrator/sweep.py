@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import dataclasses
 import hashlib
+import importlib.util
 import itertools
 import json
 import math
@@ -263,7 +264,8 @@ def error_text(exc: BaseException) -> str:
 def source_digest() -> str:
     """Digest of the sources that decide a point's numbers: memwing, the FMU slaves and their
     builder, and the master (orchestrator's api, fmu, velocity_stepping, acceleration), and
-    which Biot–Savart and element kernels run (compiled or NumPy: they differ in the last digits)."""
+    which Biot–Savart and element kernels run (compiled or NumPy: they differ in the last digits),
+    and whether the structure may factorize in METIS's order (pymetis installed: the same)."""
     import build_fmus
     import memwing
     from memwing import biot_savart, membrane
@@ -274,6 +276,7 @@ def source_digest() -> str:
              + [here / f"{m}.py" for m in ("api", "fmu", "velocity_stepping", "acceleration")])
     h = hashlib.sha256(b"".join(b"compiled " if kernels() else b"numpy "
                                 for kernels in (biot_savart.compiled_kernels, membrane.compiled_kernels)))
+    h.update(b"metis " if importlib.util.find_spec("pymetis") else b"minimum degree ")
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]
@@ -300,7 +303,8 @@ def solve_point(task: dict) -> dict:
         pythonfmu_first()
         if task["source"] != source_digest():
             raise RuntimeError(f"this worker ({row['host']}) runs another memwing source version, or the "
-                               f"other Biot–Savart and element kernels (numba on one side only; {source_digest()}, the "
+                               f"other Biot–Savart and element kernels or factorization order (numba or pymetis on one "
+                               f"side only; {source_digest()}, the "
                                f"client's {task['source']}): install the same one")
         with threadpool_limits(limits=1, user_api="blas"):
             result = api.run_case(task["case"], task["options"], task["aero"], task["fmu_dir"], None,

@@ -626,3 +626,61 @@ def test_element_kernels_without_numba(monkeypatch):
     assert clamped_square(32).kernels is mb.NUMPY_KERNELS
     with pytest.raises(ImportError, match="numba is not installed"):
         clamped_square(4, compiled=True)
+
+
+def _tangent(n):
+    M = clamped_square(n)
+    dp = np.full(M.mesh.n_panels, nondim.dynamic_pressure(10.0, E, D, 1.0))
+    M.newton_iteration(dp, prestrain=1e-3)
+    return M, dp, M.system(dp)[0]
+
+
+def _lu_entries(K, order):
+    import scipy.sparse.linalg as spla
+
+    lu = spla.splu(order.matrix(K), permc_spec="NATURAL", diag_pivot_thresh=1e-3, options={"SymmetricMode": True})
+    return lu.L.nnz + lu.U.nnz
+
+
+@pytest.mark.parametrize("n", [8, 16])
+def test_the_tangent_is_factorized_in_the_order_with_the_smaller_lu(n):
+    """Minimum degree (SuperLU's) against METIS's nested dissection: the membrane keeps the
+    order whose LU of its own tangent has fewer entries (8x8: minimum degree, 16x16: nested
+    dissection, so both choices are taken)."""
+    import scipy.sparse.linalg as spla
+
+    M, _, K = _tangent(n)
+    dissection = mb.nested_dissection(K)
+    assert dissection is not None                         # pymetis is a dependency
+    np.testing.assert_array_equal(np.sort(dissection), np.arange(K.shape[0]))
+    mmd = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options={"SymmetricMode": True}).perm_c
+    fills = [_lu_entries(K, mb._SymmetricOrder(K, p)) for p in (mmd, dissection)]
+    assert fills[0] != fills[1]
+    assert _lu_entries(K, M._order) == min(fills)
+    kept = mmd if fills[0] < fills[1] else dissection
+    np.testing.assert_array_equal(M._order.old_to_new, kept)
+
+
+def test_the_order_changes_the_newton_path_only_by_rounding(monkeypatch):
+    """The same iterations in SuperLU's minimum-degree order (no pymetis) and in nested
+    dissection (16x16): the displacements agree to rounding."""
+    M, dp, _ = _tangent(16)
+    monkeypatch.setattr(mb, "nested_dissection", lambda K: None)
+    N, _, _ = _tangent(16)
+    assert not np.array_equal(M._order.old_to_new, N._order.old_to_new)
+    for _ in range(4):
+        M.newton_iteration(dp)
+        N.newton_iteration(dp)
+    np.testing.assert_allclose(M.u, N.u, rtol=0, atol=1e-12 * np.abs(N.u).max())
+
+
+def test_without_pymetis_the_order_is_minimum_degree(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pymetis", None)     # import pymetis: ImportError
+    M, _, K = _tangent(16)
+    assert mb.nested_dissection(K) is None
+    import scipy.sparse.linalg as spla
+
+    mmd = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options={"SymmetricMode": True}).perm_c
+    np.testing.assert_array_equal(M._order.old_to_new, mmd)

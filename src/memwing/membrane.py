@@ -101,6 +101,20 @@ class _SymmetricOrder:
         return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
 
 
+def nested_dissection(K: sp.csc_matrix) -> np.ndarray | None:
+    """METIS's nested-dissection order (old -> new equation numbers) of the graph of K's
+    symmetric pattern, or None where pymetis is not installed."""
+    try:
+        import pymetis
+    except ImportError:
+        return None
+    columns = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+    off = K.indices != columns
+    starts = np.concatenate([[0], np.cumsum(np.bincount(columns[off], minlength=K.shape[0]))])
+    _, old_to_new = pymetis.nested_dissection(pymetis.CSRAdjacency(starts, K.indices[off]))
+    return np.asarray(old_to_new, dtype=np.int64)
+
+
 def check_pretension(value: float) -> float:
     """``value`` if it is a valid Membrane.pretension (finite, >= 0), else ValueError."""
     try:
@@ -469,19 +483,18 @@ class Membrane:
     def _solve(self, K: sp.csc_matrix, rhs: np.ndarray):
         """U with K U = rhs (no zero diagonal: see :meth:`_new_tangent_step`), and a function
         that solves with the same factorization."""
-        # The pattern is symmetric and the matrix nearly so: minimum degree on K^T + K, symmetric
-        # mode and a weak diagonal-pivot threshold keep the fill low. The pattern never
-        # changes, so the order SuperLU finds for the first matrix is kept and every matrix is
-        # factorized in it (the ordering was a quarter of a factorization at 24 x 24; one
-        # path for all also makes a restored state repeat its run bit for bit). In-plane
+        # The pattern is symmetric and the matrix nearly so: a fill-reducing order of K^T + K
+        # (:meth:`_fill_reducing_order`), symmetric mode and a weak diagonal-pivot threshold
+        # keep the fill low. The pattern never changes, so the order is found once and every
+        # matrix is factorized in it (ordering was a quarter of a factorization at 24 x 24;
+        # one path for all also makes a restored state repeat its run bit for bit). In-plane
         # and transverse stiffnesses differ by orders of magnitude, so strict partial pivoting
         # would wreck the ordering; if the weak pivots lose accuracy, factorize again with
         # threshold 1 (partial pivoting).
         options = {"SymmetricMode": True}
         try:
-            if self._order is None:   # costs one more factorization, once per membrane
-                first = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options=options)
-                self._order = _SymmetricOrder(K, first.perm_c)
+            if self._order is None:
+                self._order = self._fill_reducing_order(K)
             order = self._order
             A, b = order.matrix(K), rhs[order.new_to_old]
             for threshold in (1e-3, 1.0):
@@ -492,6 +505,28 @@ class Membrane:
         except RuntimeError as exc:
             raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
         return U, lambda b: lu.solve(b[order.new_to_old])[order.old_to_new]
+
+    def _fill_reducing_order(self, K: sp.csc_matrix) -> "_SymmetricOrder":
+        """The symmetric order of K's fixed pattern with the smaller LU: SuperLU's minimum
+        degree on K^T + K, or METIS's nested dissection of that graph (pymetis, where it is
+        installed), compared on a diagonally dominant matrix of the pattern, on which SuperLU
+        pivots on the diagonal, so that the choice depends on the pattern alone. Measured
+        (L + U entries, factorization): minimum degree has 4-7 % fewer up to 24 x 24, nested
+        dissection 13 % fewer and a 1.46 times faster factorization at 100 x 100 with
+        bending (1.3 times without). Costs two factorizations, once per membrane."""
+        pattern = sp.csc_matrix((np.where(self._k_indices == self._k_columns, 0.0, -1.0), K.indices, K.indptr),
+                                shape=K.shape)
+        pattern.data[self._k_diagonal] = 1.0 + np.diff(K.indptr)      # each column's entries, +1
+        options = {"SymmetricMode": True}
+        first = spla.splu(pattern, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options=options)
+        best, fill = _SymmetricOrder(K, first.perm_c), first.L.nnz + first.U.nnz
+        dissection = nested_dissection(K)
+        if dissection is not None:
+            order = _SymmetricOrder(K, dissection)
+            lu = spla.splu(order.matrix(pattern), permc_spec="NATURAL", diag_pivot_thresh=1e-3, options=options)
+            if lu.L.nnz + lu.U.nnz < fill:
+                best = order
+        return best
 
     def _new_tangent_step(self, dp, prestrain):
         """Increment from a newly assembled and factorized tangent: the system K, rhs, U, its
