@@ -21,7 +21,6 @@ import argparse
 import contextlib
 import dataclasses
 import hashlib
-import importlib.util
 import itertools
 import json
 import math
@@ -276,7 +275,7 @@ def source_digest() -> str:
              + [here / f"{m}.py" for m in ("api", "fmu", "velocity_stepping", "acceleration")])
     h = hashlib.sha256(b"".join(b"compiled " if kernels() else b"numpy "
                                 for kernels in (biot_savart.compiled_kernels, membrane.compiled_kernels)))
-    h.update(b"metis " if importlib.util.find_spec("pymetis") else b"minimum degree ")
+    h.update(f"metis {membrane.metis_version()} ".encode())
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]

@@ -636,29 +636,31 @@ def _tangent(n):
 
 
 def _lu_entries(K, order):
-    import scipy.sparse.linalg as spla
-
-    lu = spla.splu(order.matrix(K), permc_spec="NATURAL", diag_pivot_thresh=1e-3, options={"SymmetricMode": True})
+    lu = mb._splu(order.matrix(K), "NATURAL")
     return lu.L.nnz + lu.U.nnz
 
 
-@pytest.mark.parametrize("n", [8, 16])
-def test_the_tangent_is_factorized_in_the_order_with_the_smaller_lu(n):
-    """Minimum degree (SuperLU's) against METIS's nested dissection: the membrane keeps the
-    order whose LU of its own tangent has fewer entries (8x8: minimum degree, 16x16: nested
-    dissection, so both choices are taken)."""
-    import scipy.sparse.linalg as spla
+def test_a_symmetric_order_permutes_rows_and_columns_alike():
+    _, _, K = _tangent(4)
+    p = np.random.default_rng(0).permutation(K.shape[0])        # old -> new
+    order = mb._SymmetricOrder(K, p)
+    np.testing.assert_array_equal(order.new_to_old[p], np.arange(K.shape[0]))
+    np.testing.assert_array_equal(order.matrix(K).toarray(), K.toarray()[order.new_to_old][:, order.new_to_old])
 
+
+@pytest.mark.parametrize("n, kept", [(8, "minimum degree"), (16, "nested dissection")])
+def test_the_tangent_is_factorized_in_the_order_with_the_smaller_lu(n, kept):
+    """Minimum degree (SuperLU's) against METIS's nested dissection: the membrane keeps the
+    order whose LU of its own tangent has fewer entries, both choices taken here."""
     M, _, K = _tangent(n)
     dissection = mb.nested_dissection(K)
-    assert dissection is not None                         # pymetis is a dependency
+    assert dissection is not None and mb.metis_version()     # pymetis is a dependency
     np.testing.assert_array_equal(np.sort(dissection), np.arange(K.shape[0]))
-    mmd = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options={"SymmetricMode": True}).perm_c
-    fills = [_lu_entries(K, mb._SymmetricOrder(K, p)) for p in (mmd, dissection)]
-    assert fills[0] != fills[1]
-    assert _lu_entries(K, M._order) == min(fills)
-    kept = mmd if fills[0] < fills[1] else dissection
-    np.testing.assert_array_equal(M._order.old_to_new, kept)
+    orders = {"minimum degree": mb._splu(K, "MMD_AT_PLUS_A").perm_c, "nested dissection": dissection}
+    fills = {name: _lu_entries(K, mb._SymmetricOrder(K, p)) for name, p in orders.items()}
+    assert fills[kept] == min(fills.values()) < max(fills.values())
+    np.testing.assert_array_equal(M._order.old_to_new, orders[kept])
+    assert _lu_entries(K, M._order) == fills[kept]
 
 
 def test_the_order_changes_the_newton_path_only_by_rounding(monkeypatch):
@@ -679,8 +681,5 @@ def test_without_pymetis_the_order_is_minimum_degree(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "pymetis", None)     # import pymetis: ImportError
     M, _, K = _tangent(16)
-    assert mb.nested_dissection(K) is None
-    import scipy.sparse.linalg as spla
-
-    mmd = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options={"SymmetricMode": True}).perm_c
-    np.testing.assert_array_equal(M._order.old_to_new, mmd)
+    assert mb.nested_dissection(K) is None and mb.metis_version() is None
+    np.testing.assert_array_equal(M._order.old_to_new, mb._splu(K, "MMD_AT_PLUS_A").perm_c)

@@ -101,12 +101,32 @@ class _SymmetricOrder:
         return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
 
 
-def nested_dissection(K: sp.csc_matrix) -> np.ndarray | None:
-    """METIS's nested-dissection order (old -> new equation numbers) of the graph of K's
-    symmetric pattern, or None where pymetis is not installed."""
+def _splu(A: sp.csc_matrix, permc_spec: str, threshold: float = 1e-3):
+    """SuperLU's LU of A in symmetric mode, with the diagonal-pivot ``threshold``
+    (:meth:`Membrane._solve`)."""
+    return spla.splu(A, permc_spec=permc_spec, diag_pivot_thresh=threshold, options={"SymmetricMode": True})
+
+
+def _pymetis():
+    """The pymetis module, or None where it is not installed or does not import."""
     try:
         import pymetis
     except ImportError:
+        return None
+    return pymetis
+
+
+def metis_version() -> str | None:
+    """The version of pymetis (METIS's nested dissection) that orders the tangent here, or None."""
+    module = _pymetis()
+    return None if module is None else str(module.version)
+
+
+def nested_dissection(K: sp.csc_matrix) -> np.ndarray | None:
+    """METIS's nested-dissection order (old -> new equation numbers) of the graph of K's
+    symmetric pattern, or None where pymetis is not installed."""
+    pymetis = _pymetis()
+    if pymetis is None:
         return None
     columns = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
     off = K.indices != columns
@@ -491,14 +511,13 @@ class Membrane:
         # and transverse stiffnesses differ by orders of magnitude, so strict partial pivoting
         # would wreck the ordering; if the weak pivots lose accuracy, factorize again with
         # threshold 1 (partial pivoting).
-        options = {"SymmetricMode": True}
         try:
             if self._order is None:
                 self._order = self._fill_reducing_order(K)
             order = self._order
             A, b = order.matrix(K), rhs[order.new_to_old]
             for threshold in (1e-3, 1.0):
-                lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=threshold, options=options)
+                lu = _splu(A, "NATURAL", threshold)
                 U = lu.solve(b)[order.old_to_new]
                 if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
                     break
@@ -510,20 +529,19 @@ class Membrane:
         """The symmetric order of K's fixed pattern with the smaller LU: SuperLU's minimum
         degree on K^T + K, or METIS's nested dissection of that graph (pymetis, where it is
         installed), compared on a diagonally dominant matrix of the pattern, on which SuperLU
-        pivots on the diagonal, so that the choice depends on the pattern alone. Measured
-        (L + U entries, factorization): minimum degree has 4-7 % fewer up to 24 x 24, nested
-        dissection 13 % fewer and a 1.46 times faster factorization at 100 x 100 with
-        bending (1.3 times without). Costs two factorizations, once per membrane."""
-        pattern = sp.csc_matrix((np.where(self._k_indices == self._k_columns, 0.0, -1.0), K.indices, K.indptr),
-                                shape=K.shape)
+        pivots on the diagonal, so that the choice depends on the pattern alone. Measured on
+        the sail (L + U entries, factorization): minimum degree has 4-7 % fewer at 12 x 12 and
+        24 x 24, nested dissection 8-16 % fewer and a factorization 1.2-1.4 times faster at
+        100 x 100; where the two change places depends on the lattice (the clamped square
+        takes nested dissection at 16 x 16). Costs two factorizations, once per membrane."""
+        pattern = sp.csc_matrix((np.full(K.nnz, -1.0), K.indices, K.indptr), shape=K.shape)
         pattern.data[self._k_diagonal] = 1.0 + np.diff(K.indptr)      # each column's entries, +1
-        options = {"SymmetricMode": True}
-        first = spla.splu(pattern, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options=options)
+        first = _splu(pattern, "MMD_AT_PLUS_A")
         best, fill = _SymmetricOrder(K, first.perm_c), first.L.nnz + first.U.nnz
         dissection = nested_dissection(K)
         if dissection is not None:
             order = _SymmetricOrder(K, dissection)
-            lu = spla.splu(order.matrix(pattern), permc_spec="NATURAL", diag_pivot_thresh=1e-3, options=options)
+            lu = _splu(order.matrix(pattern), "NATURAL")
             if lu.L.nnz + lu.U.nnz < fill:
                 best = order
         return best
