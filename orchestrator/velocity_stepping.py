@@ -353,8 +353,9 @@ class VelocityStepping:
             tried += 1
             V2_next = V2 + d
             if V2_next >= V2_final * (1 - 1e-12):   # the last step ends at V_final, not ulps off it
-                V2_next = V2_final
-            V_next = self.V_final if V2_next == V2_final else math.sqrt(V2_next)
+                V2_next, V_next = V2_final, self.V_final
+            else:
+                V_next = math.sqrt(V2_next)
             checkpoint = ex.checkpoint()
             try:
                 dp, coefficients = ex.solve_aero(V_next)

@@ -27,6 +27,7 @@ MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton
 MIN_STEP_LENGTH = 2.0**-20
 DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
 ISOTROPIC = np.array([1.0, 1.0, 0.0])   # an equal biaxial strain (1, 1, 0), Voigt
+DIAG_PIVOT = 1e-3        # SuperLU's diagonal-pivot threshold for the tangent (Membrane._solve)
 
 # the element routines and the material law evaluated in NumPy (memwing.element, memwing.wrinkle)
 NUMPY_KERNELS = SimpleNamespace(strain=element.strain, respond=wrinkle.respond,
@@ -101,7 +102,7 @@ class _SymmetricOrder:
         return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
 
 
-def _splu(A: sp.csc_matrix, permc_spec: str, threshold: float = 1e-3):
+def _splu(A: sp.csc_matrix, permc_spec: str, threshold: float = DIAG_PIVOT):
     """SuperLU's LU of A in symmetric mode, with the diagonal-pivot ``threshold``
     (:meth:`Membrane._solve`)."""
     return spla.splu(A, permc_spec=permc_spec, diag_pivot_thresh=threshold, options={"SymmetricMode": True})
@@ -229,8 +230,9 @@ class Membrane:
                 or not np.isfinite(self.bending) or self.bending < 0:
             raise ValueError(f"bending stiffness must be a finite number >= 0 in N m, got {self.bending!r} (the "
                              "film's own is memwing.bending.film_stiffness(E, nu, thickness))")
-        quads = self.mesh.quads
-        self.geometry = element_geometry(self.mesh.nodes[quads], self.thickness)
+        quads = self._quads = self.mesh.quads          # (a property of the mesh, made on each call)
+        self._X = self.mesh.nodes[quads]                # initial element nodes (ne, 4, 3)
+        self.geometry = element_geometry(self._X, self.thickness)
         kernels = pick(self.compiled, len(quads) >= COMPILED_FROM, compiled_kernels, "element_compiled",
                        "membrane element kernels")
         self.kernels = kernels or NUMPY_KERNELS   # strain, respond, internal_force, ... (either module's)
@@ -369,7 +371,7 @@ class Membrane:
         without bending."""
         if not self.bending:
             return sp.csr_matrix((self.n_eq, self.n_eq))
-        K_w, normal = bending_matrix(self.mesh.nodes, self.mesh.quads, self.bending, self.nu)
+        K_w, normal = bending_matrix(self.mesh.nodes, self._quads, self.bending, self.nu)
         node, comp = np.nonzero(dof_eq >= 0)
         S = sp.csr_matrix((normal[comp], (node, dof_eq[node, comp])), shape=(self.mesh.n_nodes, self.n_eq))
         S.eliminate_zeros()
@@ -424,8 +426,8 @@ class Membrane:
         cached = self._cached_state
         if cached is not None and cached[0] == key and np.array_equal(cached[1], u):
             return cached[2]
-        ue = u[self.mesh.quads]
-        x = self.mesh.nodes[self.mesh.quads] + ue
+        ue = u[self._quads]
+        x = self._X + ue
         F, e = self.kernels.strain(ue, self.geometry)   # from du/dX: no cancellation in E
         state = x, F, e, self.kernels.respond(self.material_strain(e), self.E, self.nu, self.consistent)
         self._cached_state = (key, np.array(u, dtype=float), state)
@@ -516,7 +518,7 @@ class Membrane:
                 self._order = self._fill_reducing_order(K)
             order = self._order
             A, b = order.matrix(K), rhs[order.new_to_old]
-            for threshold in (1e-3, 1.0):
+            for threshold in (DIAG_PIVOT, 1.0):
                 lu = _splu(A, "NATURAL", threshold)
                 U = lu.solve(b)[order.old_to_new]
                 if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
