@@ -23,6 +23,25 @@ def test_transfer_reproduces_a_linear_field_and_handles_coincident_nodes():
         mesh.transfer(coarse, np.zeros((3, 3)), fine)
 
 
+def test_transfer_equals_scipys_interpolators_inside_and_outside():
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+    coarse, fine = mesh.triangle(1.0, 2.0, 6, 6, chordwise="cosine"), mesh.triangle(1.0, 2.0, 13, 11)
+    values = np.random.default_rng(3).normal(size=(coarse.n_nodes, 3))
+    own = np.unique(coarse.representative)
+    reference = LinearNDInterpolator(coarse.nodes[own, :2], values[own])(fine.nodes[:, :2])
+    np.testing.assert_allclose(mesh.transfer(coarse, values, fine), reference, rtol=0, atol=1e-12)
+    # nodes outside the source's planform take the nearest source node's values
+    wide = mesh.rectangle(2.0, 3.0, 5, 6)         # (no node equally near two source nodes)
+    small = mesh.rectangle(1.0, 2.0, 3, 4)
+    v = np.random.default_rng(4).normal(size=small.n_nodes)
+    out = mesh.transfer(small, v, wide)
+    outside = (wide.nodes[:, 0] > 1.0 + 1e-12) | (np.abs(wide.nodes[:, 1]) > 1.0 + 1e-12)
+    assert out.shape == (wide.n_nodes,) and outside.any()
+    nearest = NearestNDInterpolator(small.nodes[:, :2], v)(wide.nodes[outside, :2])
+    np.testing.assert_array_equal(out[outside], nearest)
+
+
 def test_start_from_zeroes_the_supports_and_ties_coincident_nodes():
     case = cases.get("sail", nc=4, ns=4)
     m = case.membrane()

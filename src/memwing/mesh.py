@@ -267,18 +267,25 @@ def transfer(source: Mesh, values: np.ndarray, target: Mesh) -> np.ndarray:
     lattice of the same planform: piecewise-linear interpolation over a triangulation of
     the source's initial nodes in the x-y plane (coincident nodes counted once), nearest
     node outside it. Mesh sequencing starts a fine lattice from a coarse one's shape."""
-    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+    from scipy.spatial import Delaunay, cKDTree    # not scipy.interpolate: 0.25 s to import against 0.08 s
 
     values = np.asarray(values, dtype=float)
     if values.shape[0] != source.n_nodes:
         raise ValueError(f"values must have one row per source node ({source.n_nodes}), got {values.shape}")
     own = np.unique(source.representative)
-    points, known = source.nodes[own, :2], values[own]
+    points, known = source.nodes[own, :2], values[own].reshape(len(own), -1)
     if np.ptp(source.nodes[:, 2]) > 1e-9 * np.ptp(source.nodes[:, :2]) or \
             np.ptp(target.nodes[:, 2]) > 1e-9 * np.ptp(target.nodes[:, :2]):
         raise ValueError("transfer needs flat lattices (in the x-y plane)")
-    out = LinearNDInterpolator(points, known)(target.nodes[:, :2])
-    outside = np.isnan(out).any(axis=-1) if out.ndim > 1 else np.isnan(out)
-    if outside.any():
-        out[outside] = NearestNDInterpolator(points, known)(target.nodes[outside, :2])
-    return out
+    p = target.nodes[:, :2]
+    triangulation = Delaunay(points)
+    simplex = triangulation.find_simplex(p)
+    inside = simplex >= 0
+    T = triangulation.transform[simplex[inside]]          # barycentric maps: (m, 3, 2)
+    b = np.einsum("mij,mj->mi", T[:, :2], p[inside] - T[:, 2])
+    weights = np.column_stack([b, 1.0 - b.sum(axis=1)])
+    out = np.empty((len(p), known.shape[1]))
+    out[inside] = np.einsum("mk,mkc->mc", weights, known[triangulation.simplices[simplex[inside]]])
+    if not inside.all():
+        out[~inside] = known[cKDTree(points).query(p[~inside])[1]]
+    return out.reshape((len(p),) + values.shape[1:])
