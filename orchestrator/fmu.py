@@ -13,7 +13,9 @@ import hashlib
 import re
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 
 def installed_pythonfmu(strict: bool = True):
@@ -60,6 +62,70 @@ class FMUStepError(RuntimeError):
         self.status = status
 
 
+class Variable(NamedTuple):
+    """A ScalarVariable of an FMU, as far as the master uses it."""
+
+    name: str
+    valueReference: int
+    type: str           # Real, Integer, Boolean, String or Enumeration
+    causality: str
+
+
+@dataclass(frozen=True)
+class Interface:
+    """What the master reads of an FMI 2.0 co-simulation FMU's modelDescription.xml."""
+
+    model_name: str
+    guid: str
+    model_identifier: str
+    can_checkpoint: bool
+    variables: tuple
+
+
+_ELEMENT = re.compile(r"(\w+)\[(\d+)\]")
+_TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration")
+
+
+def read_interface(path) -> Interface:
+    """The model name, GUID, co-simulation identifier, state capability and variables of
+    an FMI 2.0 co-simulation FMU; ValueError naming what is missing or malformed.
+
+    Read with lxml (which fmpy uses too): fmpy's read_model_description makes objects of
+    every attribute of every variable, 0.1 s for the 4,400 variables of a 24 x 24
+    MembraneStructure and 1.4-1.6 s for the 71,000 of a 100 x 100 one, against 0.03 s and
+    0.6 s here (most of it lxml parsing the 21 MB file).
+    No entities are resolved and nothing is fetched (a hostile file reads nothing else)."""
+    import zipfile
+
+    from lxml import etree
+
+    with zipfile.ZipFile(path) as archive:
+        try:
+            data = archive.read("modelDescription.xml")
+        except KeyError:
+            raise ValueError("no modelDescription.xml in the archive") from None
+    parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False)
+    root = etree.fromstring(data, parser)
+    if root.tag != "fmiModelDescription" or root.get("fmiVersion") != "2.0":
+        raise ValueError(f"not an FMI 2.0 model description (root <{root.tag}>, "
+                         f"fmiVersion {root.get('fmiVersion')!r})")
+    cosim = root.find("CoSimulation")
+    if cosim is None or not cosim.get("modelIdentifier"):
+        raise ValueError("the FMU has no co-simulation interface (no <CoSimulation modelIdentifier=...>)")
+    missing = [key for key in ("modelName", "guid") if not root.get(key)]
+    if missing:
+        raise ValueError(f"the model description lacks {', '.join(missing)}")
+    variables = []
+    for element in root.iterfind("ModelVariables/ScalarVariable"):
+        name, ref = element.get("name"), element.get("valueReference")
+        kind = next((child.tag for child in element if child.tag in _TYPES), None)
+        if not name or ref is None or not ref.isdigit() or kind is None:
+            raise ValueError(f"malformed ScalarVariable {name!r} (valueReference {ref!r}, type {kind!r})")
+        variables.append(Variable(name, int(ref), kind, element.get("causality", "local")))
+    return Interface(root.get("modelName"), root.get("guid"), cosim.get("modelIdentifier"),
+                     cosim.get("canGetAndSetFMUstate") in ("true", "1"), tuple(variables))
+
+
 class FMULoadError(RuntimeError):
     """An FMU file that cannot be read or instantiated."""
 
@@ -77,34 +143,46 @@ class LoadedFMU:
         import ctypes
 
         import numpy as np
-        from fmpy import extract, read_model_description
+        from fmpy import extract
         from fmpy.fmi2 import fmi2Real, fmi2ValueReference
 
         self._np, self._ct = np, ctypes
         self._pvr, self._preal = ctypes.POINTER(fmi2ValueReference), ctypes.POINTER(fmi2Real)
         self.path, self.echo = Path(path), echo
+        self._description = None
         try:
-            self.description = read_model_description(str(path))
+            self.interface = read_interface(path)
         except Exception as exc:       # a corrupt or foreign file: say which, in one line
             raise FMULoadError(f"cannot read the FMU {path}: {type(exc).__name__}: {exc}") from exc
         self.unzip_dir = extract(str(path), unzipdir=unzip_dir)
         _UNZIPPED.append(self.unzip_dir)   # removed at exit, whatever happens to the instance
         try:
-            self._instantiate(np, ctypes, instance_name)
+            self._instantiate(np, instance_name)
         except Exception as exc:
             shutil.rmtree(self.unzip_dir, ignore_errors=True)
             raise FMULoadError(f"cannot instantiate the FMU {path}: {type(exc).__name__}: {exc}") from exc
 
-    def _instantiate(self, np, ctypes, instance_name):
+    @property
+    def description(self):
+        """fmpy's whole model description of the FMU (read on first use: start values,
+        units, model structure)."""
+        from fmpy import read_model_description
+
+        if self._description is None:
+            self._description = read_model_description(str(self.path), validate=False)
+        return self._description
+
+    def _instantiate(self, np, instance_name):
         from fmpy.fmi2 import FMU2Slave
 
-        self.model_name = self.description.modelName
+        interface = self.interface
+        self.model_name = interface.model_name
         self.messages: list[tuple[int, str]] = []
-        self.variables = {v.name: v for v in self.description.modelVariables}
+        self.variables = {v.name: v for v in interface.variables}
         self._refs: dict[str, object] = {}
         arrays: dict[str, list] = {}
-        for v in self.description.modelVariables:
-            m = re.fullmatch(r"(\w+)\[(\d+)\]", v.name)
+        for v in interface.variables:
+            m = _ELEMENT.fullmatch(v.name)
             if m:
                 arrays.setdefault(m.group(1), []).append((int(m.group(2)), v.valueReference))
         for name, items in arrays.items():
@@ -114,12 +192,11 @@ class LoadedFMU:
             name += "_"
         self.instance_name = name
         _LOG_TARGETS[name] = self
-        self.fmu = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
-                             modelIdentifier=self.description.coSimulation.modelIdentifier,
-                             instanceName=name)
+        self.fmu = FMU2Slave(guid=interface.guid, unzipDirectory=self.unzip_dir,
+                             modelIdentifier=interface.model_identifier, instanceName=name)
         _LIBRARIES.append(self.fmu.dll)   # before instantiate: that makes pythonfmu's guard
         self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
-        self.can_checkpoint = bool(self.description.coSimulation.canGetAndSetFMUstate)
+        self.can_checkpoint = interface.can_checkpoint
 
     def _log(self, status, text):
         self.messages.append((int(status), text))

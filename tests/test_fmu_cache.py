@@ -80,6 +80,54 @@ def test_a_corrupt_fmu_file_is_a_one_line_error_and_leaves_no_extraction(tmp_pat
         fmu.load(bad)
 
 
+def test_the_interface_read_equals_fmpys_model_description(tmp_path):
+    from fmpy import read_model_description
+
+    for path in fmu.build_or_reuse(cases.get("sail", nc=3, ns=2), tmp_path).values():
+        md, mine = read_model_description(str(path)), fmu.read_interface(path)
+        assert (mine.model_name, mine.guid, mine.model_identifier, mine.can_checkpoint) == (
+            md.modelName, md.guid, md.coSimulation.modelIdentifier, md.coSimulation.canGetAndSetFMUstate)
+        assert [(v.name, v.valueReference, v.type, v.causality) for v in mine.variables] == [
+            (v.name, v.valueReference, v.type, v.causality) for v in md.modelVariables]
+
+
+def _fmu_with(tmp_path, xml):
+    path = tmp_path / "foreign.fmu"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("modelDescription.xml", xml)
+    return path
+
+
+@pytest.mark.parametrize("xml, message", [
+    ('<fmiModelDescription fmiVersion="3.0" modelName="m" instantiationToken="g"/>', "not an FMI 2.0"),
+    ('<fmiModelDescription fmiVersion="2.0" modelName="m" guid="g"><ModelExchange modelIdentifier="m"/>'
+     '</fmiModelDescription>', "no co-simulation interface"),
+    ('<fmiModelDescription fmiVersion="2.0" modelName="m"><CoSimulation modelIdentifier="m"/>'
+     '</fmiModelDescription>', "lacks guid"),
+    ('<fmiModelDescription fmiVersion="2.0" modelName="m" guid="g"><CoSimulation modelIdentifier="m"/>'
+     '<ModelVariables><ScalarVariable name="x" valueReference="-1"><Real/></ScalarVariable></ModelVariables>'
+     '</fmiModelDescription>', "malformed ScalarVariable 'x'"),
+    ('<fmiModelDescription fmiVersion="2.0" modelName="m" guid="g"><CoSimulation modelIdentifier="m"/>'
+     '<ModelVariables><ScalarVariable name="x" valueReference="1"/></ModelVariables>'
+     '</fmiModelDescription>', "malformed ScalarVariable 'x'"),
+    ('<fmiModelDescription fmiVersion="2.0"', "XMLSyntaxError"),
+])
+def test_a_foreign_model_description_is_a_one_line_error(tmp_path, xml, message):
+    with pytest.raises(fmu.FMULoadError, match=message):
+        fmu.load(_fmu_with(tmp_path, xml))
+
+
+def test_the_model_description_reads_no_external_entity(tmp_path):
+    secret = tmp_path / "secret.txt"
+    secret.write_text("SECRET")
+    xml = (f'<?xml version="1.0"?><!DOCTYPE m [<!ENTITY e SYSTEM "file://{secret}">]>'
+           '<fmiModelDescription fmiVersion="2.0" modelName="&e;" guid="g"><CoSimulation modelIdentifier="m"/>'
+           '</fmiModelDescription>')
+    with pytest.raises(fmu.FMULoadError, match="external entity") as error:
+        fmu.load(_fmu_with(tmp_path, xml))
+    assert "SECRET" not in str(error.value)
+
+
 def test_the_default_cache_is_per_user_not_per_folder(monkeypatch, tmp_path):
     monkeypatch.delenv("MEMWING_FMU_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
