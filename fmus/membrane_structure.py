@@ -49,6 +49,7 @@ class MembraneStructure(BufferedSlave):
                       "within this of its (sum |u - u_f| / b, Eq. 8) and the pressures within "
                       "this relative; 0 = a new tangent every iteration",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        self.add_compiled_kernels("element routines and material law")
         for axis in "xyz":
             self.add_real(f"u_start_{axis}", self.n_nodes, 0.0, "m",
                           f"{axis} displacement node k starts from (0: the undeformed lattice; a "
@@ -77,10 +78,13 @@ class MembraneStructure(BufferedSlave):
                                    "(nodes surrounded by slack material); R_U does not cover them")
 
     def initialize_model(self):
+        from memwing.membrane import compiled_kernels
+
         self.model = self.case(E=self.value("E"), nu=self.value("nu"),
                                thickness=self.value("thickness"),
                                prestrain=self.value("prestrain")).membrane(
-            pretension=self.value("pretension"), bending=self.value("bending_stiffness"))
+            pretension=self.value("pretension"), bending=self.value("bending_stiffness"),
+            compiled=self.compiled_option(compiled_kernels, "element_compiled"))
         start = np.stack([self.value(f"u_start_{axis}") for axis in "xyz"], axis=1)
         if start.any():
             self.model.start_from(start)

@@ -259,6 +259,30 @@ class BufferedSlave(Fmi2Slave):
         self.register_variable(Integer(name, description=description, causality=causality,
                                        variability=variability, initial=initial), nested=False)
 
+    def add_compiled_kernels(self, what: str):
+        """The fixed Integer parameter ``compiled_kernels``: which implementation of ``what``
+        runs (read by :meth:`compiled_option`)."""
+        self.compiled_kernels = -1
+        self.add_integer("compiled_kernels", f"the {what}: -1 = compiled by numba from "
+                         "memwing.compiled.COMPILED_FROM (500) on, NumPy's below; 0 = NumPy's; "
+                         "1 = compiled wherever numba runs (NumPy's and a logged warning where it does not)",
+                         causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed)
+
+    def compiled_option(self, kernels, module: str):
+        """The ``compiled=`` option of the library object that ``compiled_kernels`` asks for:
+        None (-1, by size), False (0) or True (1; False, logged, where ``kernels()``, the
+        loader of ``memwing.<module>``, finds that they do not run here)."""
+        from memwing.compiled import unavailable
+
+        code = self.compiled_kernels
+        if code not in (-1, 0, 1):
+            raise ValueError(f"compiled_kernels must be -1, 0 or 1, got {code}")
+        if code == 1 and kernels() is None:
+            self.log(f"{self.modelName} '{self.instance_name}': compiled kernels unavailable "
+                     f"({unavailable(module)}); NumPy's are used", Fmi2Status.warning)
+            return False
+        return {-1: None, 0: False, 1: True}[code]
+
     def value(self, name):
         """Current value of a registered Real: a float, or a copy of the array."""
         sl = self._slices[name]

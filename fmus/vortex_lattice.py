@@ -62,6 +62,7 @@ class VortexLattice(AeroSlave):
                          "solve at the current shape every this many solves (1: every solve, exact, "
                          "by GMRES on the last LU; more: by a new LU) and reuse the last LU in between",
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
+        self.add_compiled_kernels("Biot-Savart kernels")
         # the force-free wake (memwing.vortex_lattice.WAKE_DEFAULTS but wake_sweeps: 0 keeps
         # the fixed free-stream wake of earlier builds)
         from memwing.vortex_lattice import WAKE_DEFAULTS
@@ -87,16 +88,18 @@ class VortexLattice(AeroSlave):
                       "in the last solve's wake (0 for the fixed wake)", display_unit="deg", **out)
 
     def initialize_model(self):
+        from memwing.biot_savart import compiled_kernels
         from memwing.vortex_lattice import VortexLattice as Lattice, check_angle
 
         check_angle(self.value("alpha"))
         case = self.case()
         if self.wake_sweeps < 0:
             raise ValueError(f"wake_sweeps must be >= 0, got {self.wake_sweeps}")
+        compiled = self.compiled_option(compiled_kernels, "biot_savart_compiled")
         if self.wake_sweeps == 0:   # exactly the lattice of earlier builds
-            self.model = Lattice(self.nc, self.ns)
+            self.model = Lattice(self.nc, self.ns, compiled=compiled)
         else:
-            self.model = Lattice(self.nc, self.ns, wake="relaxed", wake_sweeps=self.wake_sweeps,
+            self.model = Lattice(self.nc, self.ns, compiled=compiled, wake="relaxed", wake_sweeps=self.wake_sweeps,
                                  wake_panels=self.wake_panels, wake_length=self.value("wake_length"),
                                  wake_tolerance=self.value("wake_tolerance"),
                                  wake_core=self.value("wake_core"))

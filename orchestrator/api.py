@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from memwing import cases, loads
+from memwing.compiled import COMPILED_FROM
 from memwing.mesh import transfer
 from memwing.membrane import check_tangent_reuse
 
@@ -284,10 +285,17 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
     def path():        # the finished levels' history rows, coarsest first
         return [row for level in levels for row in level.history]
 
+    # The coarse levels take the compiled kernels where the finest level pays numba's cost
+    # anyway (memwing.compiled.COMPILED_FROM): the 12 x 12 level of the 24 x 24 sail took
+    # 1.2-1.3 s against 1.4-1.8 s in NumPy.
+    kernels = {"compiled_kernels": 1} if case.mesh.n_panels >= COMPILED_FROM else {}
+    level_options = replace(options, structure={**options.structure, **kernels})
     try:
         for coarse in sequence:
-            level = run_case(resolve_case(case_or_file, coarse, overrides)[0], options, None, fmu_dir,
-                             progress, aero_parameters, start=start)
+            level_case = resolve_case(case_or_file, coarse, overrides)[0]
+            level_aero = {**(aero_parameters or {}), **kernels} if level_case.aero == "VortexLattice" \
+                else aero_parameters
+            level = run_case(level_case, level_options, None, fmu_dir, progress, level_aero, start=start)
             if not level.converged:
                 raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge",
                                     level.history)

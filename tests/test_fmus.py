@@ -280,6 +280,45 @@ def test_bad_parameter_is_logged_and_discarded(built, instances):
     assert S.get_integer("iteration") == 1
 
 
+def test_compiled_kernels_parameter_chooses_the_implementation(built, instances, monkeypatch):
+    import memwing.biot_savart
+    from memwing import compiled
+
+    asked = []
+    for module, name in ((membrane, "element_compiled"), (memwing.biot_savart, "biot_savart_compiled")):
+        real = module.compiled_kernels
+        monkeypatch.setattr(module, "compiled_kernels", lambda real=real, name=name: asked.append(name) or real())
+    answers = {}
+    for code in (-1, 0, 1):
+        asked.clear()
+        S = instances(built["sail"]["MembraneStructure"]).initialize(parameters={"compiled_kernels": code})
+        A = instances(built["sail"]["VortexLattice"]).initialize(parameters={"compiled_kernels": code})
+        A.step(0.0, 1.0)
+        S.set("dp", A.get("dp"))
+        S.step(0.0, 1.0)
+        answers[code] = A.get("dp"), S.get("z")
+        # a 10x10 lattice is below COMPILED_FROM: only 1 asks for the compiled kernels
+        assert sorted(set(asked)) == (["biot_savart_compiled", "element_compiled"] if code == 1 else [])
+        assert not errors(S) and not errors(A)
+    for code in (0, 1):      # the same equations: equal to rounding
+        np.testing.assert_allclose(answers[code][0], answers[-1][0], rtol=1e-8, atol=0)
+        np.testing.assert_allclose(answers[code][1], answers[-1][1], rtol=1e-10, atol=1e-14)
+    # where numba does not run, 1 is NumPy's with a warning in the log
+    monkeypatch.setattr(membrane, "compiled_kernels", lambda: None)
+    monkeypatch.setitem(compiled.UNAVAILABLE, "element_compiled", "numba is not installed")
+    S = instances(built["sail"]["MembraneStructure"]).initialize(parameters={"compiled_kernels": 1})
+    assert any(status == 1 and "compiled kernels unavailable (numba is not installed)" in text
+               for status, text in S.messages)
+    S.set("dp", answers[-1][0])
+    S.step(0.0, 1.0)
+    np.testing.assert_array_equal(S.get("z"), answers[0][1])
+    # anything else is a bad fixed parameter
+    S = instances(built["sail"]["MembraneStructure"]).initialize(parameters={"compiled_kernels": 2})
+    assert any("compiled_kernels must be -1, 0 or 1, got 2" in text for text in errors(S))
+    with pytest.raises(FMUStepError, match="discard"):
+        S.step(0.0, 1.0)
+
+
 def test_fixed_parameter_cannot_change_after_initialization(built, instances):
     A = instances(built["sail"]["VortexLattice"]).initialize(parameters={"alpha": 0.1})
     A.set("alpha", 0.3)

@@ -133,6 +133,27 @@ def test_an_automatic_sequence_whose_coarse_level_fails_ramps_from_rest(tmp_path
     assert failed.value.history == [{"mesh": "4x4"}]
 
 
+def test_coarse_levels_take_the_compiled_kernels_where_the_finest_level_does(tmp_path, monkeypatch):
+    from orchestrator import api
+
+    seen = []
+    real = api.run_case
+
+    def record(case, options, aero, fmu_dir, progress, aero_parameters, start=None):
+        seen.append((case.mesh.nc, options.structure.get("compiled_kernels"),
+                     (aero_parameters or {}).get("compiled_kernels")))
+        return real(case, options, aero, fmu_dir, progress, aero_parameters, start=start)
+
+    monkeypatch.setattr(api, "run_case", record)
+    memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    assert seen == [(4, None, None), (8, None, None)]           # 64 panels: NumPy's throughout
+    seen.clear()
+    monkeypatch.setattr(api, "COMPILED_FROM", 64)                 # as if 8x8 were compiled by size
+    result = memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    assert seen == [(4, 1, 1), (8, None, None)] and result.converged
+    assert "compiled_kernels" not in result.aero_parameters      # the finest level: by size, as asked
+
+
 @pytest.mark.slow
 def test_command_sequence_option(tmp_path, capsys):
     import csv

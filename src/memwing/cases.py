@@ -132,7 +132,8 @@ class Case:
         support set that names nothing or leaves a rigid-body motion free. Nothing to check
         for a rigid analysis. Cheap: callers run it before any FMU is built."""
         if self.analysis != "rigid":
-            self.membrane(bending=0.0).check_supports()    # the plate term changes no support
+            # NumPy kernels: the check loads no numba; the plate term changes no support
+            self.membrane(bending=0.0, compiled=False).check_supports()
 
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""

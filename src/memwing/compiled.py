@@ -20,8 +20,9 @@ UNAVAILABLE: dict[str, str] = {}   # kernel module -> why it does not run here
 # The default size from which the lattice (panels) and the membrane (elements) take their
 # compiled kernels: numba's import and first load cost about 0.5 s a process and 90 MB,
 # paid once for both. Whole runs of the sail with both compiled from this size on, against
-# NumPy's (paired, medians of 5): 16 x 16 0.99, 20 x 20 1.00, 24 x 24 0.93; with every level
-# of a sequenced run compiled, 12 x 12 alone 1.06 (so the coarse levels stay below it).
+# NumPy's (paired, medians of 5): 16 x 16 0.99, 20 x 20 1.00, 24 x 24 0.93; 12 x 12 alone
+# 1.06. The coarse levels of a sequence whose finest lattice is compiled take the compiled
+# kernels too (the FMUs' compiled_kernels parameter): numba is loaded for that run anyway.
 COMPILED_FROM = 500
 
 
