@@ -262,7 +262,7 @@ def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=N
     from (:func:`run_case`); ``sequence``: coarser meshes (nc, ns) solved first, each
     starting from the one before, the last giving the start of this one (mesh sequencing);
     "auto" (default): :func:`auto_sequence` for a case file or name with memwing's own aero
-    FMUs, none otherwise.
+    FMUs, none otherwise; "none" or []: no coarser meshes.
     Raises ValueError for bad input, CouplingError when the coupled solve fails.
     """
     case, solver = resolve_case(case_or_file, mesh, overrides)
@@ -274,11 +274,11 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
                fmu_dir=None, progress=None, aero_parameters=None, start=None) -> Result:
     """:func:`run` with ``case`` (resolved from ``case_or_file`` and ``overrides``) and the
     options resolved: the coarser levels of ``sequence``, then ``case`` from the last."""
+    sequence = sequence_meshes(sequence)
     automatic = sequence == "auto"
     if automatic:
         own = aero is None and not isinstance(case_or_file, cases.Case) and start is None
         sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if own else []
-    sequence = [tuple(m) for m in sequence]
     check_sequence(sequence, aero, case_or_file)
     t0, levels, fallback = time.perf_counter(), [], None
 
@@ -342,9 +342,28 @@ SLOW_COUPLING = 40        # implicit iterations above which a membrane run point
                           # matrix: 12-33 up to 24x24, 53-115 from 32x32 on; 10-17 with bending)
 
 
+def sequence_meshes(sequence):
+    """A ``sequence`` option as :func:`run_levels` uses it: "auto", or the coarser meshes as a
+    list of (nc, ns); "none" and None are []. ValueError naming anything else."""
+    if sequence is None or isinstance(sequence, str) and sequence in ("auto", "none"):
+        return "auto" if sequence == "auto" else []
+    if isinstance(sequence, str) or not hasattr(sequence, "__iter__"):
+        raise ValueError(f"sequence must be 'auto', 'none' or a list of meshes (nc, ns), got {sequence!r}")
+    meshes = []
+    for m in sequence:
+        pair = tuple(m) if hasattr(m, "__iter__") and not isinstance(m, str) else (m,)
+        if len(pair) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
+                                     for v in pair):
+            raise ValueError(f"a mesh of the sequence must be two positive integers (nc, ns), got {m!r}")
+        meshes.append((int(pair[0]), int(pair[1])))
+    return meshes
+
+
 def check_sequence(sequence, aero=None, case_or_file=None) -> None:
-    """ValueError if coarser meshes ``sequence`` (not "auto") are asked for where they cannot be
-    made: with an aero FMU file (built for one lattice) or a Case object (no case to remesh)."""
+    """ValueError if ``sequence`` is no sequence option (:func:`sequence_meshes`), or if coarser
+    meshes are asked for where they cannot be made: with an aero FMU file (built for one
+    lattice) or a Case object (no case to remesh)."""
+    sequence = sequence_meshes(sequence)
     if sequence != "auto" and len(sequence) and (aero is not None or isinstance(case_or_file, cases.Case)):
         raise ValueError("mesh sequencing needs a case file or name (to make the coarser lattices) and "
                          "memwing's own aero FMUs (an aero FMU file is built for one lattice)")

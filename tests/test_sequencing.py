@@ -108,6 +108,23 @@ def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
     assert auto_sequence(8, 200) == [(4, 100)] and auto_sequence(6, 100) == []
 
 
+def test_a_sequence_option_is_auto_none_or_meshes():
+    from orchestrator.api import sequence_meshes
+
+    assert sequence_meshes("auto") == "auto"
+    assert sequence_meshes("none") == sequence_meshes(None) == sequence_meshes([]) == []
+    assert sequence_meshes([(4, 4), np.array([8, 6])]) == [(4, 4), (8, 6)]
+    for bad, message in (("4x4", "sequence must be 'auto', 'none' or a list"),
+                         (4, "sequence must be 'auto', 'none' or a list"),
+                         ([(4, 4, 4)], "two positive integers"), ([4, 4], "two positive integers"),
+                         ([(4, 0)], "two positive integers"), ([(4.5, 4)], "two positive integers"),
+                         (["4x4"], "two positive integers")):
+        with pytest.raises(ValueError, match=message):
+            sequence_meshes(bad)
+    with pytest.raises(ValueError, match="two positive integers"):
+        memwing.run("sail", mesh=(8, 8), sequence=[(4, -4)])
+
+
 def test_an_automatic_sequence_whose_coarse_level_fails_ramps_from_rest(tmp_path, monkeypatch):
     from orchestrator import api
     from orchestrator.velocity_stepping import CouplingError
