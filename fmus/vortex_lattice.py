@@ -12,9 +12,10 @@ the fixed free-stream wake, exactly as without these parameters. The reuse solve
 edge), which is part of the FMU state with the LU.
 
 The exact solves (``refactor_interval`` = 1) of a fixed wake solve the system at the current
-shape by GMRES preconditioned by the last LU, factorizing only when GMRES needs more than
-``krylov_max_iterations`` (0: factorize at every exact solve); ``krylov_iterations`` and
-``factorizations`` report what each solve did.
+shape by GMRES preconditioned by the last LU, factorizing (in single precision, then GMRES on
+that LU) only for the first solve and when GMRES needs more than ``krylov_max_iterations``
+(0: factorize at every exact solve, in double); ``krylov_iterations`` and ``factorizations``
+report what each solve did.
 """
 
 import warnings
@@ -54,8 +55,8 @@ class VortexLattice(AeroSlave):
                          "system is factorized instead (0 = factorize at every exact solve)",
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.krylov_iterations = self.factorizations = 0
-        self.add_integer("krylov_iterations", "GMRES iterations of the last solve (0: it factorized or "
-                         "reused the LU)", causality=Fmi2Causality.output)
+        self.add_integer("krylov_iterations", "GMRES iterations of the last solve, on the last LU and on "
+                         "its own (0: a direct or reuse solve)", causality=Fmi2Causality.output)
         self.add_integer("factorizations", "LU factorizations of the influence matrix so far",
                          causality=Fmi2Causality.output)
         self.add_integer("refactor_interval",

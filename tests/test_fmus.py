@@ -195,9 +195,10 @@ def test_lattice_reuses_only_a_prepared_factorization(built, instances):
 
 
 def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
-    """With refactor_interval 1 the second and later solves are GMRES solves preconditioned
-    by the first LU: the direct solve's dp, no new factorization; krylov_max_iterations 0
-    factorizes every solve, as before; a state restores the factorization and counters."""
+    """With refactor_interval 1 the first solve factorizes in single precision and solves by
+    GMRES on that LU, and the later ones are GMRES solves preconditioned by it: the direct
+    solve's dp, no new factorization; krylov_max_iterations 0 factorizes every solve (in
+    double, directly); a state restores the factorization and counters."""
     nc, ns = MESHES["sail"]
     case = cases.get("sail", nc=nc, ns=ns)
     lattice = library_lattice(case)
@@ -215,7 +216,7 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     first = solve(A, shapes[0], 0.0)
     state = A.get_state()
     runs = [first] + [solve(A, x, float(k)) for k, x in enumerate(shapes[1:], 1)]
-    assert [r[1:] for r in runs] == [(0, 1)] + [(r[1], 1) for r in runs[1:]] and all(r[1] > 0 for r in runs[1:])
+    assert [r[1:] for r in runs] == [(r[1], 1) for r in runs] and all(0 < r[1] <= 10 for r in runs)
     for (dp, _, _), ref in zip(runs, exact):
         np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
     A.set_state(state)

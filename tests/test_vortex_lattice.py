@@ -517,12 +517,26 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
     lattice = VortexLattice(6, 16)
     flat_lu = lattice.factorize(flat.nodes, ALPHA)
     result = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_max_iterations=1)
-    assert result.factorized and result.krylov_iterations == 1 and result.factorization is not flat_lu
+    # one iteration on the flat LU, then 2-3 on the bent geometry's own LU in single precision
+    assert result.factorized and 2 <= result.krylov_iterations <= 5 and result.factorization is not flat_lu
+    assert result.factorization.lu.dtype == np.float32 and not result.factorization.exact
     direct = lattice.solve(bent.nodes, 10.0, ALPHA)
-    np.testing.assert_allclose(result.dp, direct.dp, rtol=0, atol=1e-13 * np.abs(direct.dp).max())
-    # the new factorization is of the bent geometry: a reuse with it is exact there
+    assert direct.factorization.exact
+    np.testing.assert_allclose(result.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
+    # the single-precision LU preconditions the next krylov solves of nearby shapes
+    nearby = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.21 * np.sin(np.pi * t))
+    next_ = lattice.solve(nearby.nodes, 10.0, ALPHA, factorization=result.factorization, method="krylov")
+    assert not next_.factorized and 0 < next_.krylov_iterations <= 10
+    np.testing.assert_allclose(next_.dp, lattice.solve(nearby.nodes, 10.0, ALPHA).dp, rtol=0,
+                               atol=1e-12 * np.abs(direct.dp).max())
+    # but it is no answer by itself: a reuse solve given it factorizes (in double) instead
     again = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=result.factorization, method="reuse")
+    assert again.factorized and again.factorization.exact
     np.testing.assert_allclose(again.gamma, direct.gamma, rtol=1e-12)
+    # a krylov solve without a factorization makes its own, the same way
+    first = lattice.solve(bent.nodes, 10.0, ALPHA, method="krylov")
+    assert first.factorized and not first.factorization.exact and 1 <= first.krylov_iterations <= 5
+    np.testing.assert_allclose(first.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
     with pytest.raises(ValueError, match="unknown method"):
         lattice.solve(bent.nodes, 10.0, ALPHA, method="lu")
     with pytest.raises(ValueError, match="krylov_max_iterations"):

@@ -329,7 +329,7 @@ def test_fmu_relaxed_wake_matches_the_library(lattice_fmu):
         assert fmu.get("wake_residual") == 0.0
     finally:
         fmu.close()
-    fixed = library(case)[1](x)
+    fixed = library(case)[1](x, method="krylov")      # the FMU's exact solves
     assert np.array_equal(dp0, fixed.dp) and CL0 == fixed.CL and CL != CL0
 
 

@@ -89,9 +89,12 @@ geometry, a value) comes back in its result and is passed to later solves:
 given factorization as it is (an approximation of first order in the change of shape since
 it was made); ``"krylov"`` assembles the system at the positions given and solves it by
 GMRES (:mod:`memwing.krylov`) preconditioned by the given factorization, to a relative
-residual of :data:`KRYLOV_RTOL`, as exact as the direct solve; when GMRES needs more than
-``krylov_max_iterations`` iterations the assembled system is factorized instead. A relaxed wake
-is relaxed at every factorizing solve, so a krylov solve of a relaxed lattice factorizes.
+residual of :data:`KRYLOV_RTOL`, as exact as the direct solve; without a factorization, or
+when GMRES needs more than ``krylov_max_iterations`` iterations, the assembled system is
+factorized in single precision and solved by GMRES on that LU (in double precision where
+that fails too). Such a factorization only preconditions (:attr:`Factorization.exact` is
+False): a "reuse" solve given one factorizes instead. A relaxed wake is relaxed at every
+factorizing solve, so a krylov solve of a relaxed lattice factorizes, in double precision.
 """
 
 from __future__ import annotations
@@ -117,6 +120,9 @@ METHODS = ("direct", "reuse", "krylov")
 # relative residual |b - A x| / |b| of a krylov solve: the backward error of the direct
 # LU solve is of order 1e-15 |A| |x|, so the two agree to about cond(A) 1e-13
 KRYLOV_RTOL = 1e-13
+# GMRES iterations on a single-precision LU of the same system before it is factorized in
+# double instead: each gains about the seven digits of single precision (2-3 are needed)
+SINGLE_LU_ITERATIONS = 10
 
 
 class WakeNotConverged(RuntimeWarning):
@@ -219,9 +225,18 @@ class Factorization:
                    wake_residual=None if data.get("wake_residual") is None else float(data["wake_residual"]),
                    wake_sweeps=int(data.get("wake_sweeps", 0)))
 
+    @property
+    def exact(self) -> bool:
+        """Whether :meth:`solve` solves the system to double precision: False for the
+        single-precision LU that a krylov solve makes as its preconditioner."""
+        return self.lu.dtype == np.float64
+
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """x with A x = b, A the factorized ring system."""
-        return scipy.linalg.lu_solve((self.lu, self.piv), b, trans=1, check_finite=False)
+        """x with A x = b, A the factorized ring system (to single precision if not exact)."""
+        if self.exact:
+            return scipy.linalg.lu_solve((self.lu, self.piv), b, trans=1, check_finite=False)
+        x = scipy.linalg.lu_solve((self.lu, self.piv), b.astype(self.lu.dtype), trans=1, check_finite=False)
+        return x.astype(float)
 
 
 @dataclass(frozen=True)
@@ -478,11 +493,13 @@ class VortexLattice:
         return self._factorize(self._geometry(g, alpha), prepare_reuse)
 
     def _factorize(self, geo: _Geometry, prepare_reuse: bool, wake_offsets=None, matrix=None,
-                   wake_info=(None, 0)) -> Factorization:
-        """Factorize the ring system of ``geo`` (or its assembled ``matrix``, overwritten)."""
+                   wake_info=(None, 0), single: bool = False) -> Factorization:
+        """Factorize the ring system of ``geo`` (or its assembled ``matrix``, overwritten in
+        double precision, kept in single)."""
         a = self._ring_influence(geo) if matrix is None else matrix
-        # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it in place.
-        lu, piv = scipy.linalg.lu_factor(a.T, overwrite_a=True, check_finite=False)
+        # A is C-ordered, so A.T is Fortran-ordered and LAPACK factors it (or its copy) in place.
+        lu, piv = scipy.linalg.lu_factor(a.T.astype(np.float32) if single else a.T, overwrite_a=True,
+                                         check_finite=False)
         return Factorization(lu, piv, self._velocity_matrix(geo) if prepare_reuse else None,
                              wake_offsets, *wake_info)
 
@@ -625,8 +642,9 @@ class VortexLattice:
         positions; "reuse" solves with ``factorization`` (of an earlier, nearby geometry)
         and this geometry's normals in the right-hand side and bound segments for the
         forces; "krylov" solves this geometry's system by GMRES preconditioned by
-        ``factorization``, factorizing it instead after ``krylov_max_iterations``. Without a
-        factorization "reuse" and "krylov" solve directly. ``prepare_reuse=True`` also
+        ``factorization``, and without one or after ``krylov_max_iterations`` factorizes it
+        in single precision and solves by GMRES on that LU. Without a factorization, or with
+        a single-precision one, "reuse" solves directly. ``prepare_reuse=True`` also
         stores, with a new factorization, the induced velocity at the force points per unit
         circulation (3 Np^2 numbers, about twice the cost of the system matrix); reuse
         solves then take the velocity of Eq. 10b from it instead of evaluating Biot–Savart
@@ -644,7 +662,8 @@ class VortexLattice:
             raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
         if int(krylov_max_iterations) != krylov_max_iterations or krylov_max_iterations < 1:
             raise ValueError(f"krylov_max_iterations must be a positive integer, got {krylov_max_iterations!r}")
-        if factorization is None or (method == "krylov" and self.relaxed):
+        if (factorization is None and method == "reuse") or (method == "krylov" and self.relaxed) \
+                or (method == "reuse" and not factorization.exact):   # a preconditioner alone is no answer
             method = "direct"
         g = self.grid(positions)
         geo = self._geometry(g, alpha, factorization.wake if method == "reuse" else None)
@@ -657,10 +676,20 @@ class VortexLattice:
         iterations, rings = 0, None
         if method == "krylov":
             a = self._ring_influence(geo)
-            rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                        KRYLOV_RTOL, int(krylov_max_iterations))
-            if not converged:     # too far from the preconditioner's geometry: factorize here
-                factorization, rings = self._factorize(geo, prepare_reuse, matrix=a), None
+            converged = False
+            if factorization is not None:
+                rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
+                                                            KRYLOV_RTOL, int(krylov_max_iterations))
+            if not converged:
+                # none yet, or too far from the preconditioner's geometry: factorize here, in
+                # single precision (at 6000 panels 2.6 times faster than double, and half the
+                # memory), and solve by GMRES on that LU; in double where even that fails
+                factorization = self._factorize(geo, prepare_reuse, matrix=a, single=True)
+                rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
+                                                      KRYLOV_RTOL, SINGLE_LU_ITERATIONS)
+                iterations += more
+                if not converged:
+                    factorization, rings = self._factorize(geo, prepare_reuse, matrix=a), None
                 method = "direct"
             del a
         elif method == "direct":
