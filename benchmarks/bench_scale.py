@@ -14,7 +14,9 @@ process, best of 5), so figures from a drifting machine can be compared by their
 against a bare LU + solve of a dense matrix of the same size, in the same process, and a
 solve of the cambered rectangle by GMRES preconditioned by the flat one's LU (what each
 implicit iteration of a coupled run does), with its iterations and its difference from the
-direct solve. ``--options`` adds options to every run (e.g. ``--options=--bending``).
+direct solve, and the krylov solve of the cambered rectangle without a factorization (its
+own single-precision LU, the first solve of a mesh sequence's level). ``--options`` adds
+options to every run (e.g. ``--options=--bending``).
 """
 
 from __future__ import annotations
@@ -82,15 +84,20 @@ def lattice_against_lu(n_panels: int) -> dict:
     krylov = lattice.solve(cambered.nodes, 10.0, alpha, factorization=first.factorization, method="krylov")
     t_krylov = time.perf_counter() - t0
     del first
+    t0 = time.perf_counter()
+    own = lattice.solve(cambered.nodes, 10.0, alpha, method="krylov")   # a single LU of its own + GMRES
+    t_own = time.perf_counter() - t0
     direct = lattice.solve(cambered.nodes, 10.0, alpha)
     error = float(np.abs(krylov.dp - direct.dp).max() / np.abs(direct.dp).max())
-    iterations = krylov.krylov_iterations
-    del direct, krylov      # their LUs
+    own_error = float(np.abs(own.dp - direct.dp).max() / np.abs(direct.dp).max())
+    iterations, own_iterations = krylov.krylov_iterations, own.krylov_iterations
+    del direct, krylov, own      # their LUs
     a = np.random.default_rng(1).normal(size=(n * n, n * n)) + n * n * np.eye(n * n)
     t0 = time.perf_counter()
     scipy.linalg.lu_solve(scipy.linalg.lu_factor(a, overwrite_a=True, check_finite=False), np.ones(n * n))
     return {"full": full, "bare": time.perf_counter() - t0, "krylov": t_krylov,
-            "iterations": iterations, "error": error}
+            "iterations": iterations, "error": error, "own": t_own, "own_iterations": own_iterations,
+            "own_error": own_error}
 
 
 def main(argv=None) -> int:
@@ -128,7 +135,9 @@ def main(argv=None) -> int:
         print(f"lattice at {args.lattice_panels} panels: full solve {r['full']:.2f} s, bare LU + solve "
               f"{r['bare']:.2f} s, ratio {r['full'] / r['bare']:.2f}; krylov solve of the cambered plate "
               f"{r['krylov']:.2f} s ({r['iterations']} GMRES iterations, ratio {r['krylov'] / r['bare']:.2f}), "
-              f"dp equal to the direct solve's to {r['error']:.1e}")
+              f"dp equal to the direct solve's to {r['error']:.1e}); a krylov solve of it without a "
+              f"factorization (a single-precision LU of its own) {r['own']:.2f} s ({r['own_iterations']} "
+              f"GMRES iterations, ratio {r['own'] / r['bare']:.2f}, dp to {r['own_error']:.1e})")
     print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")
     return 0
 
