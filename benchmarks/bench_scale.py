@@ -87,11 +87,13 @@ def lattice_against_lu(n_panels: int) -> dict:
     t0 = time.perf_counter()
     own = lattice.solve(cambered.nodes, 10.0, alpha, method="krylov")   # a single LU of its own + GMRES
     t_own = time.perf_counter() - t0
+    own_dp, own_iterations = own.dp, own.krylov_iterations
+    del own                      # its LU
     direct = lattice.solve(cambered.nodes, 10.0, alpha)
     error = float(np.abs(krylov.dp - direct.dp).max() / np.abs(direct.dp).max())
-    own_error = float(np.abs(own.dp - direct.dp).max() / np.abs(direct.dp).max())
-    iterations, own_iterations = krylov.krylov_iterations, own.krylov_iterations
-    del direct, krylov, own      # their LUs
+    own_error = float(np.abs(own_dp - direct.dp).max() / np.abs(direct.dp).max())
+    iterations = krylov.krylov_iterations
+    del direct, krylov           # their LUs
     a = np.random.default_rng(1).normal(size=(n * n, n * n)) + n * n * np.eye(n * n)
     t0 = time.perf_counter()
     scipy.linalg.lu_solve(scipy.linalg.lu_factor(a, overwrite_a=True, check_finite=False), np.ones(n * n))
@@ -135,7 +137,7 @@ def main(argv=None) -> int:
         print(f"lattice at {args.lattice_panels} panels: full solve {r['full']:.2f} s, bare LU + solve "
               f"{r['bare']:.2f} s, ratio {r['full'] / r['bare']:.2f}; krylov solve of the cambered plate "
               f"{r['krylov']:.2f} s ({r['iterations']} GMRES iterations, ratio {r['krylov'] / r['bare']:.2f}), "
-              f"dp equal to the direct solve's to {r['error']:.1e}); a krylov solve of it without a "
+              f"dp equal to the direct solve's to {r['error']:.1e}; a krylov solve of it without a "
               f"factorization (a single-precision LU of its own) {r['own']:.2f} s ({r['own_iterations']} "
               f"GMRES iterations, ratio {r['own'] / r['bare']:.2f}, dp to {r['own_error']:.1e})")
     print(f"yardstick (dense 1000 x 1000 LU): {1e3 * yardstick():.1f} ms")

@@ -262,16 +262,18 @@ class BufferedSlave(Fmi2Slave):
     def add_compiled_kernels(self, what: str):
         """The fixed Integer parameter ``compiled_kernels``: which implementation of ``what``
         runs (read by :meth:`compiled_option`)."""
+        from memwing.compiled import COMPILED_FROM
+
         self.compiled_kernels = -1
-        self.add_integer("compiled_kernels", f"the {what}: -1 = compiled by numba from "
-                         "memwing.compiled.COMPILED_FROM (500) on, NumPy's below; 0 = NumPy's; "
-                         "1 = compiled wherever numba runs (NumPy's and a logged warning where it does not)",
+        self.add_integer("compiled_kernels", f"the {what}: -1 = compiled by numba from {COMPILED_FROM} "
+                         "on, NumPy's below; 0 = NumPy's; 1 = compiled wherever numba runs (NumPy's and "
+                         "a logged warning where it does not)",
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed)
 
-    def compiled_option(self, kernels, module: str):
+    def compiled_option(self, kernels, name: str):
         """The ``compiled=`` option of the library object that ``compiled_kernels`` asks for:
         None (-1, by size), False (0) or True (1; False, logged, where ``kernels()``, the
-        loader of ``memwing.<module>``, finds that they do not run here)."""
+        loader of ``memwing.<name>``, finds that they do not run here)."""
         from memwing.compiled import unavailable
 
         code = self.compiled_kernels
@@ -279,7 +281,7 @@ class BufferedSlave(Fmi2Slave):
             raise ValueError(f"compiled_kernels must be -1, 0 or 1, got {code}")
         if code == 1 and kernels() is None:
             self.log(f"{self.modelName} '{self.instance_name}': compiled kernels unavailable "
-                     f"({unavailable(module)}); NumPy's are used", Fmi2Status.warning)
+                     f"({unavailable(name)}); NumPy's are used", Fmi2Status.warning)
             return False
         return {-1: None, 0: False, 1: True}[code]
 

@@ -293,8 +293,8 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
     try:
         for coarse in sequence:
             level_case = resolve_case(case_or_file, coarse, overrides)[0]
-            level_aero = {**(aero_parameters or {}), **kernels} if level_case.aero == "VortexLattice" \
-                else aero_parameters
+            level_aero = {**kernels, **(aero_parameters or {})} if level_case.aero == "VortexLattice" \
+                else aero_parameters      # (a compiled_kernels of the caller's own is kept)
             level = run_case(level_case, level_options, None, fmu_dir, progress, level_aero, start=start)
             if not level.converged:
                 raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge",

@@ -79,7 +79,7 @@ class Interface:
     guid: str
     model_identifier: str
     can_checkpoint: bool
-    variables: tuple
+    variables: tuple[Variable, ...]
 
 
 _ELEMENT = re.compile(r"(\w+)\[(\d+)\]")
@@ -94,7 +94,7 @@ def read_interface(path) -> Interface:
     every attribute of every variable, 0.1 s for the 4,400 variables of a 24 x 24
     MembraneStructure and 1.4-1.6 s for the 71,000 of a 100 x 100 one, against 0.03 s and
     0.6 s here (most of it lxml parsing the 21 MB file).
-    No entities are resolved and nothing is fetched (a hostile file reads nothing else)."""
+    External entities are refused and nothing is fetched (a hostile file reads nothing else)."""
     import zipfile
 
     from lxml import etree
@@ -117,9 +117,9 @@ def read_interface(path) -> Interface:
         raise ValueError(f"the model description lacks {', '.join(missing)}")
     variables = []
     for element in root.iterfind("ModelVariables/ScalarVariable"):
-        name, ref = element.get("name"), element.get("valueReference")
+        name, ref = element.get("name"), (element.get("valueReference") or "").strip()
         kind = next((child.tag for child in element if child.tag in _TYPES), None)
-        if not name or ref is None or not ref.isdigit() or kind is None:
+        if not name or not ref.isdigit() or kind is None:
             raise ValueError(f"malformed ScalarVariable {name!r} (valueReference {ref!r}, type {kind!r})")
         variables.append(Variable(name, int(ref), kind, element.get("causality", "local")))
     return Interface(root.get("modelName"), root.get("guid"), cosim.get("modelIdentifier"),

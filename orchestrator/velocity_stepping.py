@@ -516,14 +516,13 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             if ramp == 0:
                 start = exchange.checkpoint()   # holds the explicit-phase parameters too
             try:
-                if settings.ramp:
-                    steps = loop.explicit(n_steps)
-                else:      # started near equilibrium: the pressures on that shape, at full speed
-                    steps, (exchange.dp, loop.coefficients) = 0, exchange.solve_aero(V_final)
+                steps = loop.explicit(n_steps) if settings.ramp else 0
                 if reuses:
                     aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
                 if w is not None:
                     structure.set("relaxation", implicit_w)
+                if not settings.ramp:   # started near equilibrium: the pressures on that shape, at full speed
+                    exchange.dp, loop.coefficients = exchange.solve_aero(V_final)
                 converged, iterations, dp = loop.implicit(steps)
                 break
             except ImplicitFailed as exc:

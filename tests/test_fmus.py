@@ -239,11 +239,13 @@ def couple_jacobi(S, A, t0, n, h=1.0):
 
 
 @pytest.mark.parametrize("serialize", [False, True], ids=["get-set", "serialize"])
-def test_state_round_trip_is_bit_identical(built, instances, serialize):
+@pytest.mark.parametrize("interval", [2, 1])
+def test_state_round_trip_is_bit_identical(built, instances, serialize, interval):
     aero = "VortexLattice"
     S = instances(built["sail"]["MembraneStructure"]).initialize()
-    # refactor_interval 2: the stored LU is part of the state too
-    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0, "refactor_interval": 2})
+    # the stored LU is part of the state too: a double one to reuse (refactor_interval 2), or
+    # the single-precision one that preconditions the GMRES solves (1)
+    A = instances(built["sail"][aero]).initialize(parameters={"ramp_time": 1.0, "refactor_interval": interval})
     couple_jacobi(S, A, 0.0, 3)
     states = [fmu.fmu.getFMUstate() for fmu in (S, A)]
     if serialize:
@@ -283,23 +285,35 @@ def test_bad_parameter_is_logged_and_discarded(built, instances):
 
 def test_compiled_kernels_parameter_chooses_the_implementation(built, instances, monkeypatch):
     import memwing.biot_savart
+    import memwing.vortex_lattice
     from memwing import compiled
 
-    asked = []
-    for module, name in ((membrane, "element_compiled"), (memwing.biot_savart, "biot_savart_compiled")):
-        real = module.compiled_kernels
-        monkeypatch.setattr(module, "compiled_kernels", lambda real=real, name=name: asked.append(name) or real())
+    received = []      # the compiled= option each library object is made with
+    real_membrane, real_lattice = cases.Case.membrane, memwing.vortex_lattice.VortexLattice.__init__
+
+    def make_membrane(self, **options):
+        received.append(("membrane", options.get("compiled")))
+        return real_membrane(self, **options)
+
+    def make_lattice(self, *args, **options):
+        received.append(("lattice", options.get("compiled")))
+        real_lattice(self, *args, **options)
+
+    monkeypatch.setattr(cases.Case, "membrane", make_membrane)
+    monkeypatch.setattr(memwing.vortex_lattice.VortexLattice, "__init__", make_lattice)
+    runs = {"membrane": membrane.compiled_kernels() is not None,
+            "lattice": memwing.biot_savart.compiled_kernels() is not None}
     answers = {}
     for code in (-1, 0, 1):
-        asked.clear()
+        received.clear()
         S = instances(built["sail"]["MembraneStructure"]).initialize(parameters={"compiled_kernels": code})
         A = instances(built["sail"]["VortexLattice"]).initialize(parameters={"compiled_kernels": code})
         A.step(0.0, 1.0)
         S.set("dp", A.get("dp"))
         S.step(0.0, 1.0)
         answers[code] = A.get("dp"), S.get("z")
-        # a 10x10 lattice is below COMPILED_FROM: only 1 asks for the compiled kernels
-        assert sorted(set(asked)) == (["biot_savart_compiled", "element_compiled"] if code == 1 else [])
+        expected = {-1: {k: None for k in runs}, 0: {k: False for k in runs}, 1: runs}[code]
+        assert received == [(k, expected[k]) for k in ("membrane", "lattice")]
         assert not errors(S) and not errors(A)
     for code in (0, 1):      # the same equations: equal to rounding
         np.testing.assert_allclose(answers[code][0], answers[-1][0], rtol=1e-8, atol=0)

@@ -108,6 +108,26 @@ def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
     assert auto_sequence(8, 200) == [(4, 100)] and auto_sequence(6, 100) == []
 
 
+def test_a_started_lattice_solves_exactly_from_its_first_solve(tmp_path, monkeypatch):
+    """Without a ramp the first lattice solve is already the implicit phase's: exact (a krylov
+    solve, on a single-precision LU of its own), not an explicit-phase solve that factorizes
+    in double and stores the force velocities for reuse solves that never come."""
+    from orchestrator import velocity_stepping
+
+    seen = []
+    real = velocity_stepping.Exchange.solve_aero
+
+    def record(self, V):
+        seen.append((self.aero.get_integer("nc"), self.aero.get_integer("refactor_interval")))
+        return real(self, V)
+
+    monkeypatch.setattr(velocity_stepping.Exchange, "solve_aero", record)
+    memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    coarse, fine = [i for n, i in seen if n == 4], [i for n, i in seen if n == 8]
+    assert coarse[0] == velocity_stepping.Settings().explicit_refactor_interval and coarse[-1] == 1
+    assert fine and set(fine) == {1}
+
+
 def test_a_sequence_option_is_auto_none_or_meshes():
     from orchestrator.api import sequence_meshes
 
@@ -169,6 +189,9 @@ def test_coarse_levels_take_the_compiled_kernels_where_the_finest_level_does(tmp
     result = memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
     assert seen == [(4, 1, 1), (8, None, None)] and result.converged
     assert "compiled_kernels" not in result.aero_parameters      # the finest level: by size, as asked
+    seen.clear()
+    memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path, aero_parameters={"compiled_kernels": 0})
+    assert seen == [(4, 1, 0), (8, None, 0)]                       # the caller's own choice is kept
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ from memwing import mesh
 from memwing import biot_savart
 from memwing.compiled import unavailable
 from memwing.biot_savart import Filaments
-from memwing import loads
+from memwing import loads, vortex_lattice
 from memwing.vortex_lattice import VELOCITY_POINTS, VortexLattice
 
 ALPHA = np.radians(1.0)
@@ -511,7 +511,7 @@ def test_krylov_solve_equals_the_direct_solve(amplitude):
         assert getattr(krylov, name) == pytest.approx(getattr(direct, name), rel=1e-12, abs=1e-14)
 
 
-def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
+def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations(monkeypatch):
     flat = mesh.rectangle(1.0, 5.0, 6, 16)
     bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.2 * np.sin(np.pi * t))
     lattice = VortexLattice(6, 16)
@@ -519,9 +519,9 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
     result = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_max_iterations=1)
     # one iteration on the flat LU, then 2-3 on the bent geometry's own LU in single precision
     assert result.factorized and 2 <= result.krylov_iterations <= 5 and result.factorization is not flat_lu
-    assert result.factorization.lu.dtype == np.float32 and not result.factorization.exact
+    assert result.factorization.lu.dtype == np.float32 and not result.factorization.double
     direct = lattice.solve(bent.nodes, 10.0, ALPHA)
-    assert direct.factorization.exact
+    assert direct.factorization.double
     np.testing.assert_allclose(result.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
     # the single-precision LU preconditions the next krylov solves of nearby shapes
     nearby = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.21 * np.sin(np.pi * t))
@@ -531,12 +531,20 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations():
                                atol=1e-12 * np.abs(direct.dp).max())
     # but it is no answer by itself: a reuse solve given it factorizes (in double) instead
     again = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=result.factorization, method="reuse")
-    assert again.factorized and again.factorization.exact
+    assert again.factorized and again.factorization.double
     np.testing.assert_allclose(again.gamma, direct.gamma, rtol=1e-12)
     # a krylov solve without a factorization makes its own, the same way
     first = lattice.solve(bent.nodes, 10.0, ALPHA, method="krylov")
-    assert first.factorized and not first.factorization.exact and 1 <= first.krylov_iterations <= 5
+    assert first.factorized and not first.factorization.double and 1 <= first.krylov_iterations <= 5
     np.testing.assert_allclose(first.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
+    # reuse solves to be prepared need a double LU; so does a single one GMRES cannot use
+    prepared = lattice.solve(bent.nodes, 10.0, ALPHA, method="krylov", prepare_reuse=True)
+    assert prepared.factorization.double and prepared.factorization.velocity is not None
+    np.testing.assert_allclose(prepared.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
+    monkeypatch.setattr(vortex_lattice, "SINGLE_LU_ITERATIONS", 0)
+    fallback = lattice.solve(bent.nodes, 10.0, ALPHA, method="krylov")
+    assert fallback.factorized and fallback.factorization.double and fallback.krylov_iterations == 0
+    np.testing.assert_allclose(fallback.dp, direct.dp, rtol=0, atol=1e-13 * np.abs(direct.dp).max())
     with pytest.raises(ValueError, match="unknown method"):
         lattice.solve(bent.nodes, 10.0, ALPHA, method="lu")
     with pytest.raises(ValueError, match="krylov_max_iterations"):

@@ -92,8 +92,9 @@ GMRES (:mod:`memwing.krylov`) preconditioned by the given factorization, to a re
 residual of :data:`KRYLOV_RTOL`, as exact as the direct solve; without a factorization, or
 when GMRES needs more than ``krylov_max_iterations`` iterations, the assembled system is
 factorized in single precision and solved by GMRES on that LU (in double precision where
-that fails too). Such a factorization only preconditions (:attr:`Factorization.exact` is
-False): a "reuse" solve given one factorizes instead. A relaxed wake is relaxed at every
+that fails too, or where ``prepare_reuse`` asks for reuse solves). Such a factorization only
+preconditions (:attr:`Factorization.double` is False): a "reuse" solve given one factorizes
+instead. A relaxed wake is relaxed at every
 factorizing solve, so a krylov solve of a relaxed lattice factorizes, in double precision.
 """
 
@@ -201,7 +202,8 @@ class VortexLatticeResult:
 
 @dataclass(frozen=True)
 class Factorization:
-    """The LU of Eq. 10a's ring system at one geometry (LAPACK's of its transpose) and what
+    """The LU of Eq. 10a's ring system at one geometry (LAPACK's of its transpose; in single
+    precision when a krylov solve made it as its own preconditioner) and what
     solves with it reuse: the force-point velocity matrix (``prepare_reuse``: induced
     velocity components per unit ring circulation, (3 Np, Np)), and for a relaxed wake the
     wake lines relative to the trailing-edge nodes with their residual and sweeps. A value:
@@ -226,14 +228,15 @@ class Factorization:
                    wake_sweeps=int(data.get("wake_sweeps", 0)))
 
     @property
-    def exact(self) -> bool:
-        """Whether :meth:`solve` solves the system to double precision: False for the
-        single-precision LU that a krylov solve makes as its preconditioner."""
+    def double(self) -> bool:
+        """Whether the LU is in double precision: False for the single-precision LU that a
+        krylov solve makes as its own preconditioner, which :meth:`solve` applies to single
+        precision only."""
         return self.lu.dtype == np.float64
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """x with A x = b, A the factorized ring system (to single precision if not exact)."""
-        if self.exact:
+        """x with A x = b, A the factorized ring system (to single precision if not double)."""
+        if self.double:
             return scipy.linalg.lu_solve((self.lu, self.piv), b, trans=1, check_finite=False)
         x = scipy.linalg.lu_solve((self.lu, self.piv), b.astype(self.lu.dtype), trans=1, check_finite=False)
         return x.astype(float)
@@ -663,7 +666,7 @@ class VortexLattice:
         if int(krylov_max_iterations) != krylov_max_iterations or krylov_max_iterations < 1:
             raise ValueError(f"krylov_max_iterations must be a positive integer, got {krylov_max_iterations!r}")
         if (factorization is None and method == "reuse") or (method == "krylov" and self.relaxed) \
-                or (method == "reuse" and not factorization.exact):   # a preconditioner alone is no answer
+                or (method == "reuse" and not factorization.double):   # a preconditioner alone is no answer
             method = "direct"
         g = self.grid(positions)
         geo = self._geometry(g, alpha, factorization.wake if method == "reuse" else None)
@@ -682,13 +685,16 @@ class VortexLattice:
                                                             KRYLOV_RTOL, int(krylov_max_iterations))
             if not converged:
                 # none yet, or too far from the preconditioner's geometry: factorize here, in
-                # single precision (at 6000 panels 2.6 times faster than double, and half the
-                # memory), and solve by GMRES on that LU; in double where even that fails
-                factorization = self._factorize(geo, prepare_reuse, matrix=a, single=True)
-                rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                      KRYLOV_RTOL, SINGLE_LU_ITERATIONS)
-                iterations += more
-                if not converged:
+                # single precision (at 6000 panels 2.6 times faster than double, the LU half
+                # the size), and solve by GMRES on that LU; in double where even that fails,
+                # or where reuse solves are to be prepared (they need a double LU)
+                rings, converged = None, False
+                if not prepare_reuse:
+                    factorization = self._factorize(geo, False, matrix=a, single=True)
+                    rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
+                                                          KRYLOV_RTOL, SINGLE_LU_ITERATIONS)
+                    iterations += more
+                if not converged:     # (a is overwritten by its LU here)
                     factorization, rings = self._factorize(geo, prepare_reuse, matrix=a), None
                 method = "direct"
             del a
