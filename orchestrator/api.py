@@ -274,12 +274,11 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
                fmu_dir=None, progress=None, aero_parameters=None, start=None) -> Result:
     """:func:`run` with ``case`` (resolved from ``case_or_file`` and ``overrides``) and the
     options resolved: the coarser levels of ``sequence``, then ``case`` from the last."""
-    sequence = sequence_meshes(sequence)
+    sequence = check_sequence(sequence, aero, case_or_file)
     automatic = sequence == "auto"
     if automatic:
         own = aero is None and not isinstance(case_or_file, cases.Case) and start is None
         sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if own else []
-    check_sequence(sequence, aero, case_or_file)
     t0, levels, fallback = time.perf_counter(), [], None
 
     def path():        # the finished levels' history rows, coarsest first
@@ -289,7 +288,7 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
     # anyway (memwing.compiled.COMPILED_FROM): the 12 x 12 level of the 24 x 24 sail took
     # 1.2-1.3 s against 1.4-1.8 s in NumPy.
     kernels = {"compiled_kernels": 1} if case.mesh.n_panels >= COMPILED_FROM else {}
-    level_options = replace(options, structure={**options.structure, **kernels})
+    level_options = replace(options, structure={**kernels, **options.structure})
     try:
         for coarse in sequence:
             level_case = resolve_case(case_or_file, coarse, overrides)[0]
@@ -359,14 +358,15 @@ def sequence_meshes(sequence):
     return meshes
 
 
-def check_sequence(sequence, aero=None, case_or_file=None) -> None:
-    """ValueError if ``sequence`` is no sequence option (:func:`sequence_meshes`), or if coarser
-    meshes are asked for where they cannot be made: with an aero FMU file (built for one
-    lattice) or a Case object (no case to remesh)."""
+def check_sequence(sequence, aero=None, case_or_file=None):
+    """``sequence`` as :func:`sequence_meshes` makes it; ValueError if it is no sequence
+    option, or if coarser meshes are asked for where they cannot be made: with an aero FMU
+    file (built for one lattice) or a Case object (no case to remesh)."""
     sequence = sequence_meshes(sequence)
     if sequence != "auto" and len(sequence) and (aero is not None or isinstance(case_or_file, cases.Case)):
         raise ValueError("mesh sequencing needs a case file or name (to make the coarser lattices) and "
                          "memwing's own aero FMUs (an aero FMU file is built for one lattice)")
+    return sequence
 
 
 def auto_sequence(nc: int, ns: int) -> list[tuple[int, int]]:

@@ -126,9 +126,10 @@ def run_single(case, options, args, out: Path) -> dict:
 
 
 def parse_sequence(text: str):
-    """--sequence: auto, none, or coarser meshes NCxNS,NCxNS,... (coarsest first)."""
+    """--sequence: auto, none (as they are: memwing.run takes them), or coarser meshes
+    NCxNS,NCxNS,... (coarsest first)."""
     if text in ("auto", "none"):
-        return "auto" if text == "auto" else []
+        return text
     try:
         return [parse_mesh(m) for m in text.split(",")]
     except argparse.ArgumentTypeError:

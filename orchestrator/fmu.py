@@ -14,6 +14,7 @@ import re
 import shutil
 import sys
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
 
@@ -149,7 +150,6 @@ class LoadedFMU:
         self._np, self._ct = np, ctypes
         self._pvr, self._preal = ctypes.POINTER(fmi2ValueReference), ctypes.POINTER(fmi2Real)
         self.path, self.echo = Path(path), echo
-        self._description = None
         try:
             self.interface = read_interface(path)
         except Exception as exc:       # a corrupt or foreign file: say which, in one line
@@ -162,15 +162,13 @@ class LoadedFMU:
             shutil.rmtree(self.unzip_dir, ignore_errors=True)
             raise FMULoadError(f"cannot instantiate the FMU {path}: {type(exc).__name__}: {exc}") from exc
 
-    @property
+    @cached_property
     def description(self):
         """fmpy's whole model description of the FMU (read on first use: start values,
         units, model structure)."""
         from fmpy import read_model_description
 
-        if self._description is None:
-            self._description = read_model_description(str(self.path), validate=False)
-        return self._description
+        return read_model_description(str(self.path), validate=False)
 
     def _instantiate(self, np, instance_name):
         from fmpy.fmi2 import FMU2Slave

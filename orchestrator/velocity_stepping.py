@@ -507,22 +507,25 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
     w = settings.explicit_newton_relaxation if "relaxation" in structure.variables else None
     implicit_w = structure.get("relaxation") if w is not None else None
     n_steps, start = settings.n_steps, None
+
+    def phase(explicit: bool) -> None:
+        """The FMUs' parameters of the explicit or the implicit phase (which solves exactly)."""
+        if reuses:
+            aero.set_integer("refactor_interval", settings.explicit_refactor_interval if explicit else 1)
+        if w is not None:
+            structure.set("relaxation", w if explicit else implicit_w)
+
     try:
         for ramp in range(settings.max_ramps + 1):
-            if reuses:
-                aero.set_integer("refactor_interval", settings.explicit_refactor_interval)
-            if w is not None:
-                structure.set("relaxation", w)
-            if ramp == 0:
+            phase(explicit=settings.ramp)
+            if settings.ramp and ramp == 0:
                 start = exchange.checkpoint()   # holds the explicit-phase parameters too
             try:
-                steps = loop.explicit(n_steps) if settings.ramp else 0
-                if reuses:
-                    aero.set_integer("refactor_interval", 1)   # the implicit phase solves exactly
-                if w is not None:
-                    structure.set("relaxation", implicit_w)
-                if not settings.ramp:   # started near equilibrium: the pressures on that shape, at full speed
-                    exchange.dp, loop.coefficients = exchange.solve_aero(V_final)
+                if settings.ramp:
+                    steps = loop.explicit(n_steps)
+                    phase(explicit=False)
+                else:      # started near equilibrium: the pressures on that shape, at full speed
+                    steps, (exchange.dp, loop.coefficients) = 0, exchange.solve_aero(V_final)
                 converged, iterations, dp = loop.implicit(steps)
                 break
             except ImplicitFailed as exc:

@@ -236,10 +236,9 @@ class Factorization:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x with A x = b, A the factorized ring system (to single precision if not double)."""
-        if self.double:
-            return scipy.linalg.lu_solve((self.lu, self.piv), b, trans=1, check_finite=False)
-        x = scipy.linalg.lu_solve((self.lu, self.piv), b.astype(self.lu.dtype), trans=1, check_finite=False)
-        return x.astype(float)
+        x = scipy.linalg.lu_solve((self.lu, self.piv), b.astype(self.lu.dtype, copy=False), trans=1,
+                                  check_finite=False)
+        return x.astype(float, copy=False)
 
 
 @dataclass(frozen=True)
@@ -665,8 +664,8 @@ class VortexLattice:
             raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
         if int(krylov_max_iterations) != krylov_max_iterations or krylov_max_iterations < 1:
             raise ValueError(f"krylov_max_iterations must be a positive integer, got {krylov_max_iterations!r}")
-        if (factorization is None and method == "reuse") or (method == "krylov" and self.relaxed) \
-                or (method == "reuse" and not factorization.double):   # a preconditioner alone is no answer
+        if method == "reuse" and (factorization is None or not factorization.double) \
+                or method == "krylov" and self.relaxed:   # (a single-precision LU only preconditions)
             method = "direct"
         g = self.grid(positions)
         geo = self._geometry(g, alpha, factorization.wake if method == "reuse" else None)
@@ -683,20 +682,19 @@ class VortexLattice:
             if factorization is not None:
                 rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
                                                             KRYLOV_RTOL, int(krylov_max_iterations))
-            if not converged:
+            if not converged and not prepare_reuse:
                 # none yet, or too far from the preconditioner's geometry: factorize here, in
                 # single precision (at 6000 panels 2.6 times faster than double, the LU half
-                # the size), and solve by GMRES on that LU; in double where even that fails,
-                # or where reuse solves are to be prepared (they need a double LU)
-                rings, converged = None, False
-                if not prepare_reuse:
-                    factorization = self._factorize(geo, False, matrix=a, single=True)
-                    rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                          KRYLOV_RTOL, SINGLE_LU_ITERATIONS)
-                    iterations += more
-                if not converged:     # (a is overwritten by its LU here)
-                    factorization, rings = self._factorize(geo, prepare_reuse, matrix=a), None
-                method = "direct"
+                # the size), and solve by GMRES on that LU
+                factorization = self._factorize(geo, False, matrix=a, single=True)
+                rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
+                                                      KRYLOV_RTOL, SINGLE_LU_ITERATIONS)
+                iterations, method = iterations + more, "direct"
+            if not converged:     # in double where even that fails, or reuse solves are to be
+                # prepared (they need a double LU); a is overwritten by its LU here, and an
+                # earlier LU is let go first
+                factorization = None
+                factorization, rings, method = self._factorize(geo, prepare_reuse, matrix=a), None, "direct"
             del a
         elif method == "direct":
             if self.relaxed:
