@@ -14,11 +14,14 @@ edge), which is part of the FMU state with the LU.
 The exact solves (``refactor_interval`` = 1) of a fixed wake solve the system at the current
 shape by GMRES preconditioned by the last LU, factorizing (in single precision, then GMRES on
 that LU) only for the first solve and when GMRES needs more than ``krylov_max_iterations``
-(0: factorize at every exact solve, in double); ``krylov_iterations`` and ``factorizations``
+(0: factorize at every exact solve, in double), GMRES starting from the last solve's
+circulations scaled to the speed; ``krylov_iterations`` and ``factorizations``
 report what each solve did.
 """
 
 import warnings
+
+import numpy as np
 
 from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
 from pythonfmu.enums import Fmi2Status
@@ -49,6 +52,7 @@ class VortexLattice(AeroSlave):
         self.refactor_interval = 1
         self.solves_on_factorization = 0
         self.factorization = None
+        self.unit_gamma = None    # gamma / V_inf of the last solve: where the next GMRES starts
         self.krylov_max_iterations = 30
         self.add_integer("krylov_max_iterations",
                          "exact solves: GMRES iterations preconditioned by the last LU before the "
@@ -124,14 +128,16 @@ class VortexLattice(AeroSlave):
         exact = "krylov" if self.refactor_interval == 1 and self.krylov_max_iterations > 0 else "direct"
         # reuse with a relaxed wake: the stored LU's wake (moved with the trailing edge) is
         # reused with it, so the approximation stays of first order in the change of shape
+        V = self.speed(current_time, step_size)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", WakeNotConverged)
-            result = self.model.solve(self.positions(), self.speed(current_time, step_size),
+            result = self.model.solve(self.positions(), V,
                                       alpha=self.value("alpha"), rho=self.value("rho"),
                                       S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
                                       moment_point=self.moment_point, factorization=self.factorization,
                                       method="reuse" if reuse else exact, prepare_reuse=prepare,
-                                      krylov_max_iterations=max(1, self.krylov_max_iterations))
+                                      krylov_max_iterations=max(1, self.krylov_max_iterations),
+                                      guess=None if self.unit_gamma is None else V * self.unit_gamma)
         for w in caught:   # a wake that did not converge goes to the FMU log; others as before
             if issubclass(w.category, WakeNotConverged):
                 self.log(f"{self.modelName} '{self.instance_name}' at t = {current_time:g}: {w.message}",
@@ -139,6 +145,7 @@ class VortexLattice(AeroSlave):
             else:
                 warnings.showwarning(w.message, w.category, w.filename, w.lineno)
         self.factorization = result.factorization
+        self.unit_gamma = result.gamma / V
         self.solves_on_factorization = 1 if result.factorized else self.solves_on_factorization + 1
         self.factorizations += int(result.factorized)
         self.krylov_iterations = result.krylov_iterations
@@ -150,7 +157,7 @@ class VortexLattice(AeroSlave):
     def model_state(self):
         # the factorization is a value (never changed in place): shared, not copied
         return {"factorization": None if self.factorization is None else self.factorization.to_dict(),
-                "solves": self.solves_on_factorization}
+                "solves": self.solves_on_factorization, "unit_gamma": self.unit_gamma}
 
     def restore_model(self, state):
         from memwing.vortex_lattice import Factorization
@@ -158,3 +165,5 @@ class VortexLattice(AeroSlave):
         f = state.get("factorization")
         self.factorization = None if f is None else Factorization.from_dict(f)
         self.solves_on_factorization = int(state["solves"])
+        gamma = state.get("unit_gamma")
+        self.unit_gamma = None if gamma is None else np.asarray(gamma, dtype=float)

@@ -198,7 +198,8 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     """With refactor_interval 1 the first solve factorizes in single precision and solves by
     GMRES on that LU, and the later ones are GMRES solves preconditioned by it: the direct
     solve's dp, no new factorization; krylov_max_iterations 0 factorizes every solve (in
-    double, directly); a state restores the factorization and counters."""
+    double, directly); a state restores the factorization, the counters and the circulations
+    the next GMRES starts from (the same solve again, bit for bit)."""
     nc, ns = MESHES["sail"]
     case = cases.get("sail", nc=nc, ns=ns)
     lattice = library_lattice(case)
@@ -213,9 +214,9 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
         return fmu.get("dp"), fmu.get_integer("krylov_iterations"), fmu.get_integer("factorizations")
 
     A = instances(built["sail"]["VortexLattice"]).initialize()
-    first = solve(A, shapes[0], 0.0)
-    state = A.get_state()
-    runs = [first] + [solve(A, x, float(k)) for k, x in enumerate(shapes[1:], 1)]
+    runs = [solve(A, shapes[0], 0.0), solve(A, shapes[1], 1.0)]
+    state = A.get_state()      # with the LU, the last solve's circulations, where GMRES starts
+    runs.append(solve(A, shapes[2], 2.0))
     assert [r[1:] for r in runs] == [(r[1], 1) for r in runs] and all(0 < r[1] <= 10 for r in runs)
     for (dp, _, _), ref in zip(runs, exact):
         np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())

@@ -41,3 +41,24 @@ def test_without_preconditioner_full_space_is_exact_and_a_short_limit_is_reporte
     np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9)
     _, iterations, converged = gmres(a.__matmul__, lambda v: v.copy(), b, 1e-12, 2)
     assert not converged and iterations == 2
+
+
+def test_a_guess_saves_the_iterations_its_accuracy_is_worth():
+    """Started from a guess with relative error e the iteration needs to reduce the residual
+    only by rtol / e: fewer iterations, the same tolerance; the solution itself takes none."""
+    a, b = system(seed=4)
+    m = a + 0.05 * np.random.default_rng(5).normal(size=a.shape) * np.abs(a).max()
+    lu = scipy.linalg.lu_factor(m)
+    precondition = lambda v: scipy.linalg.lu_solve(lu, v)   # noqa: E731
+    exact = np.linalg.solve(a, b)
+    _, cold, converged = gmres(a.__matmul__, precondition, b, 1e-13, 60)
+    assert converged
+    noise = np.random.default_rng(6).normal(size=b.size) * np.linalg.norm(exact) / np.sqrt(b.size)
+    counts = []
+    for error in (1e-3, 1e-7):
+        x, n, converged = gmres(a.__matmul__, precondition, b, 1e-13, 60, guess=exact + error * noise)
+        assert converged and np.linalg.norm(b - a @ x) <= 1e-13 * np.linalg.norm(b)
+        counts.append(n)
+    assert cold > counts[0] > counts[1]
+    _, n, converged = gmres(a.__matmul__, precondition, b, 1e-13, 60, guess=exact)
+    assert converged and n == 0

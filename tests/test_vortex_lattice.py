@@ -511,6 +511,30 @@ def test_krylov_solve_equals_the_direct_solve(amplitude):
         assert getattr(krylov, name) == pytest.approx(getattr(direct, name), rel=1e-12, abs=1e-14)
 
 
+def test_krylov_solve_from_a_guess_takes_fewer_iterations_to_the_same_answer():
+    """GMRES started from the circulations of a nearby shape's solve (scaled to this speed)
+    meets the same tolerance in fewer iterations, on an earlier LU and on its own."""
+    flat = mesh.rectangle(1.0, 5.0, 6, 16)
+    shapes = [mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: a * np.sin(np.pi * t) * (1 + y / 5))
+              for a in (0.1, 0.1001)]
+    lattice = VortexLattice(6, 16)
+    flat_lu = lattice.factorize(flat.nodes, ALPHA)
+    near = lattice.solve(shapes[0].nodes, 8.0, ALPHA)
+    direct = lattice.solve(shapes[1].nodes, 10.0, ALPHA)
+    for factorization in (flat_lu, None):
+        cold = lattice.solve(shapes[1].nodes, 10.0, ALPHA, factorization=factorization, method="krylov")
+        warm = lattice.solve(shapes[1].nodes, 10.0, ALPHA, factorization=factorization, method="krylov",
+                             guess=near.gamma * 10.0 / 8.0)
+        assert 0 < warm.krylov_iterations < cold.krylov_iterations
+        for result in (cold, warm):
+            np.testing.assert_allclose(result.dp, direct.dp, rtol=0, atol=1e-12 * np.abs(direct.dp).max())
+    same = lattice.solve(shapes[1].nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", guess=direct.gamma)
+    assert same.krylov_iterations <= 1
+    for bad in (direct.gamma[:-1], np.full_like(direct.gamma, np.nan)):
+        with pytest.raises(ValueError, match="guess must be 96 finite circulations"):
+            lattice.solve(shapes[1].nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", guess=bad)
+
+
 def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations(monkeypatch):
     flat = mesh.rectangle(1.0, 5.0, 6, 16)
     bent = mesh.rectangle(1.0, 5.0, 6, 16, camber=lambda t, y: 0.2 * np.sin(np.pi * t))

@@ -3,7 +3,8 @@ preconditioned by the LU of an earlier one (Saad, *Iterative Methods for Sparse 
 Systems*, 2nd ed., Alg. 9.5).
 
 With M ~ A the iteration minimizes |b - A x| over x = x0 + M^-1 K_k, K_k the Krylov space of
-A M^-1 and the residual r0 of x0 = M^-1 b (one preconditioned Richardson step). Arnoldi by
+A M^-1 and the residual r0 of x0 = g + M^-1 (b - A g), one preconditioned Richardson step from
+a guess g (0 if none is given: x0 = M^-1 b). Arnoldi by
 classical Gram–Schmidt applied twice (orthogonal to working precision, and two matrix
 products per step instead of k vector operations), the least-squares problem by Givens
 rotations; the answer is accepted on its true residual, not the recurrence's estimate.
@@ -17,13 +18,15 @@ import numpy as np
 import scipy.linalg
 
 
-def gmres(matvec, precondition, b: np.ndarray, rtol: float, max_iterations: int):
+def gmres(matvec, precondition, b: np.ndarray, rtol: float, max_iterations: int, guess=None):
     """x with |b - A x| <= rtol |b|, A x = ``matvec(x)``, M^-1 v = ``precondition(v)``:
-    (x, iterations, converged). Not converged after ``max_iterations`` (no restart: a
-    preconditioner that needs more is of too different a matrix) returns the best x found."""
+    (x, iterations, converged). ``guess``: an estimate of x (e.g. the solution of a nearby
+    system), which saves the iterations its accuracy is worth. Not converged after
+    ``max_iterations`` (no restart: a preconditioner that needs more is of too different a
+    matrix) returns the best x found."""
     b = np.asarray(b, dtype=float)
     target = rtol * np.linalg.norm(b)
-    x0 = precondition(b)
+    x0 = precondition(b) if guess is None else guess + precondition(b - matvec(guess))
     r = b - matvec(x0)
     beta = np.linalg.norm(r)
     if beta <= target:

@@ -94,7 +94,9 @@ when GMRES needs more than ``krylov_max_iterations`` iterations, the assembled s
 factorized in single precision and solved by GMRES on that LU (in double precision where
 that fails too, or where ``prepare_reuse`` asks for reuse solves). Such a factorization only
 preconditions (:attr:`Factorization.double` is False): a "reuse" solve given one factorizes
-instead. A relaxed wake is relaxed at every
+instead. GMRES starts from ``guess`` where one is given (circulations near the answer, e.g.
+the last solve's scaled to this speed), so that it needs only the iterations that reduce
+the guess's error to the tolerance. A relaxed wake is relaxed at every
 factorizing solve, so a krylov solve of a relaxed lattice factorizes, in double precision.
 """
 
@@ -576,6 +578,14 @@ class VortexLattice:
         """The right-hand side of Eq. 10a in ring order q."""
         return -normals[self._ring_order()] @ v_inf
 
+    def _rings(self, gamma: np.ndarray) -> np.ndarray:
+        """Ring strengths in ring order from horseshoe circulations gamma (Np,) in panel
+        order: the inverse of :meth:`_horseshoes`."""
+        gamma = np.asarray(gamma, dtype=float)
+        if gamma.shape != (self.n_panels,) or not np.all(np.isfinite(gamma)):
+            raise ValueError(f"guess must be {self.n_panels} finite circulations, got shape {gamma.shape}")
+        return np.cumsum(gamma.reshape(self.ns, self.nc).T, axis=0).ravel()
+
     def _horseshoes(self, rings: np.ndarray) -> np.ndarray:
         """Horseshoe circulations gamma (Np,) in panel order from the ring strengths."""
         gamma = rings.reshape(self.nc, self.ns).copy()
@@ -635,7 +645,8 @@ class VortexLattice:
     def solve(self, positions, V_inf: float, alpha: float, rho: float = 1.225,
               S_ref: float | None = None, c_ref: float | None = None, moment_point=None,
               factorization: Factorization | None = None, method: str = "direct",
-              prepare_reuse: bool = False, krylov_max_iterations: int = 30) -> VortexLatticeResult:
+              prepare_reuse: bool = False, krylov_max_iterations: int = 30,
+              guess: np.ndarray | None = None) -> VortexLatticeResult:
         """Circulations (Eq. 10a), panel forces and pressures (Eq. 10b) and coefficients.
 
         S_ref, c_ref and moment_point default to :meth:`reference` of these positions; pass
@@ -652,7 +663,9 @@ class VortexLattice:
         solves then take the velocity of Eq. 10b from it instead of evaluating Biot–Savart
         again: an error of the same (first) order in the change of geometry, a few times
         larger than Biot–Savart's at the new geometry. The result carries the factorization
-        used or made.
+        used or made. ``guess``: horseshoe circulations near this solve's (an earlier solve's
+        gamma, scaled by the ratio of the speeds), from which a krylov solve's GMRES starts:
+        it then needs only the iterations that reduce the guess's error to the tolerance.
 
         A relaxed lattice (``wake="relaxed"``, ``wake_sweeps`` > 0) relaxes its wake in every
         solve that factorizes (module docstring, "Force-free wake"; c_ref sets the wake's
@@ -679,16 +692,17 @@ class VortexLattice:
         if method == "krylov":
             a = self._ring_influence(geo)
             converged = False
+            start = None if guess is None else self._rings(guess)
             if factorization is not None:
                 rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                            KRYLOV_RTOL, int(krylov_max_iterations))
+                                                            KRYLOV_RTOL, int(krylov_max_iterations), start)
             if not converged and not prepare_reuse:
                 # none yet, or too far from the preconditioner's geometry: factorize here, in
                 # single precision (at 6000 panels 2.6 times faster than double, the LU half
                 # the size), and solve by GMRES on that LU
                 factorization = self._factorize(geo, False, matrix=a, single=True)
                 rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                      KRYLOV_RTOL, SINGLE_LU_ITERATIONS)
+                                                      KRYLOV_RTOL, SINGLE_LU_ITERATIONS, start)
                 iterations, method = iterations + more, "direct"
             if not converged:     # in double where even that fails, or reuse solves are to be
                 # prepared (they need a double LU); a is overwritten by its LU here, and an
