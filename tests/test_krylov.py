@@ -62,3 +62,13 @@ def test_a_guess_saves_the_iterations_its_accuracy_is_worth():
     assert cold > counts[0] > counts[1]
     _, n, converged = gmres(a.__matmul__, precondition, b, 1e-13, 60, guess=exact)
     assert converged and n == 0
+
+
+def test_a_guess_worse_than_zero_is_not_taken():
+    a, b = system(seed=7)
+    m = a + 0.05 * np.random.default_rng(8).normal(size=a.shape) * np.abs(a).max()
+    lu = scipy.linalg.lu_factor(m)
+    precondition = lambda v: scipy.linalg.lu_solve(lu, v)   # noqa: E731
+    cold = gmres(a.__matmul__, precondition, b, 1e-13, 60)
+    wrong = gmres(a.__matmul__, precondition, b, 1e-13, 60, guess=-10 * np.linalg.solve(a, b))
+    assert wrong[1] == cold[1] and np.array_equal(wrong[0], cold[0])
