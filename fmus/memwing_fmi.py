@@ -410,6 +410,13 @@ class BufferedSlave(Fmi2Slave):
         # hosts treat the message as a printf format: escape any '%'
         super().log(str(msg).replace("%", "%%"), status, category)
 
+    def check_outputs(self):
+        """ValueError naming the outputs that are not finite (a step that made them fails)."""
+        if not np.isfinite(self._buf[self._outputs]).all():
+            bad = [self.vars[vr].name for vr, i in enumerate(self._real_of_vr)
+                   if i >= 0 and self._outputs[i] and not np.isfinite(self._buf[i])]
+            raise ValueError(f"non-finite output(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}")
+
     def fail(self, reason: str):
         self.failure = reason
         self.log(f"{self.modelName} '{self.instance_name}': {reason}", Fmi2Status.error)
@@ -427,10 +434,7 @@ class BufferedSlave(Fmi2Slave):
             if self.model is None:
                 self.initialize_model()
             self.step(current_time, step_size)
-            if not np.isfinite(self._buf[self._outputs]).all():
-                bad = [self.vars[vr].name for vr, i in enumerate(self._real_of_vr)
-                       if i >= 0 and self._outputs[i] and not np.isfinite(self._buf[i])]
-                raise ValueError(f"non-finite output(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}")
+            self.check_outputs()
         except Exception as exc:
             self._buf = before     # outputs (V_used too) as they were before the step
             self.log(f"{self.modelName} '{self.instance_name}': step at t = {current_time:g} "

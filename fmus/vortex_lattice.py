@@ -14,14 +14,12 @@ edge), which is part of the FMU state with the LU.
 The exact solves (``refactor_interval`` = 1) of a fixed wake solve the system at the current
 shape by GMRES preconditioned by the last LU, factorizing (in single precision, then GMRES on
 that LU) only for the first solve and when GMRES needs more than ``krylov_max_iterations``
-(0: factorize at every exact solve, in double), GMRES starting from the last solve's
-circulations scaled to the speed; ``krylov_iterations`` and ``factorizations``
+(0: factorize at every exact solve, in double), GMRES starting one preconditioned step from
+the last solve's circulations scaled to the speed; ``krylov_iterations`` and ``factorizations``
 report what each solve did.
 """
 
 import warnings
-
-import numpy as np
 
 from memwing_fmi import AeroSlave, Fmi2Causality, Fmi2Variability
 from pythonfmu.enums import Fmi2Status
@@ -50,9 +48,6 @@ class VortexLattice(AeroSlave):
         self.add_real("CM_le", None, 0.0, "1",
                       "pitching moment about the root leading edge, nose-up positive", **out)
         self.refactor_interval = 1
-        self.solves_on_factorization = 0
-        self.factorization = None
-        self.unit_gamma = None    # gamma / V_inf of the last solve: where the next GMRES starts
         self.krylov_max_iterations = 30
         self.add_integer("krylov_max_iterations",
                          "exact solves: GMRES iterations preconditioned by the last LU before the "
@@ -60,7 +55,8 @@ class VortexLattice(AeroSlave):
                          causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.krylov_iterations = self.factorizations = 0
         self.add_integer("krylov_iterations", "GMRES iterations of the last solve, on the last LU and on "
-                         "its own (0: a direct or reuse solve)", causality=Fmi2Causality.output)
+                         "its own (0: a direct or reuse solve, or a GMRES start already within the "
+                         "tolerance)", causality=Fmi2Causality.output)
         self.add_integer("factorizations", "LU factorizations of the influence matrix so far",
                          causality=Fmi2Causality.output)
         self.add_integer("refactor_interval",
@@ -101,6 +97,9 @@ class VortexLattice(AeroSlave):
         if self.wake_sweeps < 0:
             raise ValueError(f"wake_sweeps must be >= 0, got {self.wake_sweeps}")
         compiled = self.compiled_option(compiled_kernels, "biot_savart_compiled")
+        # a new lattice: no LU yet, and no last solve's gamma / V_used to start GMRES from
+        self.factorization = self.gamma_per_speed = None
+        self.solves_on_factorization = 0
         if self.wake_sweeps == 0:   # exactly the lattice of earlier builds
             self.model = Lattice(self.nc, self.ns, compiled=compiled)
         else:
@@ -137,27 +136,28 @@ class VortexLattice(AeroSlave):
                                       moment_point=self.moment_point, factorization=self.factorization,
                                       method="reuse" if reuse else exact, prepare_reuse=prepare,
                                       krylov_max_iterations=max(1, self.krylov_max_iterations),
-                                      guess=None if self.unit_gamma is None else V * self.unit_gamma)
+                                      guess=None if self.gamma_per_speed is None else V * self.gamma_per_speed)
         for w in caught:   # a wake that did not converge goes to the FMU log; others as before
             if issubclass(w.category, WakeNotConverged):
                 self.log(f"{self.modelName} '{self.instance_name}' at t = {current_time:g}: {w.message}",
                          Fmi2Status.warning)
             else:
                 warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-        self.factorization = result.factorization
-        self.unit_gamma = result.gamma / V
-        self.solves_on_factorization = 1 if result.factorized else self.solves_on_factorization + 1
-        self.factorizations += int(result.factorized)
-        self.krylov_iterations = result.krylov_iterations
         self.put("dp", result.dp)
         for name in ("CL", "CDi", "CM_le"):
             self.put(name, getattr(result, name))
         self.put("wake_residual", result.wake_residual or 0.0)
+        self.check_outputs()    # a failed step leaves what the next solve starts from unchanged
+        self.factorization = result.factorization
+        self.gamma_per_speed = result.gamma / V
+        self.solves_on_factorization = 1 if result.factorized else self.solves_on_factorization + 1
+        self.factorizations += int(result.factorized)
+        self.krylov_iterations = result.krylov_iterations
 
     def model_state(self):
-        # the factorization is a value (never changed in place): shared, not copied
+        # the factorization and gamma are values (never changed in place): shared, not copied
         return {"factorization": None if self.factorization is None else self.factorization.to_dict(),
-                "solves": self.solves_on_factorization, "unit_gamma": self.unit_gamma}
+                "solves": self.solves_on_factorization, "gamma_per_speed": self.gamma_per_speed}
 
     def restore_model(self, state):
         from memwing.vortex_lattice import Factorization
@@ -165,5 +165,4 @@ class VortexLattice(AeroSlave):
         f = state.get("factorization")
         self.factorization = None if f is None else Factorization.from_dict(f)
         self.solves_on_factorization = int(state["solves"])
-        gamma = state.get("unit_gamma")
-        self.unit_gamma = None if gamma is None else np.asarray(gamma, dtype=float)
+        self.gamma_per_speed = state.get("gamma_per_speed")

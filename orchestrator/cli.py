@@ -436,7 +436,7 @@ def main(argv=None) -> int:
     krylov = data.get("krylov_iterations")
     if krylov:
         levels = " (every level of the sequence)" if data.get("levels") else ""
-        print(f"lattice: {len(krylov)} solves by GMRES on an earlier LU or their own{levels}, "
+        print(f"lattice: {len(krylov)} solves took GMRES iterations on an earlier LU or their own{levels}, "
               f"{sum(krylov)} iterations ({min(krylov)}-{max(krylov)} each)")
     for note in data.get("notes") or ():
         print(f"note: {note}")

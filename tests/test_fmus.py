@@ -204,7 +204,7 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     case = cases.get("sail", nc=nc, ns=ns)
     lattice = library_lattice(case)
     shapes = [case.mesh.nodes + np.outer(case.mesh.nodes[:, 0] * (1 - case.mesh.nodes[:, 0]), [0, 0, a])
-              for a in (0.0, 0.05, 0.1)]
+              for a in (0.0, 0.05, 0.0505)]
     exact = [lattice.solve(x, case.V_final, alpha=case.alpha, rho=case.rho).dp for x in shapes]
 
     def solve(fmu, x, t):
@@ -223,13 +223,27 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     A.set_state(state)
     again = solve(A, shapes[2], 5.0)
     assert again[1:] == runs[2][1:] and np.array_equal(again[0], runs[2][0])
+    # GMRES starts from the last solve's circulations: the library's solves with those as
+    # guesses take the FMU's counts, and fewer than a start from nothing
+    krylov = dict(alpha=case.alpha, rho=case.rho, method="krylov")
+    first = lattice.solve(shapes[0], case.V_final, **krylov)
+    second = lattice.solve(shapes[1], case.V_final, factorization=first.factorization, guess=first.gamma, **krylov)
+    third = lattice.solve(shapes[2], case.V_final, factorization=first.factorization, guess=second.gamma, **krylov)
+    cold = lattice.solve(shapes[2], case.V_final, factorization=first.factorization, **krylov)
+    assert [r.krylov_iterations for r in (first, second, third)] == [r[1] for r in runs]
+    assert third.krylov_iterations < cold.krylov_iterations
+    # scaled to the speed: on a ramp the same shape needs no iteration after the first solve
+    C = instances(built["sail"]["VortexLattice"]).initialize(parameters={"ramp_time": 3.0})
+    ramped = [solve(C, shapes[1], float(k)) for k in range(3)]
+    assert ramped[0][1] > 0 and [r[1] for r in ramped[1:]] == [0, 0]
+    np.testing.assert_allclose(ramped[2][0], exact[1], rtol=0, atol=1e-11 * np.abs(exact[1]).max())
     B = instances(built["sail"]["VortexLattice"]).initialize()
     B.set_integer("krylov_max_iterations", 0)
     direct = [solve(B, x, float(k)) for k, x in enumerate(shapes)]
     assert [r[1:] for r in direct] == [(0, 1), (0, 2), (0, 3)]
     for (dp, _, _), ref in zip(direct, exact):
         np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
-    assert not errors(A) and not errors(B)
+    assert not errors(A) and not errors(B) and not errors(C)
 
 
 # ------------------------------------------------------------------ FMU state

@@ -3,12 +3,12 @@ preconditioned by the LU of an earlier one (Saad, *Iterative Methods for Sparse 
 Systems*, 2nd ed., Alg. 9.5).
 
 With M ~ A the iteration minimizes |b - A x| over x = x0 + M^-1 K_k, K_k the Krylov space of
-A M^-1 and the residual r0 of x0 = g + M^-1 (b - A g), one preconditioned Richardson step from
-a guess g (0 if none is given, or if g's residual is no smaller than 0's: x0 = M^-1 b).
-Arnoldi by
-classical Gram–Schmidt applied twice (orthogonal to working precision, and two matrix
-products per step instead of k vector operations), the least-squares problem by Givens
-rotations; the answer is accepted on its true residual, not the recurrence's estimate.
+A M^-1 and the residual r0 of x0 = g + M^-1 (b - A g), one preconditioned Richardson step
+from a guess g (0 if none is given, or if g's residual is no smaller than 0's: x0 = M^-1 b).
+Arnoldi by classical Gram–Schmidt applied twice (orthogonal to working precision, and two
+matrix products per step instead of k vector operations), the least-squares problem by
+Givens rotations; the answer is accepted on its true residual, not the recurrence's
+estimate.
 """
 
 from __future__ import annotations
@@ -27,12 +27,10 @@ def gmres(matvec, precondition, b: np.ndarray, rtol: float, max_iterations: int,
     matrix) returns the best x found."""
     b = np.asarray(b, dtype=float)
     target = rtol * np.linalg.norm(b)
-    x0 = None
-    if guess is not None:
-        r = b - matvec(guess)
-        if np.linalg.norm(r) < np.linalg.norm(b):     # else no better a start than 0
-            x0 = guess + precondition(r)
-    if x0 is None:
+    r_guess = None if guess is None else b - matvec(guess)
+    if r_guess is not None and np.linalg.norm(r_guess) < np.linalg.norm(b):
+        x0 = guess + precondition(r_guess)
+    else:                  # no guess, or none better than 0
         x0 = precondition(b)
     r = b - matvec(x0)
     beta = np.linalg.norm(r)

@@ -94,9 +94,10 @@ when GMRES needs more than ``krylov_max_iterations`` iterations, the assembled s
 factorized in single precision and solved by GMRES on that LU (in double precision where
 that fails too, or where ``prepare_reuse`` asks for reuse solves). Such a factorization only
 preconditions (:attr:`Factorization.double` is False): a "reuse" solve given one factorizes
-instead. GMRES starts from ``guess`` where one is given (circulations near the answer, e.g.
-the last solve's scaled to this speed), so that it needs only the iterations that reduce
-the guess's error to the tolerance. A relaxed wake is relaxed at every
+instead. Given a ``guess`` (circulations near the answer, e.g. the last solve's scaled to
+this speed), GMRES starts one preconditioned step from it, where its residual is below the
+zero start's, and needs only the iterations that reduce that residual to the tolerance. A
+relaxed wake is relaxed at every
 factorizing solve, so a krylov solve of a relaxed lattice factorizes, in double precision.
 """
 
@@ -581,9 +582,6 @@ class VortexLattice:
     def _rings(self, gamma: np.ndarray) -> np.ndarray:
         """Ring strengths in ring order from horseshoe circulations gamma (Np,) in panel
         order: the inverse of :meth:`_horseshoes`."""
-        gamma = np.asarray(gamma, dtype=float)
-        if gamma.shape != (self.n_panels,) or not np.all(np.isfinite(gamma)):
-            raise ValueError(f"guess must be {self.n_panels} finite circulations, got shape {gamma.shape}")
         return np.cumsum(gamma.reshape(self.ns, self.nc).T, axis=0).ravel()
 
     def _horseshoes(self, rings: np.ndarray) -> np.ndarray:
@@ -664,8 +662,10 @@ class VortexLattice:
         again: an error of the same (first) order in the change of geometry, a few times
         larger than Biot–Savart's at the new geometry. The result carries the factorization
         used or made. ``guess``: horseshoe circulations near this solve's (an earlier solve's
-        gamma, scaled by the ratio of the speeds), from which a krylov solve's GMRES starts:
-        it then needs only the iterations that reduce the guess's error to the tolerance.
+        gamma, scaled by the ratio of the speeds); a krylov solve's GMRES starts one
+        preconditioned step from it (where its residual is below the zero start's) and then
+        needs only the iterations that reduce that residual to the tolerance; the other
+        methods do not use it.
 
         A relaxed lattice (``wake="relaxed"``, ``wake_sweeps`` > 0) relaxes its wake in every
         solve that factorizes (module docstring, "Force-free wake"; c_ref sets the wake's
@@ -677,6 +677,12 @@ class VortexLattice:
             raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
         if int(krylov_max_iterations) != krylov_max_iterations or krylov_max_iterations < 1:
             raise ValueError(f"krylov_max_iterations must be a positive integer, got {krylov_max_iterations!r}")
+        if guess is not None:
+            guess = np.asarray(guess, dtype=float)
+            if guess.shape != (self.n_panels,):
+                raise ValueError(f"guess must hold {self.n_panels} circulations, got shape {guess.shape}")
+            if not np.all(np.isfinite(guess)):
+                raise ValueError(f"guess has {np.count_nonzero(~np.isfinite(guess))} non-finite circulations")
         if method == "reuse" and (factorization is None or not factorization.double) \
                 or method == "krylov" and self.relaxed:   # (a single-precision LU only preconditions)
             method = "direct"
@@ -701,8 +707,8 @@ class VortexLattice:
                 # single precision (at 6000 panels 2.6 times faster than double, the LU half
                 # the size), and solve by GMRES on that LU
                 factorization = self._factorize(geo, False, matrix=a, single=True)
-                rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                      KRYLOV_RTOL, SINGLE_LU_ITERATIONS, start)
+                rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs, KRYLOV_RTOL,
+                                                      SINGLE_LU_ITERATIONS, start if rings is None else rings)
                 iterations, method = iterations + more, "direct"
             if not converged:     # in double where even that fails, or reuse solves are to be
                 # prepared (they need a double LU); a is overwritten by its LU here, and an
