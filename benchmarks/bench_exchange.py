@@ -67,13 +67,15 @@ def library_iterations(case, n_iter):
     m = case.membrane()
     lattice = VortexLattice(case.mesh.nc, case.mesh.ns)
     moment_point = lattice.reference(lattice.grid(case.mesh.nodes))["moment_point"]
-    factorization = None   # as the FMU: the first solve factorizes, the next ones go by GMRES on its LU
+    # as the FMU: the first solve factorizes, the next ones go by GMRES on its LU, each
+    # starting from the last solve's circulations (the speed is constant here)
+    factorization = r = None
     t0 = time.perf_counter()
     for k in range(n_iter):
         positions = m.positions
         r = lattice.solve(np.ascontiguousarray(positions), case.V_final, alpha=case.alpha, rho=case.rho,
                           S_ref=case.S_ref, c_ref=case.c_ref, moment_point=moment_point,
-                          factorization=factorization, method="krylov")
+                          factorization=factorization, method="krylov", guess=None if r is None else r.gamma)
         factorization = r.factorization
         m.newton_iteration(r.dp, prestrain=m.first_prestrain(r.dp, case.prestrain), relaxation=1.0)
         m.counts()

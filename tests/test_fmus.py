@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -194,24 +195,35 @@ def test_lattice_reuses_only_a_prepared_factorization(built, instances):
     assert not errors(A)
 
 
+def bent_sails():
+    """The sail case of the FMU tests and three shapes of it: flat, and bent by 0.05 and
+    0.0505 (the last two close, as the shapes of successive implicit iterations are)."""
+    nc, ns = MESHES["sail"]
+    case = cases.get("sail", nc=nc, ns=ns)
+    x = case.mesh.nodes
+    return case, [x + np.outer(x[:, 0] * (1 - x[:, 0]), [0, 0, a]) for a in (0.0, 0.05, 0.0505)]
+
+
+def lattice_step(fmu, x, t):
+    """One step of a lattice FMU at node positions x: (dp, krylov_iterations, factorizations)."""
+    for c, axis in enumerate("xyz"):
+        fmu.set(axis, x[:, c])
+    fmu.step(t, 1.0)
+    return fmu.get("dp"), fmu.get_integer("krylov_iterations"), fmu.get_integer("factorizations")
+
+
 def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     """With refactor_interval 1 the first solve factorizes in single precision and solves by
     GMRES on that LU, and the later ones are GMRES solves preconditioned by it: the direct
     solve's dp, no new factorization; krylov_max_iterations 0 factorizes every solve (in
     double, directly); a state restores the factorization, the counters and the circulations
-    the next GMRES starts from (the same solve again, bit for bit)."""
-    nc, ns = MESHES["sail"]
-    case = cases.get("sail", nc=nc, ns=ns)
+    the next GMRES starts from (the same solve again, bit for bit); the FMU's GMRES counts are
+    the library's with the last circulations as guesses, fewer than without, and on a speed
+    ramp the same shape takes none after the first solve."""
+    case, shapes = bent_sails()
     lattice = library_lattice(case)
-    shapes = [case.mesh.nodes + np.outer(case.mesh.nodes[:, 0] * (1 - case.mesh.nodes[:, 0]), [0, 0, a])
-              for a in (0.0, 0.05, 0.0505)]
     exact = [lattice.solve(x, case.V_final, alpha=case.alpha, rho=case.rho).dp for x in shapes]
-
-    def solve(fmu, x, t):
-        for c, axis in enumerate("xyz"):
-            fmu.set(axis, x[:, c])
-        fmu.step(t, 1.0)
-        return fmu.get("dp"), fmu.get_integer("krylov_iterations"), fmu.get_integer("factorizations")
+    solve = lattice_step
 
     A = instances(built["sail"]["VortexLattice"]).initialize()
     runs = [solve(A, shapes[0], 0.0), solve(A, shapes[1], 1.0)]
@@ -227,8 +239,9 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     # guesses take the FMU's counts, and fewer than a start from nothing
     krylov = dict(alpha=case.alpha, rho=case.rho, method="krylov")
     first = lattice.solve(shapes[0], case.V_final, **krylov)
-    second = lattice.solve(shapes[1], case.V_final, factorization=first.factorization, guess=first.gamma, **krylov)
-    third = lattice.solve(shapes[2], case.V_final, factorization=first.factorization, guess=second.gamma, **krylov)
+    V = case.V_final
+    second = lattice.solve(shapes[1], V, factorization=first.factorization, guess=V * (first.gamma / V), **krylov)
+    third = lattice.solve(shapes[2], V, factorization=first.factorization, guess=V * (second.gamma / V), **krylov)
     cold = lattice.solve(shapes[2], case.V_final, factorization=first.factorization, **krylov)
     assert [r.krylov_iterations for r in (first, second, third)] == [r[1] for r in runs]
     assert third.krylov_iterations < cold.krylov_iterations
@@ -244,6 +257,46 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     for (dp, _, _), ref in zip(direct, exact):
         np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
     assert not errors(A) and not errors(B) and not errors(C)
+
+
+def test_lattice_start_survives_a_discarded_step_and_a_restore_before_initialization(built, instances,
+                                                                                    monkeypatch):
+    """A step discarded for non-finite pressures leaves the LU, the counters and the
+    circulations the next GMRES starts from as they were, and a state taken before
+    initialization restores a lattice that starts from nothing: the next solves' GMRES and
+    factorization counts are those of an instance without the detour."""
+    from memwing import vortex_lattice
+
+    case, shapes = bent_sails()
+    path = built["sail"]["VortexLattice"]
+    fresh = instances(path).initialize()
+    reference = [lattice_step(fresh, x, float(k))[1:] for k, x in enumerate(shapes)]
+    A = instances(path).initialize()
+    first = lattice_step(A, shapes[0], 0.0)
+    solve = vortex_lattice.VortexLattice.solve
+
+    def nan_pressures(self, *args, **kwargs):
+        result = solve(self, *args, **kwargs)
+        return dataclasses.replace(result, dp=np.full_like(result.dp, np.nan))
+
+    monkeypatch.setattr(vortex_lattice.VortexLattice, "solve", nan_pressures)
+    A.set_integer("krylov_max_iterations", 0)       # a solve that factorizes, then is discarded
+    with pytest.raises(FMUStepError, match="discard"):
+        lattice_step(A, shapes[2], 1.0)
+    assert any("non-finite output(s) ['dp[1]'" in text for text in errors(A))
+    monkeypatch.undo()
+    A.set_integer("krylov_max_iterations", 30)
+    assert (A.get_integer("krylov_iterations"), A.get_integer("factorizations")) == first[1:] == reference[0]
+    assert [lattice_step(A, x, float(k))[1:] for k, x in enumerate(shapes[1:], 1)] == reference[1:]
+    B = instances(path)
+    B.fmu.setupExperiment(startTime=0.0)
+    B.fmu.enterInitializationMode()
+    before = B.get_state()
+    B.fmu.exitInitializationMode()
+    assert [lattice_step(B, x, float(k))[1:] for k, x in enumerate(shapes)] == reference
+    B.set_state(before)
+    assert [lattice_step(B, x, float(k))[1:] for k, x in enumerate(shapes, 3)] == reference
+    assert not errors(fresh) and not errors(B)
 
 
 # ------------------------------------------------------------------ FMU state

@@ -553,7 +553,7 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations(monkeypatc
     lattice = VortexLattice(6, 16)
     flat_lu = lattice.factorize(flat.nodes, ALPHA)
     result = lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_max_iterations=1)
-    # one iteration on the flat LU, then 2-3 on the bent geometry's own LU in single precision
+    # one iteration on the flat LU, then 1-4 on the bent geometry's own LU in single precision
     assert result.factorized and 2 <= result.krylov_iterations <= 5 and result.factorization is not flat_lu
     assert result.factorization.lu.dtype == np.float32 and not result.factorization.double
     direct = lattice.solve(bent.nodes, 10.0, ALPHA)

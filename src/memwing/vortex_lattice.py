@@ -95,10 +95,11 @@ factorized in single precision and solved by GMRES on that LU (in double precisi
 that fails too, or where ``prepare_reuse`` asks for reuse solves). Such a factorization only
 preconditions (:attr:`Factorization.double` is False): a "reuse" solve given one factorizes
 instead. Given a ``guess`` (circulations near the answer, e.g. the last solve's scaled to
-this speed), GMRES starts one preconditioned step from it, where its residual is below the
-zero start's, and needs only the iterations that reduce that residual to the tolerance. A
-relaxed wake is relaxed at every
-factorizing solve, so a krylov solve of a relaxed lattice factorizes, in double precision.
+this speed) whose residual is below that of 0 (|b|), GMRES starts one preconditioned step
+from it and needs only the iterations that reduce the residual left there to the tolerance;
+GMRES on a solve's own LU starts from the first GMRES's best answer. A relaxed wake is
+relaxed at every factorizing solve, so a krylov solve of a relaxed lattice factorizes, in
+double precision.
 """
 
 from __future__ import annotations
@@ -125,7 +126,8 @@ METHODS = ("direct", "reuse", "krylov")
 # LU solve is of order 1e-15 |A| |x|, so the two agree to about cond(A) 1e-13
 KRYLOV_RTOL = 1e-13
 # GMRES iterations on a single-precision LU of the same system before it is factorized in
-# double instead: each gains about the seven digits of single precision (2-3 are needed)
+# double instead: each gains about the seven digits of single precision (0-3 are needed,
+# from a good start to none)
 SINGLE_LU_ITERATIONS = 10
 
 
@@ -662,10 +664,10 @@ class VortexLattice:
         again: an error of the same (first) order in the change of geometry, a few times
         larger than Biot–Savart's at the new geometry. The result carries the factorization
         used or made. ``guess``: horseshoe circulations near this solve's (an earlier solve's
-        gamma, scaled by the ratio of the speeds); a krylov solve's GMRES starts one
-        preconditioned step from it (where its residual is below the zero start's) and then
-        needs only the iterations that reduce that residual to the tolerance; the other
-        methods do not use it.
+        gamma, scaled by the ratio of the speeds); where its residual is below that of 0 (|b|)
+        a krylov solve's GMRES starts one preconditioned step from it and then needs only the
+        iterations that reduce the residual left there to the tolerance (GMRES on the solve's
+        own LU starts from the first GMRES's best answer); the other methods do not use it.
 
         A relaxed lattice (``wake="relaxed"``, ``wake_sweeps`` > 0) relaxes its wake in every
         solve that factorizes (module docstring, "Force-free wake"; c_ref sets the wake's
