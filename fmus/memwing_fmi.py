@@ -35,6 +35,7 @@ from pythonfmu.enums import Fmi2Status
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 CASE_FILE = "memwing_case.json"
+COMPILED_OPTIONS = {-1: None, 0: False, 1: True}   # compiled_kernels -> the library's compiled=
 LIB_DIR = "memwing_lib"
 
 
@@ -277,13 +278,13 @@ class BufferedSlave(Fmi2Slave):
         from memwing.compiled import unavailable
 
         code = self.compiled_kernels
-        if code not in (-1, 0, 1):
+        if code not in COMPILED_OPTIONS:
             raise ValueError(f"compiled_kernels must be -1, 0 or 1, got {code}")
         if code == 1 and kernels() is None:
             self.log(f"{self.modelName} '{self.instance_name}': compiled kernels unavailable "
                      f"({unavailable(name)}); NumPy's are used", Fmi2Status.warning)
             return False
-        return {-1: None, 0: False, 1: True}[code]
+        return COMPILED_OPTIONS[code]
 
     def value(self, name):
         """Current value of a registered Real: a float, or a copy of the array."""
@@ -435,6 +436,7 @@ class BufferedSlave(Fmi2Slave):
                 self.initialize_model()
             self.step(current_time, step_size)
             self.check_outputs()
+            self.commit()
         except Exception as exc:
             self._buf = before     # outputs (V_used too) as they were before the step
             self.log(f"{self.modelName} '{self.instance_name}': step at t = {current_time:g} "
@@ -446,6 +448,10 @@ class BufferedSlave(Fmi2Slave):
 
     def initialize_model(self):  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def commit(self):
+        """Keep what the step just made for the next steps; :meth:`do_step` calls it only once
+        the outputs are checked finite, so a discarded step changes none of it."""
 
     def step(self, current_time: float, step_size: float):  # pragma: no cover - abstract
         raise NotImplementedError

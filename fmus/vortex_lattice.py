@@ -100,13 +100,11 @@ class VortexLattice(AeroSlave):
         # a new lattice: no LU yet, and no last solve's gamma / V_used to start GMRES from
         self.factorization = self.gamma_per_speed = None
         self.solves_on_factorization = 0
-        if self.wake_sweeps == 0:   # exactly the lattice of earlier builds
-            self.model = Lattice(self.nc, self.ns, compiled=compiled)
-        else:
-            self.model = Lattice(self.nc, self.ns, compiled=compiled, wake="relaxed", wake_sweeps=self.wake_sweeps,
-                                 wake_panels=self.wake_panels, wake_length=self.value("wake_length"),
-                                 wake_tolerance=self.value("wake_tolerance"),
-                                 wake_core=self.value("wake_core"))
+        wake = {} if self.wake_sweeps == 0 else dict(   # none: exactly the lattice of earlier builds
+            wake="relaxed", wake_sweeps=self.wake_sweeps, wake_panels=self.wake_panels,
+            wake_length=self.value("wake_length"), wake_tolerance=self.value("wake_tolerance"),
+            wake_core=self.value("wake_core"))
+        self.model = Lattice(self.nc, self.ns, compiled=compiled, **wake)
         # moments about the case's point (default the undeformed root leading edge),
         # whatever the deformation
         self.moment_point = (self.model.reference(self.model.grid(case.mesh.nodes))["moment_point"]
@@ -127,16 +125,18 @@ class VortexLattice(AeroSlave):
         exact = "krylov" if self.refactor_interval == 1 and self.krylov_max_iterations > 0 else "direct"
         # reuse with a relaxed wake: the stored LU's wake (moved with the trailing edge) is
         # reused with it, so the approximation stays of first order in the change of shape
+        method = "reuse" if reuse else exact
         V = self.speed(current_time, step_size)
+        start = method == "krylov" and self.gamma_per_speed is not None   # (only GMRES uses it)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", WakeNotConverged)
             result = self.model.solve(self.positions(), V,
                                       alpha=self.value("alpha"), rho=self.value("rho"),
                                       S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
                                       moment_point=self.moment_point, factorization=self.factorization,
-                                      method="reuse" if reuse else exact, prepare_reuse=prepare,
+                                      method=method, prepare_reuse=prepare,
                                       krylov_max_iterations=max(1, self.krylov_max_iterations),
-                                      guess=None if self.gamma_per_speed is None else V * self.gamma_per_speed)
+                                      guess=V * self.gamma_per_speed if start else None)
         for w in caught:   # a wake that did not converge goes to the FMU log; others as before
             if issubclass(w.category, WakeNotConverged):
                 self.log(f"{self.modelName} '{self.instance_name}' at t = {current_time:g}: {w.message}",
@@ -147,7 +147,11 @@ class VortexLattice(AeroSlave):
         for name in ("CL", "CDi", "CM_le"):
             self.put(name, getattr(result, name))
         self.put("wake_residual", result.wake_residual or 0.0)
-        self.check_outputs()    # a failed step leaves what the next solve starts from unchanged
+        self._solved = result, V
+
+    def commit(self):
+        # the LU, the counters and the start of the next GMRES, once the outputs are finite
+        result, V = self._solved
         self.factorization = result.factorization
         self.gamma_per_speed = result.gamma / V
         self.solves_on_factorization = 1 if result.factorized else self.solves_on_factorization + 1

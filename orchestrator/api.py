@@ -289,11 +289,11 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
     # 1.2-1.3 s against 1.4-1.8 s in NumPy.
     kernels = {"compiled_kernels": 1} if case.mesh.n_panels >= COMPILED_FROM else {}
     level_options = replace(options, structure={**kernels, **options.structure})
+    level_aero = {**kernels, **(aero_parameters or {})} if case.aero == "VortexLattice" \
+        else aero_parameters      # (a compiled_kernels of the caller's own is kept)
     try:
         for coarse in sequence:
             level_case = resolve_case(case_or_file, coarse, overrides)[0]
-            level_aero = {**kernels, **(aero_parameters or {})} if level_case.aero == "VortexLattice" \
-                else aero_parameters      # (a compiled_kernels of the caller's own is kept)
             level = run_case(level_case, level_options, None, fmu_dir, progress, level_aero, start=start)
             if not level.converged:
                 raise CouplingError(f"mesh sequencing: the {coarse[0]}x{coarse[1]} level did not converge",

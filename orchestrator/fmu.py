@@ -157,7 +157,7 @@ class LoadedFMU:
         self.unzip_dir = extract(str(path), unzipdir=unzip_dir)
         _UNZIPPED.append(self.unzip_dir)   # removed at exit, whatever happens to the instance
         try:
-            self._instantiate(np, instance_name)
+            self._instantiate(instance_name)
         except Exception as exc:
             shutil.rmtree(self.unzip_dir, ignore_errors=True)
             raise FMULoadError(f"cannot instantiate the FMU {path}: {type(exc).__name__}: {exc}") from exc
@@ -170,21 +170,21 @@ class LoadedFMU:
 
         return read_model_description(str(self.path), validate=False)
 
-    def _instantiate(self, np, instance_name):
+    def _instantiate(self, instance_name):
         from fmpy.fmi2 import FMU2Slave
 
         interface = self.interface
         self.model_name = interface.model_name
         self.messages: list[tuple[int, str]] = []
-        self.variables = {v.name: v for v in interface.variables}
-        self._refs: dict[str, object] = {}
-        arrays: dict[str, list] = {}
+        self.variables, arrays = {}, {}
         for v in interface.variables:
+            self.variables[v.name] = v
             m = _ELEMENT.fullmatch(v.name)
             if m:
                 arrays.setdefault(m.group(1), []).append((int(m.group(2)), v.valueReference))
-        for name, items in arrays.items():
-            self._refs[name] = np.array([vr for _, vr in sorted(items)], dtype=np.uint32)
+        np = self._np
+        self._refs: dict[str, object] = {name: np.array([vr for _, vr in sorted(items)], dtype=np.uint32)
+                                         for name, items in arrays.items()}
         name = instance_name or self.model_name
         while name in _LOG_TARGETS:       # the shared logger tells instances apart by name
             name += "_"

@@ -516,10 +516,10 @@ def run(structure, aero, V_final: float, settings: Settings | None = None, progr
             structure.set("relaxation", w if explicit else implicit_w)
 
     try:
+        phase(explicit=settings.ramp)
+        if settings.ramp:
+            start = exchange.checkpoint()   # holds the explicit-phase parameters too
         for ramp in range(settings.max_ramps + 1):
-            phase(explicit=settings.ramp)
-            if settings.ramp and ramp == 0:
-                start = exchange.checkpoint()   # holds the explicit-phase parameters too
             try:
                 if settings.ramp:
                     steps = loop.explicit(n_steps)

@@ -223,17 +223,16 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     case, shapes = bent_sails()
     lattice = library_lattice(case)
     exact = [lattice.solve(x, case.V_final, alpha=case.alpha, rho=case.rho).dp for x in shapes]
-    solve = lattice_step
 
     A = instances(built["sail"]["VortexLattice"]).initialize()
-    runs = [solve(A, shapes[0], 0.0), solve(A, shapes[1], 1.0)]
+    runs = [lattice_step(A, shapes[0], 0.0), lattice_step(A, shapes[1], 1.0)]
     state = A.get_state()      # with the LU, the last solve's circulations, where GMRES starts
-    runs.append(solve(A, shapes[2], 2.0))
+    runs.append(lattice_step(A, shapes[2], 2.0))
     assert [r[1:] for r in runs] == [(r[1], 1) for r in runs] and all(0 < r[1] <= 10 for r in runs)
     for (dp, _, _), ref in zip(runs, exact):
         np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
     A.set_state(state)
-    again = solve(A, shapes[2], 5.0)
+    again = lattice_step(A, shapes[2], 5.0)
     assert again[1:] == runs[2][1:] and np.array_equal(again[0], runs[2][0])
     # GMRES starts from the last solve's circulations: the library's solves with those as
     # guesses take the FMU's counts, and fewer than a start from nothing
@@ -247,12 +246,12 @@ def test_lattice_exact_solves_go_by_gmres_on_the_last_lu(built, instances):
     assert third.krylov_iterations < cold.krylov_iterations
     # scaled to the speed: on a ramp the same shape needs no iteration after the first solve
     C = instances(built["sail"]["VortexLattice"]).initialize(parameters={"ramp_time": 3.0})
-    ramped = [solve(C, shapes[1], float(k)) for k in range(3)]
+    ramped = [lattice_step(C, shapes[1], float(k)) for k in range(3)]
     assert ramped[0][1] > 0 and [r[1] for r in ramped[1:]] == [0, 0]
     np.testing.assert_allclose(ramped[2][0], exact[1], rtol=0, atol=1e-11 * np.abs(exact[1]).max())
     B = instances(built["sail"]["VortexLattice"]).initialize()
     B.set_integer("krylov_max_iterations", 0)
-    direct = [solve(B, x, float(k)) for k, x in enumerate(shapes)]
+    direct = [lattice_step(B, x, float(k)) for k, x in enumerate(shapes)]
     assert [r[1:] for r in direct] == [(0, 1), (0, 2), (0, 3)]
     for (dp, _, _), ref in zip(direct, exact):
         np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-11 * np.abs(ref).max())

@@ -26,9 +26,10 @@ def gmres(matvec, precondition, b: np.ndarray, rtol: float, max_iterations: int,
     ``max_iterations`` (no restart: a preconditioner that needs more is of too different a
     matrix) returns the best x found."""
     b = np.asarray(b, dtype=float)
-    target = rtol * np.linalg.norm(b)
+    b_norm = np.linalg.norm(b)
+    target = rtol * b_norm
     r_guess = None if guess is None else b - matvec(guess)
-    if r_guess is not None and np.linalg.norm(r_guess) < np.linalg.norm(b):
+    if r_guess is not None and np.linalg.norm(r_guess) < b_norm:
         x0 = guess + precondition(r_guess)
     else:                  # no guess, or none better than 0
         x0 = precondition(b)

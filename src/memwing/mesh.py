@@ -281,11 +281,12 @@ def transfer(source: Mesh, values: np.ndarray, target: Mesh) -> np.ndarray:
     triangulation = Delaunay(points)
     simplex = triangulation.find_simplex(p)
     inside = simplex >= 0
-    T = triangulation.transform[simplex[inside]]          # barycentric maps: (m, 3, 2)
+    within = simplex[inside]
+    T = triangulation.transform[within]          # barycentric maps: (m, 3, 2)
     b = np.einsum("mij,mj->mi", T[:, :2], p[inside] - T[:, 2])
     weights = np.column_stack([b, 1.0 - b.sum(axis=1)])
     out = np.empty((len(p), known.shape[1]))
-    out[inside] = np.einsum("mk,mkc->mc", weights, known[triangulation.simplices[simplex[inside]]])
+    out[inside] = np.einsum("mk,mkc->mc", weights, known[triangulation.simplices[within]])
     if not inside.all():
         out[~inside] = known[cKDTree(points).query(p[~inside])[1]]
     return out.reshape((len(p),) + values.shape[1:])

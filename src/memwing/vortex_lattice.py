@@ -713,8 +713,8 @@ class VortexLattice:
                                                       SINGLE_LU_ITERATIONS, start if rings is None else rings)
                 iterations, method = iterations + more, "direct"
             if not converged:     # in double where even that fails, or reuse solves are to be
-                # prepared (they need a double LU); a is overwritten by its LU here, and an
-                # earlier LU is let go first
+                # prepared (they need a double LU); a is overwritten by its LU here, and the
+                # single LU this call made is let go first
                 factorization = None
                 factorization, rings, method = self._factorize(geo, prepare_reuse, matrix=a), None, "direct"
             del a
