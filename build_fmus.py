@@ -32,6 +32,8 @@ from xml.etree import ElementTree
 from xml.sax.saxutils import quoteattr
 
 from fmus.memwing_fmi import CASE_FILE, LIB_DIR   # where the slaves look for them
+from memwing.cases import parse_override
+from memwing.options import argparse_type, parse_mesh
 
 ROOT = Path(__file__).resolve().parent
 FMU_SOURCES = ROOT / "fmus"
@@ -43,33 +45,6 @@ SLAVES = {
 AERO_MODELS = ("VortexLattice", "UniformPressure")
 SUPPORT_MODULE = "memwing_fmi.py"
 DEFAULT_OUT = ROOT / "fmu-build"   # ignored by git
-
-
-def parse_mesh(text: str) -> tuple[int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 1:
-        raise argparse.ArgumentTypeError(f"mesh must look like NCxNS with positive integers, got {text!r}")
-    return int(m.group(1)), int(m.group(2))
-
-
-def parse_override(text: str) -> tuple[str, object]:
-    """KEY=VALUE of --set: a case-file key (``flow.alpha_deg``, ``analysis``) or a short name
-    (``alpha_deg``, memwing.cases.SHORT_KEYS), the value as JSON (``3``, ``0.5``, ``"cosine"``)
-    or text."""
-    from memwing.cases import case_file_key
-
-    key, sep, value = text.partition("=")
-    key = key.strip()
-    if not sep or not all(part.isidentifier() for part in key.split(".")):
-        raise argparse.ArgumentTypeError(f"override must look like KEY=VALUE, got {text!r}")
-    try:
-        key = case_file_key(key)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
 
 
 def _stage(stage: Path, case) -> list[Path]:
@@ -241,19 +216,18 @@ def main(argv=None) -> int:
     which.add_argument("--case", help="a case file (FILE.toml) or one of the paper's cases: square, "
                        "elliptic, rectangular, sail")
     which.add_argument("--case-file", dest="case", help="a case file (the same as --case FILE.toml)")
-    parser.add_argument("--mesh", type=parse_mesh, help="lattice size NCxNS (chordwise x spanwise panels; "
+    parser.add_argument("--mesh", type=argparse_type(parse_mesh), help="lattice size NCxNS (chordwise x spanwise panels; "
                         "default: the case's)")
     parser.add_argument("--out", type=Path, default=None,
                         help=f"output folder (default {DEFAULT_OUT.relative_to(ROOT)}/NAME-NCxNS)")
-    parser.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
+    parser.add_argument("--set", dest="overrides", type=argparse_type(parse_override), action="append", default=[],
                         metavar="KEY=VALUE", help="override a case-file key, e.g. flow.alpha_deg=10 "
                         "or alpha_deg=10 (repeatable)")
     parser.add_argument("--ssp", action="store_true", help="also write VortexLattice.ssp and UniformPressure.ssp")
     parser.add_argument("--ramp-steps", type=float, default=20.0,
                         help="ramp_time of the aero FMU in the SSP files (steps of size 1; default 20)")
-    parser.add_argument("--newton-relaxation", "--relaxation", dest="newton_relaxation", type=float, default=1.0,
-                        help="factor on the structure's Newton increments in the SSP files "
-                             "(--relaxation is its deprecated name)")
+    parser.add_argument("--relaxation", type=float, default=1.0,
+                        help="factor on the structure's Newton increments (Eq. 2c) in the SSP files")
     parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment")
     parser.add_argument("--aero-fmu", type=Path, default=None, metavar="PATH",
                         help="with --ssp: couple MembraneStructure with this aero FMU (any FMU "
@@ -303,7 +277,7 @@ def main(argv=None) -> int:
             aeros = {name: parameters}
         for aero, aero_parameters in aeros.items():
             ssp = write_ssp(fmus, nc, ns, aero, path=Path(fmus["MembraneStructure"]).parent / f"{aero}.ssp",
-                            structure_parameters={"relaxation": args.newton_relaxation},
+                            structure_parameters={"relaxation": args.relaxation},
                             aero_parameters=aero_parameters, stop_time=args.stop_time)
             print(f"SSP {aero}: {ssp}")
     return 0

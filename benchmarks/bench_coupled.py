@@ -17,10 +17,11 @@ import time
 from threadpoolctl import threadpool_limits
 
 from memwing import cases
-from orchestrator.cli import parse_mesh
+from memwing.options import argparse_type, parse_mesh
 from orchestrator.api import open_fmu
-from orchestrator.fmu import build_or_reuse
-from orchestrator.velocity_stepping import Settings, run
+from orchestrator.fmu_cache import build_or_reuse
+from memwing.options import Settings
+from memwing.velocity_stepping import couple as run
 
 
 def newton_yardstick(case, positions, dp, repeat=5, number=10):
@@ -40,7 +41,7 @@ def newton_yardstick(case, positions, dp, repeat=5, number=10):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", default="sail")
-    ap.add_argument("--mesh", type=parse_mesh, default=(24, 24))
+    ap.add_argument("--mesh", type=argparse_type(parse_mesh), default=(24, 24))
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--max-iterations", type=int, default=300)
     ap.add_argument("--fmu-dir", default=None)

@@ -1,7 +1,7 @@
 """Robustness of the coupled solve with default settings: one row per run of `memwing run`.
 
     python benchmarks/bench_robustness.py [--quick] [--only sail] [--out DIR] [--fmu-dir DIR]
-        [--options "--steps 50"]
+        [--options "--n-steps 50"]
 
 Each run is a whole `memwing run` process with no solver option; the row gives whether it
 converged (R_U < 1e-10 and the interface tolerance), CL, CDi, CM_le, the velocity steps
@@ -69,7 +69,7 @@ def main():
     ap.add_argument("--out", type=Path, default=None, help="result folders (default: a temporary one)")
     ap.add_argument("--fmu-dir", type=Path, default=Path("fmu-build"))
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
-    ap.add_argument("--options", default="", help="more options of every run, e.g. \"--steps 50\"")
+    ap.add_argument("--options", default="", help="more options of every run, e.g. \"--n-steps 50\"")
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="memwing-robustness-"))
     runs = QUICK if args.quick else matrix()

@@ -47,7 +47,7 @@ def yardstick() -> float:
 
 def whole_run(case, mesh, out, fmu_dir, options=()):
     """Wall time (s), peak RSS (bytes) and results.json of one `memwing run` process."""
-    cmd = [sys.executable, "-c", "import sys; from orchestrator.interrupt import main; sys.exit(main())",
+    cmd = [sys.executable, "-c", "import sys; from orchestrator.cli import entry; sys.exit(entry())",
            "run", case, "--mesh", mesh, "--out", str(out), "--fmu-dir", str(fmu_dir), *options]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

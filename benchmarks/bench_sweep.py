@@ -45,8 +45,8 @@ def memwing(args, env, cwd, check=True, usage=None):
     on sys.path, ahead of the snapshot). ``usage``: a dict that gets the CPU time of the
     process and its workers and the machine's busy cores meanwhile."""
     t0, r0, (b0, _) = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN), busy_jiffies()
-    done = subprocess.run([sys.executable, "-c", "import sys; from orchestrator.interrupt import main; "
-                           "sys.exit(main())", *args], env=env, cwd=cwd, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", "import sys; from orchestrator.cli import entry; "
+                           "sys.exit(entry())", *args], env=env, cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     r1, (b1, _) = resource.getrusage(resource.RUSAGE_CHILDREN), busy_jiffies()
     if usage is not None:

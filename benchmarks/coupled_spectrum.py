@@ -28,10 +28,10 @@ from threadpoolctl import threadpool_limits
 from memwing import cases, wrinkle
 from memwing.element import pressure_stiffness, tangent_stiffness
 from memwing.vortex_lattice import VortexLattice
-from orchestrator.cli import parse_mesh
+from memwing.options import argparse_type, parse_mesh
 from orchestrator.api import open_fmu
-from orchestrator.fmu import build_or_reuse
-from orchestrator.velocity_stepping import run
+from orchestrator.fmu_cache import build_or_reuse
+from memwing.velocity_stepping import couple as run
 
 
 def converged_state(case, fmu_dir):
@@ -80,7 +80,7 @@ def spectrum(case, x, dp, K, k):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", default="sail")
-    ap.add_argument("--mesh", type=parse_mesh, default=(24, 24))
+    ap.add_argument("--mesh", type=argparse_type(parse_mesh), default=(24, 24))
     ap.add_argument("-k", type=int, default=6, help="eigenvalues to find")
     ap.add_argument("--bending", action="store_true", help="the film's bending stiffness on")
     ap.add_argument("--fmu-dir", default="fmu-build")

@@ -26,6 +26,7 @@ with each wake on those plates at 24 x 24, 32 x 32 and 48 x 48 (best of three).
 
 from __future__ import annotations
 
+import orchestrator
 import argparse
 import sys
 import tempfile
@@ -41,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 import memwing  # noqa: E402
 from memwing.vortex_lattice import WAKE_DEFAULTS, VortexLattice  # noqa: E402
 from orchestrator.api import resolve_case  # noqa: E402
-from orchestrator.fmu import build_or_reuse  # noqa: E402
+from orchestrator.fmu_cache import build_or_reuse  # noqa: E402
 
 COEFFICIENTS = ("CL", "CDi", "CM_le")
 
@@ -154,7 +155,7 @@ def main(argv=None):
             results = {}
             for wake, parameters in (("fixed", None), ("force-free", {"wake_sweeps": args.wake_sweeps})):
                 t = time.perf_counter()
-                r = memwing.run(name, mesh=(n, n), aero_parameters=parameters, fmu_dir=args.fmu_dir)
+                r = orchestrator.run(name, mesh=(n, n), aero_parameters=parameters, fmu_dir=args.fmu_dir)
                 wall = time.perf_counter() - t
                 results[wake] = r
                 rows.append(f"{name:12s} {n}x{n:<3d} {wake:10s} {r.CL:9.5f} {r.CDi:9.5f} {r.CM_le:9.5f} "

@@ -8,7 +8,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import memwing
+import orchestrator
 from memwing import cases
 
 HERE = Path(__file__).resolve().parent
@@ -17,7 +17,7 @@ out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("results") / "python-api"
 # a case file, with keys overridden as `memwing run FILE --set KEY=VALUE` would
 wing = HERE / "wings" / "tapered_swept.toml"
 for alpha in (4.0, 8.0, 12.0):
-    result = memwing.run(wing, mesh=(6, 6), overrides={"flow.alpha_deg": alpha})
+    result = orchestrator.run(wing, mesh=(6, 6), overrides={"flow.alpha_deg": alpha})
     print(f"alpha {alpha:4.1f} deg: CL {result.CL:.5f}  CDi {result.CDi:.5f}  CM_le {result.CM_le:.5f}  "
           f"({result.n_implicit_iterations} implicit iterations)")
 
@@ -28,7 +28,7 @@ print("largest deflection", float(abs(result.displacement[:, 2]).max()), "m;",
 
 # a Case is plain data: change it in Python and run it the same way
 case, solver = cases.load(wing, {"mesh.nc": 6, "mesh.ns": 6})
-stiffer = memwing.run(replace(case, name="tapered-swept-stiff", E=4 * case.E, Pi1=case.Pi1 * 4 ** (1 / 3)),
+stiffer = orchestrator.run(replace(case, name="tapered-swept-stiff", E=4 * case.E, Pi1=case.Pi1 * 4 ** (1 / 3)),
                       **solver)
 print(f"four times stiffer: CL {stiffer.CL:.5f}")
 

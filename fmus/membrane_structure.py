@@ -11,10 +11,7 @@ iteration and the Gauss-point counts of the wrinkle states.
 import numpy as np
 from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
 from memwing.membrane import check_tangent_reuse
-
-# Modified Newton near a factorization (Membrane.tangent_reuse): one value for every case;
-# it only changes how many tangents are factorized, not the equilibrium.
-TANGENT_REUSE = 1e-5
+from memwing.options import OPTIONS
 
 
 class MembraneStructure(BufferedSlave):
@@ -44,10 +41,8 @@ class MembraneStructure(BufferedSlave):
         self.add_real("relaxation", None, 1.0, "1",
                       "factor on the Newton increment (Eq. 2c); 1 = full step",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
-        self.add_real("tangent_reuse", None, TANGENT_REUSE, "1",
-                      "solve with an earlier factorized tangent while the displacements lie "
-                      "within this of its (sum |u - u_f| / b, Eq. 8) and the pressures within "
-                      "this relative; 0 = a new tangent every iteration",
+        reuse = OPTIONS["tangent_reuse"]
+        self.add_real("tangent_reuse", None, reuse.default, "1", reuse.help,
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_compiled_kernels("element routines and material law")
         for axis in "xyz":

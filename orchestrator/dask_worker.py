@@ -18,6 +18,6 @@ def dask_setup(worker) -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")
-    from orchestrator.sweep import pythonfmu_first
+    from orchestrator.study_points import pythonfmu_first
 
     pythonfmu_first()

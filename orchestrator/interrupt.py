@@ -40,14 +40,13 @@ def check() -> None:
         raise Interrupted(_requested[0])
 
 
-def main() -> int:
-    """The ``memwing`` command: :func:`orchestrator.cli.main` under these signal handlers."""
+def main(command) -> int:
+    """``command()`` (the ``memwing`` command, orchestrator.cli.main) under these signal
+    handlers; its exit status."""
     install()
     try:
         check()
-        from .cli import main as run
-
-        return run()
+        return command()
     except KeyboardInterrupt as exc:
         print("\nmemwing: interrupted", file=sys.stderr)
         return getattr(exc, "status", 130)

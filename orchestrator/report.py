@@ -225,6 +225,21 @@ def write_history(path, history) -> None:
     write_csv(path, keys, [[row[k] for k in keys] for row in history])
 
 
+def write_failed_history(out: Path, history) -> Path:
+    """The rows of a failed run beside its folder ``out``, as OUT.failed-history.csv."""
+    path = Path(out).parent / f"{Path(out).name}.failed-history.csv"
+    write_history(path, history)
+    return path
+
+
+def failed_history(out: Path, exc) -> str:
+    """The message of a failed run (a CouplingError), naming its path where it has one
+    (written by :func:`write_failed_history`)."""
+    if not exc.history:
+        return str(exc)
+    return f"{exc} (its path: {write_failed_history(out, exc.history)})"
+
+
 def write_vtu(path, case, positions, gauss, dp) -> None:
     """The deformed lattice as a VTK UnstructuredGrid (ParaView opens .vtu) with
     displacement per node and, per element, dp, mean PK2 stresses, mean principal

@@ -18,28 +18,58 @@ from pathlib import Path
 from memwing.richardson import richardson
 
 from . import report
-from .sweep import Axis, Study
+from .arguments import (Help, add_case_options, add_cluster_options, add_model_options, add_solver_options,
+                        case_argument, case_overrides)
+from .cluster import wait_closed
+from .study_points import Axis
+from .study_store import Study
+from .values import meshes
 
 KEYS = ("CL", "CDi", "CM_le")
 H_DEFINITION = "1/sqrt(nc*ns)"
 # An observed order below this is half the lowest formal one (the lattice's, about 1/ns):
 # the meshes are not in the asymptotic range and the extrapolation means little
 LOWEST_ORDER = 0.5
+STUDY_EPILOG = """exit status: 0 every mesh converged and the order was observed; 2 bad options or
+input; 3 a mesh did not converge or failed, or fewer than three converged; 130 interrupted"""
+
+
+def add_parser(sub) -> None:
+    st = sub.add_parser("study", help="studies: mesh convergence (memwing study mesh)")
+    studies = st.add_subparsers(dest="study", required=True)
+    m = studies.add_parser("mesh", help="CL, CDi, CM_le on a sequence of meshes, the observed order, "
+                           "Richardson extrapolation and the GCI (docs/studies.md)", formatter_class=Help,
+                           epilog=STUDY_EPILOG)
+    case_argument(m)
+    m.add_argument("--meshes", type=meshes, required=True, metavar="NCxNS,...",
+                   help="three or more meshes, e.g. 12x12,24x24,48x48 (similar refinements: the same "
+                        "NS/NC)")
+    m.add_argument("--out", type=Path, help="the study's folder (default results/NAME-mesh-study); "
+                   "resumable as a sweep's")
+    add_cluster_options(m)
+    add_case_options(m, square_note=False)
+    add_model_options(m)
+    add_solver_options(m)
+
+
+def command(args) -> int:
+    """``memwing study mesh``: exit status as STUDY_EPILOG says."""
+    from .sweep import run_study
+
+    return run_study(args, mesh_study, run_mesh_study)
 
 
 def mesh_size(nc: int, ns: int) -> float:
     return 1.0 / math.sqrt(nc * ns)
 
 
-def mesh_study(args, options_given) -> Study:
-    from .cli import case_overrides
-
+def mesh_study(args, given) -> Study:
     fixed = {k: v for k, v in case_overrides(args).items() if v is not None}
     for key in ("mesh.nc", "mesh.ns"):
         if key in fixed:
             raise ValueError(f"{key} is set by --meshes")
     out = args.out or Path("results") / f"{Path(args.case).stem}-mesh-study"
-    return Study(out, args.case, [Axis("mesh", tuple(args.meshes))], fixed, None, options_given, args.aero,
+    return Study(out, args.case, [Axis("mesh", tuple(args.meshes))], fixed, None, given, args.aero,
                  dict(args.aero_set), args.fmu_dir, kind="mesh study")
 
 
@@ -164,7 +194,7 @@ def figure(path, name, result) -> None:
 
 
 def run_mesh_study(study: Study, workers: int, scheduler: str | None) -> int:
-    from .sweep import import_pyplot_meanwhile, wait_closed
+    from .sweep import import_pyplot_meanwhile
 
     t0 = time.perf_counter()
     import_pyplot_meanwhile()

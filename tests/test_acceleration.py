@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from orchestrator import acceleration
+from memwing import acceleration
 
 
 def problem(n=20, spread=(-1.5, 0.3), seed=0):

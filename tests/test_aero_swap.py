@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import build_fmus
-import memwing
+import orchestrator
 from memwing import loads, vortex_lattice
 from orchestrator import cli
 from orchestrator.fmu import load
@@ -60,7 +60,7 @@ def fmu_solve(path, case, positions):
 
 
 def test_every_report_is_the_swapped_fmus_own(strips, tmp_path):
-    result = memwing.run("rectangular", mesh=(N, N), aero=strips["example"], fmu_dir=strips["fmu_dir"])
+    result = orchestrator.run("rectangular", mesh=(N, N), aero=strips["example"], fmu_dir=strips["fmu_dir"])
     assert result.converged and result.aero_model == "StripTheory"
     out = result.write(tmp_path / "run")
     case = result.case

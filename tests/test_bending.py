@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-import memwing
+import orchestrator
 from memwing import cases, mesh
 from memwing import membrane as mb
 from memwing.bending import bending_matrix, film_stiffness
@@ -186,8 +186,8 @@ def test_case_option_and_fmu_parameter(tmp_path):
 def test_sail_with_bending_through_the_fmus(tmp_path):
     """The 12 x 12 sail with the film's bending stiffness converges through the FMUs in fewer
     implicit iterations than the pure membrane (measured 11 against 17; CL 1.0311 against 1.0426)."""
-    plain = memwing.run("sail", mesh=(12, 12), fmu_dir=tmp_path)
-    bent = memwing.run("sail", mesh=(12, 12), fmu_dir=tmp_path, overrides={"material.bending": True})
+    plain = orchestrator.run("sail", mesh=(12, 12), fmu_dir=tmp_path)
+    bent = orchestrator.run("sail", mesh=(12, 12), fmu_dir=tmp_path, overrides={"material.bending": True})
     assert plain.converged and bent.converged
     assert bent.n_implicit_iterations < plain.n_implicit_iterations
     assert bent.summary()["bending_stiffness"] > 0 and plain.summary()["bending_stiffness"] == 0
@@ -200,9 +200,9 @@ def test_a_slow_membrane_coupling_points_to_bending(tmp_path, monkeypatch):
     from orchestrator import api
 
     monkeypatch.setattr(api, "SLOW_COUPLING", 5)
-    plain = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    plain = orchestrator.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
     assert any("--bending" in note for note in plain.notes)
-    bent = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path, overrides={"material.bending": True})
+    bent = orchestrator.run("sail", mesh=(8, 8), fmu_dir=tmp_path, overrides={"material.bending": True})
     assert not any("--bending" in note for note in bent.notes)
 
 

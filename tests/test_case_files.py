@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import memwing
+import orchestrator
 from memwing import case_file, cases, mesh
+from memwing import options
 from orchestrator import api, cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,21 +158,30 @@ def test_docs_list_every_key():
         assert f'"{shape}"' in text
 
 
-def test_solver_keys_are_the_options_the_master_takes():
-    values = dict(n_steps=10, max_steps=100, tol=1e-9, interface_tol=1e-7, max_iterations=50,
-                  acceleration="aitken", omega=0.4, structure_iterations=5, newton_relaxation=0.5,
-                  tangent_reuse=0.0)
-    assert set(values) == set(case_file.SCHEMA["solver"])
-    options = api.resolve_options(values, max_iterations=60)     # a keyword wins over the file
-    assert options.structure == {"relaxation": 0.5, "tangent_reuse": 0.0}
-    assert options.settings == api.Settings(n_steps=10, max_steps=100, tol=1e-9, interface_tol=1e-7,
-                                            max_iterations=60, acceleration="aitken", omega=0.4,
-                                            structure_iterations=5, explicit_newton_relaxation=0.5)
-    assert api.resolve_options({k: None for k in values}).settings == api.Settings()
+def test_solver_keys_are_the_options():
+    """The [solver] table takes every option by its name, and a keyword wins over the file."""
+    assert set(case_file.SCHEMA["solver"]) == set(options.OPTIONS)
+    table = dict(n_steps=10, max_steps=100, tol=1e-9, interface_tol=1e-7, max_iterations=50,
+                 acceleration="aitken", omega=0.4, structure_iterations=5, relaxation=0.5, tangent_reuse=0.0,
+                 sequence="none")
+    settings = options.resolve(table, {"max_iterations": 60})
+    assert settings == options.Settings(**{**table, "max_iterations": 60, "sequence": []})
+    assert settings.fmu_parameters("MembraneStructure") == {"tangent_reuse": 0.0}
+    assert options.resolve({k: None for k in table}) == options.Settings()
     with pytest.raises(ValueError, match="unknown option 'n_step'"):
-        api.resolve_options({"n_step": 3})
-    with pytest.raises(ValueError, match="newton_relaxation must lie in"):
-        api.resolve_options(newton_relaxation=2.0)
+        options.resolve({"n_step": 3})
+    with pytest.raises(ValueError, match=r"relaxation must lie in \(0, 1\], got 2.0"):
+        options.resolve({"relaxation": 2.0})
+
+
+def test_a_case_files_solver_table_is_checked_where_it_is_read(tmp_path):
+    file = tmp_path / "wing.toml"
+    file.write_text((WINGS / "ar6_clamped.toml").read_text() + "\n[solver]\nn_step = 3\n")
+    with pytest.raises(ValueError, match="unknown key 'n_step' in \\[solver\\]"):
+        cases.load(file)
+    file.write_text((WINGS / "ar6_clamped.toml").read_text() + "\n[solver]\ntol = \"small\"\n")
+    with pytest.raises(ValueError, match="'tol' in \\[solver\\] must be a finite number"):
+        cases.load(file)
 
 
 # ----------------------------------------------------------------------- users' wings, end to end
@@ -193,11 +203,11 @@ def test_users_wings_run_alike_from_a_file_the_api_and_python(tmp_path):
     fmu_dir = tmp_path / "fmus"
     file = WINGS / "tapered_swept.toml"
     out = tmp_path / "cli"
-    assert cli.main(["run", str(file), "--mesh", "6x6", "--steps", "100", "--out", str(out),
+    assert cli.main(["run", str(file), "--mesh", "6x6", "--n-steps", "100", "--out", str(out),
                      "--fmu-dir", str(fmu_dir)]) == 0
     from_cli = json.loads((out / "results.json").read_text())
-    from_api = memwing.run(file, mesh=(6, 6), fmu_dir=fmu_dir)
-    from_python = memwing.run(python_tapered_wing(), fmu_dir=fmu_dir, n_steps=100)
+    from_api = orchestrator.run(file, mesh=(6, 6), fmu_dir=fmu_dir)
+    from_python = orchestrator.run(python_tapered_wing(), fmu_dir=fmu_dir, n_steps=100)
     assert from_api.converged and from_python.converged
     for key in ("CL", "CDi", "CM_le"):
         assert from_api.coefficients[key] == pytest.approx(from_cli[key], rel=1e-12, abs=1e-14)
@@ -214,13 +224,13 @@ def test_ar6_rectangle_clamped_all_round(tmp_path):
     wing = cases.Case(name="ar6-clamped", mesh=mesh.rectangle(1.0, 6.0, 4, 12),
                       constraints={"perimeter": "xyz"}, span=6.0, S_ref=6.0, c_ref=1.0,
                       Pi1=20.0, alpha=math.radians(6.0), nu=0.3, E=1e9, thickness=2e-4)
-    from_file = memwing.run(WINGS / "ar6_clamped.toml", mesh=(4, 12), fmu_dir=tmp_path)
-    from_python = memwing.run(wing, fmu_dir=tmp_path)
+    from_file = orchestrator.run(WINGS / "ar6_clamped.toml", mesh=(4, 12), fmu_dir=tmp_path)
+    from_python = orchestrator.run(wing, fmu_dir=tmp_path)
     assert from_file.converged and from_python.converged
     for key in ("CL", "CDi", "CM_le"):
         assert from_python.coefficients[key] == pytest.approx(from_file.coefficients[key], rel=1e-12)
     # clamped all round: the membrane bulges up under the suction and lifts more than the flat plate
-    flat = memwing.run(replace(wing, name="ar6-rigid", analysis="rigid"), fmu_dir=tmp_path)
+    flat = orchestrator.run(replace(wing, name="ar6-rigid", analysis="rigid"), fmu_dir=tmp_path)
     assert from_file.CL > flat.CL > 0
 
 
@@ -250,15 +260,15 @@ def test_a_free_rotation_is_refused_before_any_build(tmp_path, capsys):
     assert "rotation about the axis along y through (0, 0, 0) m" in capsys.readouterr().err
     assert not (tmp_path / "out").exists() and not fmus.exists()
     with pytest.raises(ValueError, match="rigid-body motion free"):
-        memwing.run(file, fmu_dir=fmus)
+        orchestrator.run(file, fmu_dir=fmus)
     assert not fmus.exists()
 
 
 def test_a_compressible_speed_is_noted(tmp_path):
     """The lattice is incompressible: a run in air beyond Mach 0.3 says so."""
-    fast = memwing.run("rectangular", mesh=(4, 4), overrides={"analysis": "rigid", "flow.V_inf": 150.0},
+    fast = orchestrator.run("rectangular", mesh=(4, 4), overrides={"analysis": "rigid", "flow.V_inf": 150.0},
                        fmu_dir=tmp_path)
     assert any("Mach 0.44 in air" in note for note in fast.notes)
-    slow = memwing.run("rectangular", mesh=(4, 4), overrides={"analysis": "rigid", "flow.V_inf": 50.0},
+    slow = orchestrator.run("rectangular", mesh=(4, 4), overrides={"analysis": "rigid", "flow.V_inf": 50.0},
                        fmu_dir=tmp_path)
     assert not any("Mach" in note for note in slow.notes)

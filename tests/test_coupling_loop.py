@@ -9,7 +9,9 @@ scripted to make are not part of it).
 import numpy as np
 import pytest
 
-from orchestrator.velocity_stepping import CouplingError, Settings, run
+from memwing.exchange import CouplingError
+from memwing.options import Settings
+from memwing.velocity_stepping import couple as run
 
 
 class ToyFMU:

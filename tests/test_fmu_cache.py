@@ -7,30 +7,30 @@ import zipfile
 import pytest
 
 from memwing import cases
-from orchestrator import fmu
+from orchestrator import fmu, fmu_cache
 
 
 def test_a_damaged_or_foreign_fmu_is_rebuilt(tmp_path):
-    paths = fmu.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
+    paths = fmu_cache.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
     assert {p.name for p in paths.values()} == {"MembraneStructure.fmu", "VortexLattice.fmu", "UniformPressure.fmu"}
     assert not list(tmp_path.glob(".*"))                       # no staging folder left
     # a zip without its modelDescription.xml (an interrupted write in place, as it once was)
     target = paths["MembraneStructure"]
     with zipfile.ZipFile(target, "w") as z:
         z.writestr("resources/x", "half")
-    assert "no modelDescription.xml" in fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3))
-    again = fmu.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
-    assert again == paths and fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3)) is None
+    assert "no modelDescription.xml" in fmu_cache.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3))
+    again = fmu_cache.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
+    assert again == paths and fmu_cache.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3)) is None
     # another case's FMU copied into this folder is found out by its content
-    other = fmu.build_or_reuse(cases.get("sail", nc=3, ns=3), tmp_path)
+    other = fmu_cache.build_or_reuse(cases.get("sail", nc=3, ns=3), tmp_path)
     shutil.copy(other["MembraneStructure"], target)
-    assert "was built for another case" in fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3))
-    fmu.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
-    assert fmu.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3)) is None
+    assert "was built for another case" in fmu_cache.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3))
+    fmu_cache.build_or_reuse(cases.get("square", nc=3, ns=3), tmp_path)
+    assert fmu_cache.check_built(target, "MembraneStructure", cases.get("square", nc=3, ns=3)) is None
 
 
 def _build(root, queue):
-    queue.put({k: str(v) for k, v in fmu.build_or_reuse(cases.get("square", nc=2, ns=3), root).items()})
+    queue.put({k: str(v) for k, v in fmu_cache.build_or_reuse(cases.get("square", nc=2, ns=3), root).items()})
 
 
 def test_concurrent_builds_share_one_complete_folder(tmp_path):
@@ -54,7 +54,7 @@ def test_a_good_folder_another_run_publishes_during_a_build_is_kept(tmp_path, mo
     import build_fmus
 
     case = cases.get("square", nc=2, ns=3)
-    first = fmu.build_or_reuse(case, tmp_path / "first")
+    first = fmu_cache.build_or_reuse(case, tmp_path / "first")
     published = {}
     real_build = build_fmus.build
 
@@ -66,11 +66,11 @@ def test_a_good_folder_another_run_publishes_during_a_build_is_kept(tmp_path, mo
         return real_build(case_, stage, *args, **kwargs)
 
     monkeypatch.setattr(build_fmus, "build", build_while_another_run_publishes)
-    paths = fmu.build_or_reuse(case, tmp_path / "cache")
+    paths = fmu_cache.build_or_reuse(case, tmp_path / "cache")
     folder = paths["MembraneStructure"].parent
     assert folder.stat().st_ino == published["inode"]    # the published folder, not replaced
     assert [d.name for d in (tmp_path / "cache").iterdir()] == [folder.name]   # no stage left
-    assert all(fmu.check_built(p, name, case) is None for name, p in paths.items())
+    assert all(fmu_cache.check_built(p, name, case) is None for name, p in paths.items())
 
 
 def test_a_corrupt_fmu_file_is_a_one_line_error_and_leaves_no_extraction(tmp_path):
@@ -83,7 +83,7 @@ def test_a_corrupt_fmu_file_is_a_one_line_error_and_leaves_no_extraction(tmp_pat
 def test_the_interface_read_equals_fmpys_model_description(tmp_path):
     from fmpy import read_model_description
 
-    for path in fmu.build_or_reuse(cases.get("sail", nc=3, ns=2), tmp_path).values():
+    for path in fmu_cache.build_or_reuse(cases.get("sail", nc=3, ns=2), tmp_path).values():
         md, mine = read_model_description(str(path)), fmu.read_interface(path)
         assert (mine.model_name, mine.guid, mine.model_identifier, mine.can_checkpoint) == (
             md.modelName, md.guid, md.coSimulation.modelIdentifier, md.coSimulation.canGetAndSetFMUstate)
@@ -131,16 +131,16 @@ def test_the_model_description_reads_no_external_entity(tmp_path):
 def test_the_default_cache_is_per_user_not_per_folder(monkeypatch, tmp_path):
     monkeypatch.delenv("MEMWING_FMU_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert fmu.cache_root() == tmp_path / "memwing" / "fmus"
+    assert fmu_cache.cache_root() == tmp_path / "memwing" / "fmus"
     monkeypatch.setenv("MEMWING_FMU_CACHE", str(tmp_path / "mine"))
-    assert fmu.cache_root() == tmp_path / "mine"
+    assert fmu_cache.cache_root() == tmp_path / "mine"
 
 
 def test_an_fmu_without_binaries_is_rebuilt(tmp_path):
     """A loaded FMU's bundled pythonfmu (no binaries) once shadowed the installed one, and
     later builds in that process wrote FMUs without binaries: they are refused and rebuilt."""
     case = cases.get("square", nc=2, ns=2)
-    paths = fmu.build_or_reuse(case, tmp_path)
+    paths = fmu_cache.build_or_reuse(case, tmp_path)
     target = paths["UniformPressure"]
     stripped = tmp_path / "stripped.fmu"
     with zipfile.ZipFile(target) as src, zipfile.ZipFile(stripped, "w") as dst:
@@ -148,6 +148,6 @@ def test_an_fmu_without_binaries_is_rebuilt(tmp_path):
             if not item.filename.startswith("binaries/"):
                 dst.writestr(item, src.read(item))
     shutil.copy(stripped, target)
-    assert "has no binaries" in fmu.check_built(target, "UniformPressure", case)
-    fmu.build_or_reuse(case, tmp_path)
-    assert fmu.check_built(target, "UniformPressure", case) is None
+    assert "has no binaries" in fmu_cache.check_built(target, "UniformPressure", case)
+    fmu_cache.build_or_reuse(case, tmp_path)
+    assert fmu_cache.check_built(target, "UniformPressure", case) is None

@@ -12,7 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from memwing import cases
-from orchestrator.fmu import build_or_reuse, load
+from orchestrator.fmu import load
+from orchestrator.fmu_cache import build_or_reuse
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")   # overflows of 1e300 inputs, caught
 

@@ -5,6 +5,7 @@ for the whole solve, so the undeformed membrane carries the isotropic prestress
 sigma0 = E eps0 / (1 - nu), i.e. the tension T = E d eps0 / (1 - nu) per unit length.
 """
 
+import orchestrator
 import sys
 from pathlib import Path
 
@@ -397,10 +398,10 @@ def test_wing_lift_tends_to_the_flat_plates_as_pi2_grows(tmp_path):
     from orchestrator import cli
 
     held = {"supports.perimeter": "xyz"}
-    flat = memwing.run(replace(cases.get("rectangular", nc=6, ns=6), analysis="rigid"), fmu_dir=tmp_path).CL
+    flat = orchestrator.run(replace(cases.get("rectangular", nc=6, ns=6), analysis="rigid"), fmu_dir=tmp_path).CL
     excess = []
     for Pi2 in (0.0, 1.0, 10.0, 100.0):
-        r = memwing.run("rectangular", mesh=(6, 6), overrides={**held, "material.Pi2": Pi2}, fmu_dir=tmp_path)
+        r = orchestrator.run("rectangular", mesh=(6, 6), overrides={**held, "material.Pi2": Pi2}, fmu_dir=tmp_path)
         assert r.converged and r.case.Pi2 == pytest.approx(Pi2, rel=1e-12, abs=1e-15)
         excess.append(r.CL - flat)
     assert all(a > b > 0 for a, b in zip(excess, excess[1:])), excess

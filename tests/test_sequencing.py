@@ -1,15 +1,16 @@
 """Starting from a given shape (the MembraneStructure FMU's u_start, Membrane.start_from),
 carrying a shape between lattices (memwing.mesh.transfer) and mesh sequencing
-(memwing.run(..., sequence=...)): the same equilibrium as a run from rest."""
+(orchestrator.run(..., sequence=...)): the same equilibrium as a run from rest."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-import memwing
+import orchestrator
 from memwing import cases, mesh
-from orchestrator.fmu import build_or_reuse, load
+from orchestrator.fmu import load
+from orchestrator.fmu_cache import build_or_reuse
 
 
 def test_transfer_reproduces_a_linear_field_and_handles_coincident_nodes():
@@ -78,8 +79,8 @@ def test_structure_fmu_starts_from_u_start(tmp_path):
 
 @pytest.mark.slow
 def test_mesh_sequencing_finds_the_same_equilibrium(tmp_path):
-    cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
-    warm = memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    cold = orchestrator.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    warm = orchestrator.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
     assert cold.converged and warm.converged
     assert warm.n_explicit_steps == 0 and "mesh sequencing" in warm.notes[0]
     assert "sequence" in warm.time_split_s
@@ -88,15 +89,15 @@ def test_mesh_sequencing_finds_the_same_equilibrium(tmp_path):
     np.testing.assert_allclose(warm.positions, cold.positions, rtol=0, atol=1e-7)
     # a start shape far from any equilibrium falls back to the ramp from rest, and says so
     wild = np.random.default_rng(1).normal(scale=0.3, size=(cold.case.mesh.n_nodes, 3))
-    again = memwing.run("sail", mesh=(8, 8), start=wild, fmu_dir=tmp_path)
+    again = orchestrator.run("sail", mesh=(8, 8), start=wild, fmu_dir=tmp_path)
     assert again.converged and again.CL == pytest.approx(cold.CL, rel=1e-8)
     assert any("ramped from the undeformed lattice" in note for note in again.notes)
     with pytest.raises(ValueError, match="needs a case file or name"):
-        memwing.run(cold.case, sequence=[(4, 4)], fmu_dir=tmp_path)
+        orchestrator.run(cold.case, sequence=[(4, 4)], fmu_dir=tmp_path)
 
 
 def test_automatic_sequence_halves_fine_lattices_down_to_a_coarse_one():
-    from orchestrator.api import auto_sequence
+    from orchestrator.sequencing import auto_sequence
 
     assert auto_sequence(16, 16) == [] and auto_sequence(8, 32) == []       # up to 256 panels: from rest
     assert auto_sequence(24, 24) == [(12, 12)] and auto_sequence(32, 32) == [(16, 16)]
@@ -112,27 +113,27 @@ def test_a_started_lattice_solves_exactly_from_its_first_solve(tmp_path, monkeyp
     """Without a ramp the first lattice solve is already the implicit phase's: exact (a krylov
     solve, on a single-precision LU of its own), not an explicit-phase solve that factorizes
     in double and stores the force velocities for reuse solves that never come."""
-    from orchestrator import velocity_stepping
+    from memwing import exchange, options
 
     seen = []
-    real = velocity_stepping.Exchange.solve_aero
+    real = exchange.Exchange.advance_aero
 
-    def record(self, V):
+    def record(self):
         seen.append((self.aero.get_integer("nc"), self.aero.get_integer("refactor_interval")))
-        return real(self, V)
+        return real(self)
 
-    monkeypatch.setattr(velocity_stepping.Exchange, "solve_aero", record)
-    memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    monkeypatch.setattr(exchange.Exchange, "advance_aero", record)
+    orchestrator.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
     coarse, fine = [i for n, i in seen if n == 4], [i for n, i in seen if n == 8]
-    assert coarse[0] == velocity_stepping.Settings().explicit_refactor_interval and coarse[-1] == 1
+    assert coarse[0] == options.Settings().explicit_refactor_interval and coarse[-1] == 1
     assert fine and set(fine) == {1}
 
 
 def test_a_sequence_option_is_auto_none_or_meshes():
-    from orchestrator.api import sequence_meshes
+    from memwing.options import check_meshes as sequence_meshes
 
     assert sequence_meshes("auto") == "auto"
-    assert sequence_meshes("none") == sequence_meshes(None) == sequence_meshes([]) == []
+    assert sequence_meshes("none") == sequence_meshes([]) == []
     assert sequence_meshes([(4, 4), np.array([8, 6])]) == [(4, 4), (8, 6)]
     for bad, message in (("4x4", "sequence must be 'auto', 'none' or a list"),
                          (4, "sequence must be 'auto', 'none' or a list"),
@@ -142,16 +143,16 @@ def test_a_sequence_option_is_auto_none_or_meshes():
         with pytest.raises(ValueError, match=message):
             sequence_meshes(bad)
     with pytest.raises(ValueError, match="two positive integers"):
-        memwing.run("sail", mesh=(8, 8), sequence=[(4, -4)])
+        orchestrator.run("sail", mesh=(8, 8), sequence=[(4, -4)])
 
 
 def test_an_automatic_sequence_whose_coarse_level_fails_ramps_from_rest(tmp_path, monkeypatch):
-    from orchestrator import api
-    from orchestrator.velocity_stepping import CouplingError
+    from memwing.exchange import CouplingError
+    from orchestrator import api, sequencing
 
-    monkeypatch.setattr(api, "SEQUENCE_ABOVE", 16)
-    monkeypatch.setattr(api, "SEQUENCE_COARSEST", 16)
-    assert api.auto_sequence(8, 8) == [(4, 4)]
+    monkeypatch.setattr(sequencing, "SEQUENCE_ABOVE", 16)
+    monkeypatch.setattr(sequencing, "SEQUENCE_COARSEST", 16)
+    assert sequencing.auto_sequence(8, 8) == [(4, 4)]
     real = api.run_case
 
     def coarse_fails(case, *args, **kwargs):
@@ -160,13 +161,13 @@ def test_an_automatic_sequence_whose_coarse_level_fails_ramps_from_rest(tmp_path
         return real(case, *args, **kwargs)
 
     monkeypatch.setattr(api, "run_case", coarse_fails)
-    result = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    result = orchestrator.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
     assert result.converged and result.n_explicit_steps > 0 and not result.levels
     assert "the 4x4 level failed (no equilibrium on the coarse level)" in result.notes[0]
     assert {row["mesh"] for row in result.history} == {"8x8"} and "sequence" in result.time_split_s
     # a sequence asked for fails the run, with the path that failed
     with pytest.raises(CouplingError, match="no equilibrium on the coarse level") as failed:
-        memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+        orchestrator.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
     assert failed.value.history == [{"mesh": "4x4"}]
 
 
@@ -176,21 +177,22 @@ def test_coarse_levels_take_the_compiled_kernels_where_the_finest_level_does(tmp
     seen = []
     real = api.run_case
 
-    def record(case, options, aero, fmu_dir, progress, aero_parameters, start=None):
-        seen.append((case.mesh.nc, options.structure.get("compiled_kernels"),
+    def record(case, settings, aero, fmu_dir, progress, aero_parameters, start=None, structure_parameters=None):
+        seen.append((case.mesh.nc, (structure_parameters or {}).get("compiled_kernels"),
                      (aero_parameters or {}).get("compiled_kernels")))
-        return real(case, options, aero, fmu_dir, progress, aero_parameters, start=start)
+        return real(case, settings, aero, fmu_dir, progress, aero_parameters, start=start,
+                    structure_parameters=structure_parameters)
 
     monkeypatch.setattr(api, "run_case", record)
-    memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    orchestrator.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
     assert seen == [(4, None, None), (8, None, None)]           # 64 panels: NumPy's throughout
     seen.clear()
     monkeypatch.setattr(api, "COMPILED_FROM", 64)                 # as if 8x8 were compiled by size
-    result = memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
+    result = orchestrator.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path)
     assert seen == [(4, 1, 1), (8, None, None)] and result.converged
     assert "compiled_kernels" not in result.aero_parameters      # the finest level: by size, as asked
     seen.clear()
-    memwing.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path, aero_parameters={"compiled_kernels": 0})
+    orchestrator.run("sail", mesh=(8, 8), sequence=[(4, 4)], fmu_dir=tmp_path, aero_parameters={"compiled_kernels": 0})
     assert seen == [(4, 1, 0), (8, None, 0)]                       # the caller's own choice is kept
 
 
@@ -215,7 +217,7 @@ def test_command_sequence_option(tmp_path, capsys):
     assert meshes == ["4x4"] * n_coarse + ["8x8"] * (len(rows) - n_coarse) and n_coarse > 100
     assert {r["phase"] for r in rows[n_coarse:]} == {"implicit"}
     assert len(data["residual_history"]) == len([r for r in rows if not r["event"]])
-    cold = memwing.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
+    cold = orchestrator.run("sail", mesh=(8, 8), fmu_dir=tmp_path)
     assert data["CL"] == pytest.approx(cold.CL, rel=1e-8)
     with pytest.raises(SystemExit):
         cli.main(["run", "sail", "--sequence", "4y4"])

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import pytest
 
-import memwing
-from orchestrator import cli, sweep
+import orchestrator
+from orchestrator import cli, cluster as dask_cluster, polar as polar_tables, study_points, study_store, values
 
 ROOT = Path(__file__).resolve().parents[1]
 MESH = ["--mesh", "6x6"]
-STEPS = ["--steps", "60"]
+STEPS = ["--n-steps", "60"]
 KEYS = ("CL", "CDi", "CM_le")
 
 
@@ -71,7 +71,7 @@ def test_points_on_a_dask_cluster_equal_single_runs(cluster, fmu_root, tmp_path)
         folder = out / row["folder"]
         results = json.loads((folder / "results.json").read_text())
         assert json.loads((folder / "manifest.json").read_text())["run_id"] == results["run_id"] == row["run_id"]
-        single = memwing.run("rectangular", mesh=(6, 6), overrides={"alpha_deg": float(row["alpha_deg"])},
+        single = orchestrator.run("rectangular", mesh=(6, 6), overrides={"alpha_deg": float(row["alpha_deg"])},
                              n_steps=60, fmu_dir=fmu_root)
         for key in KEYS:
             assert abs(float(row[key]) - getattr(single, key)) <= 1e-10, (row["alpha_deg"], key)
@@ -110,7 +110,7 @@ def test_a_second_run_computes_only_what_is_missing_or_failed(cluster, fmu_root,
     assert all(r["reused"] == "True" for r in polar(out))
     # other options into the same folder are refused, naming what differs
     capsys.readouterr()
-    assert status([*common[:-6], "--steps", "70", *common[-6:], "--alpha", "4:12:4"]) == 2
+    assert status([*common[:-6], "--n-steps", "70", *common[-6:], "--alpha", "4:12:4"]) == 2
     err = capsys.readouterr().err
     assert "holds a sweep of another case or other options" in err and "n_steps: 60 there, 70 here" in err
     assert status([*common, "--alpha", "4:12:4", "--set", "E=2e9"]) == 2
@@ -125,7 +125,7 @@ def _crash_at_alpha_8(task):
     """A task that kills its worker process at alpha = 8 (as a segfault in an FMU would)."""
     if task["name"] == "alpha_deg=8":
         os._exit(7)
-    from orchestrator.sweep import solve_point
+    from orchestrator.study_points import solve_point
 
     return solve_point(task)
 
@@ -151,12 +151,12 @@ def test_a_failing_point_is_recorded_and_the_others_finish(cluster, fmu_root, tm
     import cloudpickle
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    study = sweep.Study(tmp_path / "crash", "rectangular", [sweep.Axis("flow.alpha_deg", (4.0, 8.0, 12.0))], {},
+    study = study_store.Study(tmp_path / "crash", "rectangular", [study_points.Axis("flow.alpha_deg", (4.0, 8.0, 12.0))], {},
                         (6, 6), {"n_steps": 60}, fmu_dir=fmu_root)
     study.open()
     try:
-        counts = study.run(scheduler=cluster.scheduler_address, refresh=sweep.write_polar,
-                           tasks=(_crash_at_alpha_8, sweep.write_point))
+        counts = study.run(scheduler=cluster.scheduler_address, refresh=polar_tables.write_polar,
+                           tasks=(_crash_at_alpha_8, study_points.write_point))
     finally:
         study.close()
     rows = by_alpha(polar(tmp_path / "crash"))
@@ -185,14 +185,14 @@ def test_bad_input_is_exit_2_with_a_clear_message(options, message, tmp_path, ca
 
 
 def test_values_and_point_names():
-    assert sweep.parse_values("0:1:0.1", numeric=True)[3] == 0.3
-    assert sweep.parse_values("0:30:7", numeric=True) == [0, 7, 14, 21, 28]
-    assert sweep.parse_values("4:20:4,2,4", numeric=True) == [4, 8, 12, 16, 20, 2]
-    assert sweep.parse_values("10:-10:-10", numeric=True) == [10, 0, -10]
-    assert sweep.parse_values('"cosine",uniform,[1,2]', numeric=False) == ["cosine", "uniform", [1, 2]]
-    assert sweep.parse_set("spanwise=cosine,uniform") == ("mesh.spanwise", ["cosine", "uniform"])
-    axes = [sweep.Axis("flow.alpha_deg", (4.0, 12.5)), sweep.Axis("material.E", (1e9,))]
-    assert [name for name, _, _ in sweep.product(axes)] == ["alpha_deg=4_E=1000000000", "alpha_deg=12.5_E=1000000000"]
+    assert values.parse_values("0:1:0.1", numeric=True)[3] == 0.3
+    assert values.parse_values("0:30:7", numeric=True) == [0, 7, 14, 21, 28]
+    assert values.parse_values("4:20:4,2,4", numeric=True) == [4, 8, 12, 16, 20, 2]
+    assert values.parse_values("10:-10:-10", numeric=True) == [10, 0, -10]
+    assert values.parse_values('"cosine",uniform,[1,2]', numeric=False) == ["cosine", "uniform", [1, 2]]
+    assert values.parse_set("spanwise=cosine,uniform") == ("mesh.spanwise", ["cosine", "uniform"])
+    axes = [study_points.Axis("flow.alpha_deg", (4.0, 12.5)), study_points.Axis("material.E", (1e9,))]
+    assert [name for name, _, _ in study_points.product(axes)] == ["alpha_deg=4_E=1000000000", "alpha_deg=12.5_E=1000000000"]
 
 
 def test_mesh_study_prints_the_order_and_the_gci(cluster, fmu_root, tmp_path, capsys):
@@ -222,7 +222,7 @@ def test_ctrl_c_keeps_the_finished_points_and_a_second_run_computes_the_rest(fmu
     out = tmp_path / "polar"
     argv = ["sweep", "rectangular", *MESH, *STEPS, "--alpha", "2:12:2", "--workers", "2", "--out", str(out),
             "--fmu-dir", str(fmu_root)]
-    code = "import sys; from orchestrator.interrupt import main; sys.exit(main())"
+    code = "import sys; from orchestrator.cli import entry; sys.exit(entry())"
     process = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=tmp_path, start_new_session=True,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 180
@@ -244,7 +244,7 @@ def test_ctrl_c_keeps_the_finished_points_and_a_second_run_computes_the_rest(fmu
         assert json.loads((out / row["folder"] / "manifest.json").read_text())["run_id"] == row["run_id"]
         assert state["points"][row["folder"].split("/")[1]]["run_id"] == row["run_id"]
     assert status(argv) == 0
-    assert sweep.WORKER_EXITCODES and all(c == 0 for c in sweep.WORKER_EXITCODES)
+    assert dask_cluster.WORKER_EXITCODES and all(c == 0 for c in dask_cluster.WORKER_EXITCODES)
     again = {r["alpha_deg"]: r for r in polar(out)}
     assert len(again) == 6
     for row in done:

@@ -1,5 +1,6 @@
 """The fmpy master: velocity stepping through the FMUs, relaxation, the memwing command."""
 
+import orchestrator
 import json
 import math
 
@@ -9,9 +10,12 @@ import pytest
 from memwing import cases, membrane, vortex_lattice
 from orchestrator import cli
 from orchestrator.api import open_fmu
-from orchestrator.fmu import build_or_reuse, load
-from orchestrator import velocity_stepping as vs
-from orchestrator.velocity_stepping import CouplingError, Settings, check_grids, newton_error, run
+from orchestrator.fmu import load
+from orchestrator.fmu_cache import build_or_reuse
+from memwing import velocity_stepping as vs
+from memwing.exchange import CouplingError, check_grids, newton_error
+from memwing.options import Settings
+from memwing.velocity_stepping import couple as run
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +91,8 @@ def test_sail_schemes_agree_10x10(fmu_root):
     and the paper's plain iteration with every Newton increment relaxed by 0.3 reach the
     same equilibrium."""
     default = coupled_run(fmu_root, "sail", 10, Settings())[1]
-    plain = coupled_run(fmu_root, "sail", 10, Settings(acceleration="constant", omega=1.0, structure_iterations=1),
-                        structure_parameters={"relaxation": 0.3})[1]
+    plain = coupled_run(fmu_root, "sail", 10, Settings(acceleration="constant", omega=1.0, structure_iterations=1,
+                                                       relaxation=0.3))[1]
     assert default.converged and plain.converged
     print(f"implicit iterations: default {default.n_implicit_iterations}, plain {plain.n_implicit_iterations}")
     # iteration 0 brings the explicit phase's shape into equilibrium with its pressures
@@ -203,7 +207,7 @@ def test_bad_settings(bad):
 
 def test_memwing_run_rectangular_writes_every_file(tmp_path, fmu_root):
     out = tmp_path / "rect"
-    code = cli.main(["run", "rectangular", "--mesh", "6x6", "--steps", "40", "--out", str(out),
+    code = cli.main(["run", "rectangular", "--mesh", "6x6", "--n-steps", "40", "--out", str(out),
                      "--fmu-dir", str(fmu_root)])
     assert code == 0
     data = json.loads((out / "results.json").read_text())
@@ -254,14 +258,14 @@ def test_memwing_rejects_bad_arguments(capsys):
     assert cli.main(["run", "sail", "--nu", "0.7", "--mesh", "4x4", "--fmu-dir", "/nonexistent"]) == 2
     assert "Poisson" in capsys.readouterr().err
     assert cli.main(["run", "sail", "--tangent-reuse", "-1", "--mesh", "4x4", "--fmu-dir", "/nonexistent"]) == 2
-    assert "tangent_reuse must be finite and >= 0" in capsys.readouterr().err
+    assert "tangent_reuse must be >= 0, got -1.0" in capsys.readouterr().err
 
 
 def test_a_result_folder_holds_one_whole_run(tmp_path, fmu_root, monkeypatch):
     """Interrupted while writing, the folder keeps the earlier run whole; files get the
     umask's permissions; every file is in the manifest with the run id of results.json."""
     out = tmp_path / "rect"
-    args = ["run", "rectangular", "--mesh", "4x4", "--steps", "20", "--out", str(out), "--fmu-dir", str(fmu_root)]
+    args = ["run", "rectangular", "--mesh", "4x4", "--n-steps", "20", "--out", str(out), "--fmu-dir", str(fmu_root)]
     assert cli.main(args) == 0
     first = json.loads((out / "results.json").read_text())
     manifest = json.loads((out / "manifest.json").read_text())
@@ -289,7 +293,7 @@ def test_bad_output_and_oversized_lattices_are_refused_before_computing(tmp_path
     assert "GiB of memory" in capsys.readouterr().err
     assert cli.main(["run", "square", "--mesh", "1x1", "--fmu-dir", str(tmp_path)]) == 2
     assert "nothing to solve" in capsys.readouterr().err
-    for bad in (["--newton-relaxation", "0"], ["--newton-relaxation", "1.5"], ["--tol", "inf"],
+    for bad in (["--relaxation", "0"], ["--relaxation", "1.5"], ["--tol", "inf"],
                 ["--blas-threads", "0"], ["--Pi1", "1e300"], ["--Pi1", "1e-120"]):
         assert cli.main(["run", "sail", "--mesh", "4x4", "--fmu-dir", str(tmp_path), *bad]) == 2, bad
         assert capsys.readouterr().err.startswith("memwing: ")
@@ -311,9 +315,9 @@ def test_ctrl_c_is_reported_as_interrupted_with_status_130(tmp_path, fmu_root):
     import time
 
     out = tmp_path / "sail"
-    code = ("import sys; from orchestrator.interrupt import main; "
-            f"sys.argv = ['memwing', 'run', 'sail', '--mesh', '8x8', '--steps', '4000', '--out', {str(out)!r}, "
-            f"'--fmu-dir', {str(fmu_root)!r}]; sys.exit(main())")
+    code = ("import sys; from orchestrator.cli import entry; "
+            f"sys.argv = ['memwing', 'run', 'sail', '--mesh', '8x8', '--n-steps', '4000', '--out', {str(out)!r}, "
+            f"'--fmu-dir', {str(fmu_root)!r}]; sys.exit(entry())")
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     lines = []
     for line in proc.stderr:               # the progress lines of the explicit phase
@@ -341,7 +345,7 @@ def test_no_load_is_its_own_equilibrium(fmu_root):
     the unloaded, undeformed membrane is 0, not the 1 that stands before any iteration)."""
     import memwing
 
-    r = memwing.run("rectangular", mesh=(4, 4), overrides={"flow.alpha_deg": 0.0}, fmu_dir=fmu_root)
+    r = orchestrator.run("rectangular", mesh=(4, 4), overrides={"flow.alpha_deg": 0.0}, fmu_dir=fmu_root)
     assert r.converged and r.CL == 0.0 and not r.displacement.any()
     assert r.n_implicit_iterations <= 2
 

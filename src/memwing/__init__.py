@@ -1,9 +1,3 @@
-"""memwing: membrane wing aeroelasticity after Smith & Shyy."""
-
-
-def run(case_or_file, mesh=None, aero=None, **options):
-    """Run a case (a :class:`memwing.cases.Case`, a case file or a paper case's name)
-    through the FMUs and return its result: see :func:`orchestrator.api.run`."""
-    from orchestrator.api import run as run_case
-
-    return run_case(case_or_file, mesh, aero, **options)
+"""memwing: membrane wing aeroelasticity after Smith & Shyy. This package is the library:
+the membrane, the wrinkle law, the vortex lattice and the velocity-stepping master over any
+two participants; running a case through the FMUs is ``orchestrator.run``."""

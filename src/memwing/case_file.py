@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import mesh as meshes
+from . import options
 from .nondim import dynamic_pressure, pi1
 
 if sys.version_info >= (3, 11):
@@ -30,6 +31,7 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 REQUIRED = "required"
+KINDS = {"int": int, "float": float, "str": str, "meshes": (str, list)}   # an option's kind -> its TOML types
 ANALYSES = ("aeroelastic", "uniform-pressure", "rigid")
 SHAPES = {                     # planform shape -> its keys (one of each tuple)
     "rectangle": (("chord",), ("span", "aspect_ratio")),
@@ -53,11 +55,7 @@ SCHEMA = {
              "rho": (float, 1.225)},
     "reference": {"S_ref": (float, None), "c_ref": (float, None), "b": (float, None),
                   "moment_point": (list, None)},
-    "solver": {"n_steps": (int, None), "max_steps": (int, None), "tol": (float, None),
-               "interface_tol": (float, None), "max_iterations": (int, None),
-               "acceleration": (str, None), "omega": (float, None),
-               "structure_iterations": (int, None), "newton_relaxation": (float, None),
-               "tangent_reuse": (float, None)},
+    "solver": {name: (KINDS[o.kind], None) for name, o in options.OPTIONS.items() if "case" in o.routes},
 }
 SUPPORT_COMPONENTS = "xyz"
 
@@ -105,7 +103,8 @@ def _typed(where: str, value, kind):
             raise ValueError(f"{where} must be an integer, got {value!r}")
         return int(value)
     if not isinstance(value, kind):
-        raise ValueError(f"{where} must be a {kind.__name__}, got {value!r}")
+        names = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+        raise ValueError(f"{where} must be a {names}, got {value!r}")
     return value
 
 
@@ -205,6 +204,10 @@ def case_arguments(spec: dict) -> tuple[dict, dict]:
         raise ValueError("the case needs a 'name'")
     grid, material, flow = _table(spec, "mesh"), _table(spec, "material"), _table(spec, "flow")
     reference, solver = _table(spec, "reference"), _table(spec, "solver")
+    try:
+        options.resolve(solver)
+    except ValueError as exc:
+        raise ValueError(f"[solver]: {exc}") from None
     for key in ("nc", "ns"):
         if grid[key] < 1:
             raise ValueError(f"{key!r} in [mesh] must be a positive integer, got {grid[key]!r}")

@@ -190,6 +190,23 @@ def case_file_key(name: str) -> str:
     return SHORT_KEYS[name]
 
 
+def parse_override(text: str) -> tuple[str, object]:
+    """KEY=VALUE of ``--set``: a case-file key (``flow.alpha_deg``, ``analysis``) or a short
+    name (``alpha_deg``, SHORT_KEYS), the value as JSON (``3``, ``0.5``, ``"cosine"``) or
+    text; ValueError for anything else."""
+    import json
+
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not all(part.isidentifier() for part in key.split(".")):
+        raise ValueError(f"override must look like KEY=VALUE, got {text!r}")
+    key = case_file_key(key)
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def get(name: str, **parameters) -> Case:
     """The case ``name`` (a paper case or a case file) with parameters overridden by their
     short names (SHORT_KEYS: nc, ns, Pi1, alpha_deg, nu, E, thickness, Pi2, aspect_ratio,

@@ -4,7 +4,9 @@ relaxation, Aitken, IQN-ILS.
 Each accelerator turns the value the structure was last given (``current``, the panel
 pressures) and the value the aerodynamics now proposes (``candidate``) into the value
 the structure gets next. The fixed point is candidate = current; the interface residual
-is r = candidate - current. ``reset`` starts a new sequence (the implicit phase).
+is r = candidate - current. ``reset`` starts a new sequence. Each accelerator owns its
+trust radius (IQN-ILS's ``max_step``): :meth:`Constant.improved` after an iteration that
+lowered the interface residual, :meth:`Constant.restarted` after a failed one.
 """
 
 from __future__ import annotations
@@ -22,6 +24,26 @@ class Constant:
         if not np.isfinite(omega) or not 0.0 < omega <= 1.0:
             raise ValueError(f"relaxation factor omega must lie in (0, 1], got {omega!r}")
         self.omega = omega
+        self.last_step = np.inf   # |x_next - x| of the last call
+
+    def _next(self, current: np.ndarray, update: np.ndarray) -> np.ndarray:
+        x_next = current + update
+        self.last_step = float(np.linalg.norm(x_next - current))
+        return x_next
+
+    def improved(self) -> None:
+        """The last update lowered the interface residual: a trust radius grows (doubles)."""
+        if self.max_step is not None:
+            self.max_step *= 2.0
+
+    def restarted(self, overshoot: bool) -> "Constant":
+        """A new accelerator of this kind after a failed iteration: half the first factor,
+        and after an ``overshoot`` (the residual grew far over its best) a trust radius of
+        half the last update, at most half the last radius."""
+        radius = self.max_step
+        if overshoot:
+            radius = 0.5 * min(self.last_step, radius or np.inf)
+        return make(self.name, 0.5 * self.omega, radius)
 
     def reset(self) -> None:
         pass
@@ -32,7 +54,7 @@ class Constant:
         return self.omega
 
     def __call__(self, current: np.ndarray, candidate: np.ndarray) -> np.ndarray:
-        return current + self.omega * (candidate - current)
+        return self._next(current, self.omega * (candidate - current))
 
 
 class Aitken(Constant):
@@ -57,7 +79,7 @@ class Aitken(Constant):
             if denominator > 0.0:
                 self._omega = -self._omega * float(self._previous @ dr) / denominator
         self._previous = r
-        return current + self._omega * r
+        return self._next(current, self._omega * r)
 
     @property
     def factor(self) -> float:
@@ -107,7 +129,7 @@ class IQNILS(Constant):
         self._r, self._xt = r, candidate.copy()
         self._factor = None if self._V else self.omega
         if not self._V:
-            return current + self.omega * r
+            return self._next(current, self.omega * r)
         V, W = np.array(self._V).T, np.array(self._W).T
         diag = np.abs(np.diag(np.linalg.qr(V, mode="r")))
         keep = diag > self.filter_tol * diag.max()   # QR filter: drop near-dependent columns
@@ -120,7 +142,7 @@ class IQNILS(Constant):
             if size > self.max_step:
                 self._factor = self.max_step / size
                 update = update * self._factor
-        return current + update
+        return self._next(current, update)
 
 
 METHODS = {m.name: m for m in (Constant, Aitken, IQNILS)}
