@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -24,7 +25,9 @@ from .arguments import (MESH, Help, add_case_options, add_cluster_options, add_m
                         case_argument, case_overrides)
 from .memory import check_memory
 from .paper_cases import figure_run
+from .fmu import read_interface
 from .progress import Progress
+from .result_set import ResultSet
 
 FIGURE_WORKERS = 2          # processes that draw a run's figures (report.figure_workers), at most the usable cores
 
@@ -46,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mesh", type=MESH, help="panels NCxNS, chordwise x spanwise (default: the case's)")
     add_model_options(r)
     add_case_options(r)
-    r.add_argument("--out", type=Path, help="output folder (default results/NAME-NCxNS)")
+    r.add_argument("--out", type=Path, help="output folder (default results/NAME-NCxNS): new, empty, or "
+                   "one of memwing's result sets, which it replaces whole")
+    r.add_argument("--force", action="store_true", help="let --out replace a folder that holds other files")
     r.add_argument("--blas-threads", type=int, default=1,
                    help="BLAS threads for the lattice's LU; one is fastest for the paper's lattice "
                         "sizes, and a second thread on a busy 2-core machine slowed a 576-panel LU 20-fold")
@@ -112,8 +117,16 @@ def prepare(args):
     check_sequence(settings.sequence, args.aero)
     if args.aero is not None and not args.aero.is_file():
         raise ValueError(f"--aero {args.aero}: no such FMU file")
-    out = args.out or Path("results") / f"{case.name}-{case.mesh.nc}x{case.mesh.ns}"
-    return case, settings, out, report.ResultSet(out)
+    out = args.out if args.out is not None else default_out(case, args.aero)
+    return case, settings, out, ResultSet(out, args.force)
+
+
+def default_out(case, aero=None) -> Path:
+    """results/NAME-NCxNS (with the aero model's name after it for an aero FMU of one's own),
+    the case's name reduced to letters, digits and ._+- so that it stays under results/."""
+    name = re.sub(r"[^A-Za-z0-9_.+-]+", "_", case.name).strip("._") or "case"
+    model = f"-{re.sub(r'[^A-Za-z0-9_.+-]+', '_', read_interface(aero).model_name)}" if aero is not None else ""
+    return Path("results") / f"{name}-{case.mesh.nc}x{case.mesh.ns}{model}"
 
 
 def run_command(args) -> int:

@@ -180,6 +180,8 @@ def _schedule(client, order: list, spec, finish, tasks, workers: int | None) -> 
             continue
         i, solving, _ = running.pop(future.key)
         outcome = _outcome(future)
+        if outcome.get("died"):
+            interrupt.check()        # killed with its client (SIGTERM to the group): not a failed point
         if not solving or outcome.get("result") is None:       # done, or it failed: its row says why
             finish(order[i], outcome.get("row", outcome) if solving else outcome)
         else:
@@ -196,7 +198,7 @@ def _outcome(future) -> dict:
 
         if isinstance(exc, KilledWorker):
             return {"error": f"the worker process running it died (a crash, or out of memory): {error_text(exc)}",
-                    "converged": False}
+                    "converged": False, "died": True}
         return {"error": error_text(exc), "converged": False}
 
 

@@ -153,8 +153,15 @@ class LoadedFMU:
             self.interface = read_interface(path)
         except Exception as exc:       # a corrupt or foreign file: say which, in one line
             raise FMULoadError(f"cannot read the FMU {path}: {type(exc).__name__}: {exc}") from exc
-        self.unzip_dir = extract(str(path), unzipdir=unzip_dir)
+        self.unzip_dir = unzip_dir if unzip_dir is not None else _unzip_folder()
         _UNZIPPED.append(self.unzip_dir)   # removed at exit, whatever happens to the instance
+        try:
+            extract(str(path), unzipdir=self.unzip_dir)
+        except Exception as exc:           # a full disk, a damaged archive: nothing half-extracted stays
+            if unzip_dir is None:
+                shutil.rmtree(self.unzip_dir, ignore_errors=True)
+            raise FMULoadError(f"cannot extract the FMU {path} into {self.unzip_dir}: "
+                               f"{type(exc).__name__}: {exc}") from exc
         try:
             self._instantiate(instance_name)
         except Exception as exc:
@@ -282,6 +289,19 @@ class LoadedFMU:
         finally:
             self.fmu.fmi2FreeInstance(self.fmu.component)
             _LOG_TARGETS.pop(self.instance_name, None)
+
+
+def _unzip_folder() -> str:
+    """A new folder for an extracted FMU in the temporary folder, named after this process;
+    those of processes that no longer exist (killed mid-run) are removed first, once."""
+    import tempfile
+
+    from .result_set import remove_stale, staging
+
+    root = Path(tempfile.gettempdir())
+    if not _UNZIPPED:
+        remove_stale(root, "memwing-fmu")
+    return str(staging(root, "memwing-fmu", ""))
 
 
 _LIBRARIES: list = []   # every FMU binary loaded in this process; none is ever unloaded

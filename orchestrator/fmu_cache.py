@@ -81,9 +81,10 @@ def build_or_reuse(case, root=None) -> dict:
     archive, its model, its geometry) before it is used.
     """
     import os
-    import tempfile
 
     import build_fmus
+
+    from .result_set import remove_stale, staging
 
     root = Path(root) if root is not None else cache_root()
     key = _build_key(build_fmus, case)
@@ -96,14 +97,15 @@ def build_or_reuse(case, root=None) -> dict:
     if out.is_dir() and not problems():
         return paths
     root.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".part"))
+    remove_stale(root)                         # builds of processes that were killed
+    stage = staging(root, out.name)
     try:
         build_fmus.build(case, stage)
         (stage / "build.sha256").write_text(key + "\n")
         if out.is_dir() and not problems():    # another run put a good folder there meanwhile
             return paths
         if out.is_dir():                       # damaged: move it aside, then replace it
-            old = Path(tempfile.mkdtemp(dir=root, prefix=f".{out.name}.", suffix=".old"))
+            old = staging(root, out.name, ".old")
             os.replace(out, old / "fmus")
             shutil.rmtree(old, ignore_errors=True)
         try:

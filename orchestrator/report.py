@@ -12,13 +12,13 @@ import csv
 import io
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from memwing import loads, wrinkle
+
+from .result_set import staging_file
 
 STATE_COLOURS = {wrinkle.TAUT: "k", wrinkle.WRINKLED: "tab:blue", wrinkle.SLACK: "tab:red"}
 
@@ -40,7 +40,7 @@ def atomic(path: Path, mode: str = "w", make_folder: bool = True):
     path = Path(path)
     if make_folder:
         path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    fd, tmp = staging_file(path.parent, path.name)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -50,47 +50,6 @@ def atomic(path: Path, mode: str = "w", make_folder: bool = True):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-
-
-class ResultSet:
-    """A run's result files, written into a staging folder beside ``out`` and moved into place
-    whole by :meth:`publish`: the folder holds this run's files or the previous run's, never
-    a mix. Creating it checks that ``out`` can be written, before anything is computed.
-    ``manifest.json`` lists every file with its size and SHA-256, and the run id, which
-    results.json carries too."""
-
-    def __init__(self, out):
-        import uuid
-
-        self.out = Path(out)
-        if self.out.exists() and not self.out.is_dir():
-            raise NotADirectoryError(f"{self.out} exists and is not a folder")
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.run_id = uuid.uuid4().hex[:16]
-        self.path = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.", suffix=".part"))
-        os.chmod(self.path, 0o777 & ~UMASK)
-
-    def publish(self) -> None:
-        import hashlib
-
-        results = self.path / "results.json"
-        if results.exists():
-            data = json.loads(results.read_text())
-            data["run_id"] = self.run_id
-            write_json(results, data)
-        files = {p.name: {"bytes": p.stat().st_size, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
-                 for p in sorted(self.path.iterdir())}
-        write_json(self.path / "manifest.json", {"run_id": self.run_id, "files": files})
-        if self.out.is_dir():
-            old = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.", suffix=".old"))
-            os.replace(self.out, old / "previous")
-            os.replace(self.path, self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self.path, self.out)
-
-    def discard(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
 
 
 def write_json(path, data) -> None:

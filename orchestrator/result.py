@@ -17,6 +17,7 @@ from memwing.options import Settings
 from memwing.velocity_stepping import CouplingResult
 
 from . import report
+from .result_set import ResultSet
 
 
 @dataclass(kw_only=True)
@@ -118,9 +119,10 @@ class Result(CouplingResult):
             data["k"] = data["w_centre_over_c"] * c.Pi1       # w/c = k / Pi1 (Fig. 4a)
         return data
 
-    def write(self, out) -> Path:
-        """Write the result files into the folder ``out`` as one set (report.ResultSet)."""
-        results = report.ResultSet(out)
+    def write(self, out, force: bool = False) -> Path:
+        """Write the result files into the folder ``out`` as one set (orchestrator.result_set:
+        ``out`` must be new, empty or a memwing result set, unless ``force``)."""
+        results = ResultSet(out, force)
         try:
             self.write_files(results.path)
             results.publish()

@@ -57,7 +57,7 @@ def format_value(value) -> str:
         text = value
     else:
         text = json.dumps(value, separators=(",", ":"), sort_keys=True)
-    return re.sub(r"[^A-Za-z0-9.+-]+", "-", text).strip("-") or "-"
+    return re.sub(r"[^A-Za-z0-9.+-]+", "_", text).strip("_") or "_"
 
 
 @dataclasses.dataclass
@@ -189,7 +189,7 @@ def write_point(solved: dict, task: dict) -> dict:
         shared = False             # another machine: the files travel back to the client
     try:
         if shared:
-            result.write(folder)
+            result.write(folder, force=True)       # points/ is the study's own
             row["run_id"] = json.loads((folder / "manifest.json").read_text())["run_id"]
         else:
             with tempfile.TemporaryDirectory(prefix="memwing-point-") as tmp:

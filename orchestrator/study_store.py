@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import itertools
 import json
-import shutil
 import sys
 import uuid
 from pathlib import Path
@@ -15,6 +13,7 @@ from pathlib import Path
 from memwing import cases, options
 
 from . import api, report
+from .result_set import FolderLock, ResultSet, inside, remove_stale
 from .cluster import compute, usable_cpus, wait_closed
 from .study_points import (TOKEN_FILE, Axis, Point, error_text, file_digest, product, solve_point, source_digest,
                            write_point)
@@ -23,7 +22,6 @@ FIRST_COLUMNS = ("alpha_deg", "Pi1", "nu")
 RESULT_COLUMNS = ("converged", "CL", "CDi", "CM_le", "n_implicit_iterations", "n_explicit_steps",
                   "rollbacks", "wall_time_s", "reused", "run_id", "error", "folder")
 STATE_FILE = "sweep.json"
-LOCK_FILE = ".sweep.lock"
 
 
 class Study:
@@ -93,21 +91,19 @@ class Study:
     def open(self) -> None:
         """Lock the folder, check that it holds a study of the same case and options (or
         none), and note which points it holds done. ValueError when it cannot be used."""
-        import fcntl
-
+        if inside(self.out, Path.cwd()):
+            raise ValueError(f"{self.out} is the current folder or contains it: give the {self.kind} a folder "
+                             "of its own")
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"{self.out} exists and is not a folder")
         if self.out.is_dir() and not (self.out / STATE_FILE).exists():
-            foreign = sorted(p.name for p in self.out.iterdir() if p.name not in ("points", LOCK_FILE, TOKEN_FILE))
+            foreign = sorted(p.name for p in self.out.iterdir() if p.name not in ("points", TOKEN_FILE))
             if foreign:
                 raise ValueError(f"{self.out} holds other files ({', '.join(foreign[:3])}"
                                  f"{', ...' if len(foreign) > 3 else ''}) and no {STATE_FILE}: give another --out")
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = FolderLock(self.out)
         (self.out / "points").mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.out / LOCK_FILE, "w")
-        try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise ValueError(f"another memwing study is writing into {self.out}") from None
         state_file = self.out / STATE_FILE
         if state_file.exists():
             try:
@@ -127,15 +123,15 @@ class Study:
         self.token = uuid.uuid4().hex
         with report.atomic(self.out / TOKEN_FILE) as f:
             f.write(self.token + "\n")
-        for stale in itertools.chain((self.out / "points").glob(".*.part"), (self.out / "points").glob(".*.old")):
-            shutil.rmtree(stale, ignore_errors=True)   # left by a worker that was stopped mid-write
+        for folder in (self.out, self.out / "points"):   # left by processes that were stopped mid-write
+            remove_stale(folder)
         report.write_json(state_file, self.state)
 
     def close(self) -> None:
         """Wait for the local cluster to stop, and unlock the folder."""
         wait_closed(self.closing)
         if self._lock is not None:
-            self._lock.close()
+            self._lock.release()
             self._lock = None
 
     def done(self, p: Point) -> dict | None:
@@ -163,8 +159,13 @@ class Study:
         the output folder), write a failed path, note the run in sweep.json."""
         folder = self.out / "points" / p.name
         files = row.pop("files", None)
+        row.pop("died", None)
         if files is not None:
-            results = report.ResultSet(folder)
+            try:
+                results = ResultSet(folder, force=True)       # points/ is the study's own
+            except ValueError as exc:
+                files, row["error"] = None, f"its result files could not be written: {exc}"
+        if files is not None:
             try:
                 for name, data in files.items():
                     (results.path / name).write_bytes(data)
