@@ -13,7 +13,7 @@ package under ``memwing_lib/`` and the build's ``memwing_case.json``. It provide
   fmi2Fatal in pythonfmu's C wrapper);
 * :class:`AeroSlave`, the interface every memwing aerodynamic FMU shares (node
   positions and ``V_inf`` in, panel pressures out, the ``ramp_time`` velocity ramp).
-* :func:`release_guard_at_exit`, which lets a non-Python host exit cleanly despite
+* :func:`release_guard_at_exit`, which lets any host (C or Python) exit cleanly despite
   pythonfmu 0.7's interpreter guard.
 
 All memwing FMUs of one build carry identical copies of this module; when several are
@@ -55,17 +55,11 @@ ensure_memwing()
 _GUARDS_RELEASED_AT_EXIT: set = set()
 
 
-def started_by_fmu_binary() -> bool:
-    """Whether this interpreter was started by an FMU binary (a non-Python host): pythonfmu's
-    binary calls ``Py_Initialize`` without a command line, so ``sys.orig_argv`` is empty; a
-    ``python`` process always has its command line there."""
-    return getattr(sys, "orig_argv", None) == []
-
-
 def release_guard_at_exit(resources) -> List[str]:
-    """In a non-Python host on Linux, release the interpreter guard of the FMU binaries
-    under ``resources/..`` at exit, before the C++ runtime destroys it; returns the binaries
-    newly registered. Never raises.
+    """In any host on Linux (a C/C++ master, or a Python process driving the FMUs through
+    fmpy, ``fmpy.ssp``, libcosim or ``orchestrator.fmu``), release the interpreter guard of
+    the FMU binaries under ``resources/..`` at exit, before the C++ runtime destroys it;
+    returns the binaries newly registered. Never raises.
 
     pythonfmu 0.7's binary holds its guard in a static ``std::shared_ptr``; at exit the
     runtime destroys it and the binary's ELF destructor then calls
@@ -75,8 +69,15 @@ def release_guard_at_exit(resources) -> List[str]:
     function pointer: a Python callback would hold the GIL that ``Py_Finalize`` needs), runs
     before that destructor, which was registered when the binary was loaded, and leaves it
     a null pointer. The binary is pinned (``RTLD_NODELETE``) so that the handler stays
-    mapped whatever the host unloads."""
-    if not sys.platform.startswith("linux") or not resources or not started_by_fmu_binary():
+    mapped whatever the host unloads.
+
+    A Python host needs it as much as a C one: exit handlers run after ``Py_FinalizeEx``,
+    and there the guard only drops the static reference (Python was not started by the
+    binary, so its thread has nothing to finalize). Without it, a script that drives the
+    FMUs with fmpy's ``FMU2Slave`` (``freeInstance`` or not) or ``fmpy.ssp.simulate_ssp``
+    writes into a freed chunk at every exit, and glibc aborts now and then
+    ("corrupted double-linked list")."""
+    if not sys.platform.startswith("linux") or not resources:
         return []
     import ctypes
 
@@ -181,7 +182,7 @@ class BufferedSlave(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        release_guard_at_exit(self.resources)   # non-Python hosts only: a clean exit
+        release_guard_at_exit(self.resources)   # any host: a clean exit
         self._starts: List[float] = []
         self._slices: Dict[str, slice] = {}
         self._arrays = set()
@@ -516,8 +517,15 @@ class BufferedSlave(Fmi2Slave):
 
     @staticmethod
     def _fmu_state_from_bytes(data: bytes):
-        with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as arrays:
-            return _unflatten(arrays)["s"]
+        """The state of :meth:`_fmu_state_to_bytes`; for bytes that are none (empty, garbage,
+        another program's) a state that names them, which fmi2SetFMUstate then refuses and
+        logs: an exception here would be fmi2Fatal, and pythonfmu 0.7's binary then crashed
+        its host at exit."""
+        try:
+            with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as arrays:
+                return _unflatten(arrays)["s"]
+        except Exception as exc:
+            return {"identity": f"unreadable bytes ({len(data)} of them: {type(exc).__name__}: {exc})"}
 
     # -------------------------------------------------------------------- xml
     def to_xml(self, model_options: Dict[str, str] = dict()) -> Element:

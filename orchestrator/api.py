@@ -51,10 +51,12 @@ def resolve_case(case_or_file, mesh=None, overrides=None) -> tuple[cases.Case, d
     return cases.load(case_or_file, dotted)
 
 
-def open_fmu(path, case, model=None, extra=None, notes=None) -> LoadedFMU:
+def open_fmu(path, case, model=None, extra=None, notes=None, time_limit=None) -> LoadedFMU:
     """Load and initialize the FMU at ``path`` with the parameters of ``case`` it has;
-    the ones it lacks are named in ``notes``."""
+    the ones it lacks are named in ``notes``; ``time_limit``: the seconds each call may take
+    (orchestrator.interrupt)."""
     fmu = LoadedFMU(path)
+    fmu.time_limit = time_limit
     unknown = sorted(k for k in extra or {} if not fmu.has(k))
     if unknown:
         fmu.close()
@@ -173,7 +175,7 @@ def _rigid(case, settings, paths, aero_path, foreign, aero_parameters, structure
            t0) -> Result:
     """The aero FMU alone, once, on the undeformed lattice."""
     notes, split = [], {}
-    fmu = open_fmu(aero_path, case, "VortexLattice", aero_parameters, notes)
+    fmu = open_fmu(aero_path, case, "VortexLattice", aero_parameters, notes, settings.fmu_time_limit)
     split["build_and_load"] = time.perf_counter() - t0
     try:
         for axis, values in zip("xyz", case.mesh.nodes.T):
@@ -202,9 +204,10 @@ def _coupled(case, settings, paths, aero_path, foreign, aero_parameters, structu
         if u_start is not None:
             extra.update({f"u_start_{axis}": u_start[:, c] for c, axis in enumerate("xyz")})
         t_load = time.perf_counter()
-        structure = open_fmu(paths["MembraneStructure"], case, extra=extra)
+        structure = open_fmu(paths["MembraneStructure"], case, extra=extra, time_limit=settings.fmu_time_limit)
         try:
-            fmu = open_fmu(aero_path, case, None if foreign else case.aero, aero_parameters, notes)
+            fmu = open_fmu(aero_path, case, None if foreign else case.aero, aero_parameters, notes,
+                           settings.fmu_time_limit)
         except BaseException:
             structure.close()
             raise

@@ -76,6 +76,12 @@ def run_single(case, settings, args, out: Path) -> dict:
     return result.summary()
 
 
+def fail(exc, status: int) -> int:
+    """Say what went wrong in one line, ``memwing: ...``, and return the exit status."""
+    print("memwing: " + " ".join(str(exc).split()), file=sys.stderr)
+    return status
+
+
 def print_summary(data, stream=sys.stdout):
     rows = data.get("sweep") or [data]
     keys = [k for k in ("aspect_ratio", "Pi1", "CL", "CDi", "CM_le", "CL_alpha", "relative_to_helmbold",
@@ -138,8 +144,7 @@ def run_command(args) -> int:
     try:
         case, settings, out, results = prepare(args)
     except (ValueError, TypeError, OSError) as exc:
-        print(f"memwing: {exc}", file=sys.stderr)
-        return 2
+        return fail(exc, 2)
     run = figure_run(args) or run_single
     try:
         with threadpool_limits(limits=args.blas_threads, user_api="blas"), \
@@ -149,12 +154,10 @@ def run_command(args) -> int:
         results.publish()
     except CouplingError as exc:
         results.discard()
-        print(f"memwing: {report.failed_history(out, exc)}", file=sys.stderr)
-        return 1
+        return fail(report.failed_history(out, exc), 1)
     except (ValueError, OSError, RuntimeError) as exc:   # FMUStepError, FMULoadError, a build that failed
         results.discard()
-        print(f"memwing: {exc}", file=sys.stderr)
-        return 1
+        return fail(exc, 1)
     except BaseException:
         results.discard()
         raise

@@ -17,6 +17,8 @@ from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
 
+from . import interrupt
+
 
 def installed_pythonfmu(strict: bool = True):
     """Import pythonfmu from its installation (by location), before this process loads an
@@ -60,6 +62,20 @@ class FMUStepError(RuntimeError):
     def __init__(self, message, status):
         super().__init__(message)
         self.status = status
+
+    @property
+    def fatal(self) -> bool:
+        """fmi2Fatal: the instance is unusable; only freeing it is allowed (FMI 2.0, 2.1.3)."""
+        return self.status == FATAL
+
+
+class FMUUnusable(RuntimeError):
+    """A call on an instance that is closed, or that returned fmi2Fatal."""
+
+    fatal = True
+
+
+FATAL = 4
 
 
 class Variable(NamedTuple):
@@ -200,6 +216,8 @@ class LoadedFMU:
                              modelIdentifier=interface.model_identifier, instanceName=name)
         _LIBRARIES.append(self.fmu.dll)   # before instantiate: that makes pythonfmu's guard
         self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+        self.unusable: str | None = None     # why no call but freeing is allowed (closed, fmi2Fatal)
+        self.time_limit: float | None = None  # s a call may take before the process is abandoned
         self.can_checkpoint = interface.can_checkpoint
 
     def _log(self, status, text):
@@ -220,73 +238,86 @@ class LoadedFMU:
     def initialize(self, start_time=0.0, parameters=None):
         """setupExperiment, enterInitializationMode, set ``parameters`` (scalars or whole
         arrays by name), exitInitializationMode."""
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
+        self._call("fmi2SetupExperiment", self.fmu.setupExperiment, None, start_time)
+        self._call("fmi2EnterInitializationMode", self.fmu.enterInitializationMode)
         for name, value in (parameters or {}).items():
             if name in self.variables and self.variables[name].type == "Integer":
-                self.fmu.setInteger([self.variables[name].valueReference], [int(value)])
+                self.set_integer(name, value)
             else:
                 self.set(name, value)
-        self.fmu.exitInitializationMode()
+        self._call("fmi2ExitInitializationMode", self.fmu.exitInitializationMode)
         return self
+
+    def _call(self, what: str, function, *args):
+        """``function(*args)`` (an fmpy call) on a usable instance; after fmi2Fatal the instance
+        is marked unusable and FMUStepError (fatal) names the call and the logged reason."""
+        from fmpy.fmi1 import FMICallException
+
+        if self.unusable is not None:
+            raise FMUUnusable(f"the {self.model_name} FMU instance {self.unusable}: {what} is not allowed")
+        seen = len(self.messages)
+        try:
+            with interrupt.fmu_call(f"{self.model_name}'s {what}", self.time_limit):
+                return function(*args)
+        except FMICallException as exc:
+            reasons = [text for status, text in self.messages[seen:] if status >= 2]
+            if exc.status == FATAL:
+                self.unusable = f"returned fmi2Fatal in {what}"
+            text = f"{self.model_name}: {exc}: " + " | ".join(reasons or ["(no reason logged)"])
+            raise FMUStepError(" ".join(text.split()), exc.status) from exc
 
     def set(self, name, values):
         vr = self.refs(name)
         values = self._np.ascontiguousarray(self._np.broadcast_to(values, vr.shape), dtype=self._np.float64)
-        self.fmu.fmi2SetReal(self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
-                             values.ctypes.data_as(self._preal))
+        self._call("fmi2SetReal", self.fmu.fmi2SetReal, self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
+                   values.ctypes.data_as(self._preal))
 
     def get(self, name):
         vr = self.refs(name)
         out = self._np.empty(vr.size)
-        self.fmu.fmi2GetReal(self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
-                             out.ctypes.data_as(self._preal))
+        self._call("fmi2GetReal", self.fmu.fmi2GetReal, self.fmu.component, vr.ctypes.data_as(self._pvr), vr.size,
+                   out.ctypes.data_as(self._preal))
         return out if name in self._refs else float(out[0])
 
     def get_integer(self, name):
-        return self.fmu.getInteger([self.variables[name].valueReference])[0]
+        return self._call("fmi2GetInteger", self.fmu.getInteger, [self.variables[name].valueReference])[0]
 
     def set_integer(self, name, value):
-        self.fmu.setInteger([self.variables[name].valueReference], [int(value)])
+        self._call("fmi2SetInteger", self.fmu.setInteger, [self.variables[name].valueReference], [int(value)])
 
     def positions(self):
         return self._np.stack([self.get("x"), self.get("y"), self.get("z")], axis=1)
 
     def step(self, current_time, step_size):
-        """fmi2DoStep; on fmi2Discard/Error raises FMUStepError with the FMU's logged reason."""
-        from fmpy.fmi1 import FMICallException
-
-        seen = len(self.messages)
-        try:
-            self.fmu.doStep(currentCommunicationPoint=current_time, communicationStepSize=step_size)
-        except FMICallException as exc:
-            reasons = [text for status, text in self.messages[seen:] if status >= 2]
-            raise FMUStepError(f"{exc}: " + " | ".join(reasons or ["(no reason logged)"]),
-                               exc.status) from exc
+        """fmi2DoStep; on fmi2Discard, Error or Fatal raises FMUStepError with the FMU's
+        logged reason (``fatal`` after fmi2Fatal, when the instance is unusable)."""
+        self._call("fmi2DoStep", self.fmu.doStep, current_time, step_size)
 
     def get_state(self):
         """fmi2GetFMUstate: a handle to a copy of the FMU's state (free it with :meth:`free_state`)."""
-        return self.fmu.getFMUState()
+        return self._call("fmi2GetFMUstate", self.fmu.getFMUState)
 
     def set_state(self, state) -> None:
         """fmi2SetFMUstate; FMUStepError if the FMU refuses it."""
-        from fmpy.fmi1 import FMICallException
-
-        try:
-            self.fmu.setFMUState(state)
-        except FMICallException as exc:
-            raise FMUStepError(f"{self.model_name} could not restore its state: {exc}", exc.status) from exc
+        self._call("fmi2SetFMUstate", self.fmu.setFMUState, state)
 
     def free_state(self, state) -> None:
-        self.fmu.freeFMUState(state)
+        """fmi2FreeFMUstate; nothing on an unusable instance (its states go with it)."""
+        if self.unusable is None:
+            self._call("fmi2FreeFMUstate", self.fmu.freeFMUState, state)
 
     def close(self):
-        """Terminate and free the instance. The FMU's shared library stays loaded: a
-        pythonfmu binary hands objects to this interpreter that the garbage collector may
-        still visit, and unloading it under them crashed the process."""
+        """Terminate and free the instance (after fmi2Fatal only free it, the one call FMI
+        allows then); any later call raises FMUUnusable. The FMU's shared library stays
+        loaded: a pythonfmu binary hands objects to this interpreter that the garbage
+        collector may still visit, and unloading it under them crashed the process."""
+        if self.unusable is not None and self.unusable.startswith("is closed"):
+            return
         try:
-            self.fmu.terminate()
+            if self.unusable is None:
+                self.fmu.terminate()
         finally:
+            self.unusable = "is closed"
             self.fmu.fmi2FreeInstance(self.fmu.component)
             _LOG_TARGETS.pop(self.instance_name, None)
 
@@ -327,6 +358,8 @@ def release_pythonfmu_state(libraries) -> int:
     "corrupted double-linked list" (about one run of the 24 x 24 sail in four, with every
     result already written). Calling the hook first leaves both teardown paths a null
     pointer; the guard only matters to hosts that pythonfmu itself started Python in.
+    The FMUs also register the hook with libc's ``__cxa_atexit`` in every host
+    (``memwing_fmi.release_guard_at_exit``); calling it twice is harmless.
     """
     released = 0
     for dll in libraries:

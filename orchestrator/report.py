@@ -82,6 +82,29 @@ def write_png(path, fig) -> None:
         f.write(buffer.getvalue())
 
 
+def die_with_parent(parent: int) -> None:
+    """Make this process end when its parent ``parent`` does (SIGKILL, a crash): Linux's
+    PR_SET_PDEATHSIG; elsewhere nothing. A worker left behind holds its parent's terminal
+    and pipes open for good."""
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)    # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:     # the parent died before the request
+        os._exit(0)
+
+
+def _figure_worker(parent: int) -> None:
+    die_with_parent(parent)
+    pyplot()
+
+
 def pyplot():
     import matplotlib
 
@@ -96,6 +119,7 @@ def pyplot():
 # as long as a quarter of that run's solve. Worker processes started before the solve
 # import it while the solve runs on the other core, and then draw the figures side by side.
 
+QUIET_TRACKER = "ignore::UserWarning:multiprocessing.resource_tracker"
 _workers = None     # the ProcessPoolExecutor of the open figure_workers block, if any
 _drawing = []       # (future, figure, args) sent to it and not yet waited for
 
@@ -118,14 +142,24 @@ def figure_workers(n: int = 2):
     main = threading.current_thread() is threading.main_thread()
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     pool = None
+    # The pool's semaphores start multiprocessing's resource tracker, which outlives a process
+    # that is abandoned (orchestrator.interrupt) and then removes them, with a warning that
+    # is noise there: the tracker is told to keep quiet.
+    warnings = os.environ.get("PYTHONWARNINGS")
+    os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [warnings, QUIET_TRACKER]))
     try:
-        pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=pyplot)
+        pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"), initializer=_figure_worker,
+                                   initargs=(os.getpid(),))
         for _ in range(n):           # one task each, so that all n start at once
             pool.submit(int)
         _workers = pool
     except (OSError, NotImplementedError, BrokenProcessPool):   # no semaphores or processes here
         pass
     finally:
+        if warnings is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = warnings
         if main:
             signal.signal(signal.SIGINT, handler)
     try:

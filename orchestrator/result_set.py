@@ -23,6 +23,8 @@ import socket
 import tempfile
 from pathlib import Path
 
+from . import interrupt
+
 MANIFEST = "manifest.json"
 _STAGED = re.compile(r"^\.(?P<name>.+)\.(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[A-Za-z0-9_]{8}(?P<kind>\.part|\.old|)$")
 
@@ -172,6 +174,7 @@ class ResultSet:
         except BaseException:
             self.lock.release()
             raise
+        self._abandon = interrupt.on_abandon(self._remove)    # a process abandoned mid-run leaves nothing
 
     def publish(self) -> None:
         """Move the staged files into place, replacing what ``out`` holds; ValueError (the
@@ -201,9 +204,14 @@ class ResultSet:
             else:
                 os.replace(self.path, self.out)
         finally:
+            interrupt.forget(self._abandon)
             self.lock.release()
 
     def discard(self) -> None:
+        interrupt.forget(self._abandon)
+        self._remove()
+
+    def _remove(self) -> None:
         shutil.rmtree(self.path, ignore_errors=True)
         self.lock.release()
 

@@ -147,12 +147,12 @@ def test_c_host_exits_cleanly_with_the_right_results(setup, what, mode):
     assert statuses == [0] * RUNS
 
 
-def test_python_hosts_are_left_alone():
-    """In a python process (sys.orig_argv filled) the FMUs register no exit handler."""
+def test_release_guard_needs_mapped_binaries():
+    """Python hosts are covered too (tests/test_exit_heap.py); with no binary of the FMU
+    mapped under resources/../binaries nothing is registered."""
     sys.path.insert(0, str(ROOT / "fmus"))
     try:
         import memwing_fmi
     finally:
         sys.path.remove(str(ROOT / "fmus"))
-    assert not memwing_fmi.started_by_fmu_binary()
     assert memwing_fmi.release_guard_at_exit(str(ROOT / "fmu-build" / "resources")) == []

@@ -123,12 +123,17 @@ class Exchange:
         self._clock("aerodynamics", t0)
 
     def read_pressures(self):
-        """dp_aero and the coefficients of the aero participant's last solve."""
+        """dp_aero and the coefficients of the aero participant's last solve; StepFailed
+        naming them where they are not finite (a model that answered fmi2OK all the same)."""
         t0 = time.perf_counter()
-        out = self.aero.get("dp"), {name: self.aero.get(name) for name in self.outputs}
+        dp, coefficients = self.aero.get("dp"), {name: self.aero.get(name) for name in self.outputs}
         self.krylov_iterations = self.aero.get_integer("krylov_iterations") if self.krylov else 0
         self._clock("exchange", t0)
-        return out
+        bad = np.count_nonzero(~np.isfinite(dp))
+        if bad:
+            raise StepFailed(f"{self.aero.model_name} answered its step at pseudo-time {self.t:g} with "
+                             f"{bad} non-finite dp of {dp.size}")
+        return dp, coefficients
 
     # -- the structure participant
     def write_pressures(self, dp) -> None:
@@ -191,9 +196,15 @@ EXPLICIT_RELAXATION = 0.3   # the structure's Newton factor in the explicit phas
 
 
 def _step(fmu, t):
+    """One step of ``fmu`` at pseudo-time t: StepFailed (roll back) if it discarded it or
+    failed; CouplingError (stop: nothing but freeing it is allowed) if it is unusable, as
+    after fmi2Fatal (an exception with ``fatal`` true)."""
     seen = len(fmu.messages)
     try:
         fmu.step(t, 1.0)
-    except Exception as exc:  # fmpy raises on fmi2Error / fmi2Discard
-        reasons = "; ".join(text for _, text in fmu.messages[seen:][-3:]) or str(exc)
+    except Exception as exc:  # fmpy raises on fmi2Discard, fmi2Error and fmi2Fatal
+        reasons = " ".join(("; ".join(text for _, text in fmu.messages[seen:][-3:]) or str(exc)).split())
+        if getattr(exc, "fatal", False):
+            raise CouplingError(f"{fmu.model_name} failed for good at pseudo-time {t:g} (fmi2Fatal: it cannot "
+                                f"be stepped, restored or asked again): {reasons}") from exc
         raise StepFailed(f"{fmu.model_name} failed at pseudo-time {t:g}: {reasons}") from exc

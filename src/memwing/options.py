@@ -139,6 +139,9 @@ class Settings:
     stall_iterations: int = option(50, "after a restart: iterations without a better interface residual "
                                    "before the ramp is taken again", "int", low=1)
     max_ramps: int = option(3, "ramps again from the start, each with twice the steps", "int", low=0)
+    fmu_time_limit: float = option(3600.0, "the seconds one FMU call may take before the run is abandoned (an "
+                                   "FMU that blocks: its folder is removed, exit status 1)", low=0.0, open="low",
+                                   unit="s")
     sequence: object = option("auto", "mesh sequencing: these coarser lattices first (NCxNS,NCxNS,..., "
                               "coarsest first), each from the one before, then this one from the last with "
                               "the implicit phase only; auto: above 256 panels, halvings down to at most 256 "
