@@ -189,14 +189,17 @@ def _edge_sets(nc: int, ns: int, aliases: dict) -> dict:
     return sets
 
 
-def _lattice(nc, ns, x_le, chord, y, chordwise, camber, aliases) -> Mesh:
-    """Nodes x = x_le(y) + t_i c(y) at span stations y_j, with optional camber z(t, y)."""
+def _lattice(nc, y, x_le, chord, chordwise, camber, aliases, z_le=0.0) -> Mesh:
+    """Nodes x = x_le_j + t_i c_j at the span stations y_j (arrays over j), at the height
+    z_le_j plus an optional camber z(t, y)."""
     t = spacing(nc, chordwise)
     T, Y = np.meshgrid(t, y)  # (ns+1, nc+1)
-    X = x_le(Y) + T * chord(Y)
-    Z = np.zeros_like(X) if camber is None else np.broadcast_to(camber(T, Y), X.shape).astype(float)
+    X = np.asarray(x_le)[:, None] + T * np.asarray(chord)[:, None]
+    Z = np.broadcast_to(np.asarray(z_le, dtype=float)[..., None], X.shape)
+    if camber is not None:
+        Z = Z + camber(T, Y)
     nodes = np.stack([X, Y, Z], axis=-1).reshape(-1, 3)
-    return Mesh(nodes, nc, ns, _edge_sets(nc, ns, aliases))
+    return Mesh(nodes, nc, len(y) - 1, _edge_sets(nc, len(y) - 1, aliases))
 
 
 def _check_sizes(**sizes):
@@ -211,7 +214,7 @@ def rectangle(chord: float, span: float, nc: int, ns: int, chordwise="uniform",
     _check_sizes(chord=chord, span=span)
     y0 = -0.5 * span if y0 is None else y0
     y = y0 + span * spacing(ns, spanwise)
-    return _lattice(nc, ns, lambda Y: 0.0 * Y, lambda Y: chord + 0.0 * Y, y, chordwise, camber, {})
+    return _lattice(nc, y, 0.0 * y, chord + 0.0 * y, chordwise, camber, {})
 
 
 def ellipse(root_chord: float, span: float, nc: int, ns: int, chordwise="uniform",
@@ -220,8 +223,8 @@ def ellipse(root_chord: float, span: float, nc: int, ns: int, chordwise="uniform
     at x = c0/4, y in [-b/2, b/2]; the chord vanishes at both tips."""
     _check_sizes(root_chord=root_chord, span=span)
     y = span * (spacing(ns, spanwise) - 0.5)
-    c = lambda Y: root_chord * np.sqrt(np.clip(1.0 - (2.0 * Y / span) ** 2, 0.0, None))  # noqa: E731
-    return _lattice(nc, ns, lambda Y: 0.25 * (root_chord - c(Y)), c, y, chordwise, camber, {})
+    c = root_chord * np.sqrt(np.clip(1.0 - (2.0 * y / span) ** 2, 0.0, None))
+    return _lattice(nc, y, 0.25 * (root_chord - c), c, chordwise, camber, {})
 
 
 def triangle(foot: float, luff: float, nc: int, ns: int, chordwise="uniform",
@@ -233,8 +236,7 @@ def triangle(foot: float, luff: float, nc: int, ns: int, chordwise="uniform",
     y = luff * spacing(ns, spanwise)
     aliases = {"luff": "leading_edge", "leech": "trailing_edge", "foot": "root",
                "head": "tip", "tack": "le_root", "clew": "te_root"}
-    return _lattice(nc, ns, lambda Y: 0.0 * Y, lambda Y: foot * (1.0 - Y / luff), y,
-                    chordwise, camber, aliases)
+    return _lattice(nc, y, 0.0 * y, foot * (1.0 - y / luff), chordwise, camber, aliases)
 
 
 def quadrilateral(corners, nc: int, ns: int, chordwise="uniform", spanwise="uniform") -> Mesh:
