@@ -10,6 +10,10 @@ The x axis points chordwise toward the trailing edge, y along the span, z up.
 Planforms whose chord vanishes at an edge (ellipse tips, the sail's head) have
 coincident nodes there; :attr:`Mesh.representative` ties each node to the first node at
 the same position so the structure moves them as one.
+
+Shapes: rectangle, ellipse, the right-triangle sail, a quadrilateral, and a planform
+given by spanwise stations (:func:`sections`: leading-edge points and chords, linear in
+between, each station on a lattice line), of which the triangle is the two-station case.
 """
 
 from __future__ import annotations
@@ -231,12 +235,88 @@ def triangle(foot: float, luff: float, nc: int, ns: int, chordwise="uniform",
              spanwise="uniform", camber: Callable | None = None) -> Mesh:
     """Right-triangle sail: luff along the y axis from the tack (0, 0) to the head
     (0, luff), foot along x to the clew (foot, 0); chord c(y) = foot (1 - y/luff), so the
-    top row of elements degenerates to triangles at the head."""
+    top row of elements degenerates to triangles at the head. Two :func:`sections`."""
     _check_sizes(foot=foot, luff=luff)
-    y = luff * spacing(ns, spanwise)
-    aliases = {"luff": "leading_edge", "leech": "trailing_edge", "foot": "root",
-               "head": "tip", "tack": "le_root", "clew": "te_root"}
-    return _lattice(nc, y, 0.0 * y, foot * (1.0 - y / luff), chordwise, camber, aliases)
+    return sections([[0.0, 0.0, 0.0], [0.0, luff, 0.0]], [foot, 0.0], nc, ns, chordwise, spanwise, camber)
+
+
+# the sail's names of the edge sets, which every planform given by sections has
+SAIL_NAMES = {"luff": "leading_edge", "leech": "trailing_edge", "foot": "root",
+              "head": "tip", "tack": "le_root", "clew": "te_root"}
+
+
+def sections(le, chord, nc: int, ns: int, chordwise="uniform", spanwise="uniform",
+             camber: Callable | None = None) -> Mesh:
+    """A planform given by spanwise stations: leading-edge points ``le`` (S, 3), y strictly
+    increasing, and chords (S,) running along +x from them (0 only at the first or last
+    station). Leading edge, height and chord are linear in y between stations, each
+    station lies on a lattice line (:func:`station_lines`), and an optional camber z(t, y)
+    adds to the height. Node sets: the edges and corners, also by the sail's names."""
+    le, chord = check_stations(le, chord)
+    y, k, u = station_lines(le[:, 1], ns, spanwise)
+    at = lambda v: v[k] * (1.0 - u) + v[k + 1] * u  # noqa: E731  (exact at the stations)
+    return _lattice(nc, y, at(le[:, 0]), at(chord), chordwise, camber, SAIL_NAMES, z_le=at(le[:, 2]))
+
+
+def check_stations(le, chord) -> tuple[np.ndarray, np.ndarray]:
+    """The stations of :func:`sections` as arrays; ValueError naming the first bad one."""
+    try:
+        le, chord = np.array(le, dtype=float), np.array(chord, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("stations need leading-edge points [x, y, z] and chords as numbers") from None
+    if len(le) < 2:
+        raise ValueError(f"a planform needs two stations at least, got {len(le)}")
+    if le.ndim != 2 or le.shape[1] != 3 or chord.shape != (len(le),):
+        raise ValueError(f"stations need one leading-edge point [x, y, z] and one chord each, got "
+                         f"points of shape {le.shape} and chords of shape {chord.shape}")
+    last = len(le) - 1
+    for k in range(len(le)):
+        if not np.all(np.isfinite(le[k])):
+            raise ValueError(f"the leading edge at station {k} must be finite, got {le[k].tolist()}")
+        if not (np.isfinite(chord[k]) and chord[k] >= 0):
+            raise ValueError(f"the chord at station {k} must be finite and >= 0, got {float(chord[k])!r}")
+        if chord[k] == 0 and 0 < k < last:
+            raise ValueError(f"the chord at station {k} is 0: only the first or the last station may "
+                             "have a chord of 0 (a tip or a head)")
+        if k and not le[k, 1] > le[k - 1, 1]:
+            raise ValueError(f"y at station {k} ({float(le[k, 1])!r}) must be above y at station {k - 1} "
+                             f"({float(le[k - 1, 1])!r}): stations run along the span, y strictly increasing")
+    if not np.any(chord > 0):
+        raise ValueError("every station has a chord of 0: the planform has no area")
+    return le, chord
+
+
+def segment_panels(y_stations, ns: int) -> np.ndarray:
+    """Spanwise panels of each segment between consecutive stations: the ns panels shared
+    in proportion to the segments' lengths in y, one at least each. Each segment takes its
+    share rounded down (at least 1); the panels left over go one by one to the segments
+    furthest below their share, and any too many come back from those furthest above it
+    (ties: the first segment)."""
+    lengths = np.diff(np.asarray(y_stations, dtype=float))
+    if int(ns) != ns or ns < len(lengths):
+        raise ValueError(f"{len(lengths) + 1} stations need ns >= {len(lengths)} spanwise panels "
+                         f"(one per segment at least), got ns = {ns!r}")
+    share = int(ns) * lengths / lengths.sum()
+    n = np.maximum(np.floor(share).astype(int), 1)
+    while n.sum() < ns:
+        n[np.argmax(share - n)] += 1
+    while n.sum() > ns:
+        n[np.argmax(np.where(n > 1, n - share, -np.inf))] -= 1
+    return n
+
+
+def station_lines(y_stations, ns: int, kind: str = "uniform"):
+    """The span stations y_j (ns+1,) of a lattice on which every station is a line: each
+    segment takes :func:`segment_panels` panels spaced by ``kind`` within it. Also, for
+    each line, its segment k and its fraction u = (y - y_k) / (y_k+1 - y_k) there."""
+    ys = np.asarray(y_stations, dtype=float)
+    n = segment_panels(ys, ns)
+    last = len(n) - 1
+    s = [spacing(count, kind)[: None if k == last else -1] for k, count in enumerate(n)]
+    k = np.concatenate([np.full(len(t), k) for k, t in enumerate(s)])
+    s = np.concatenate(s)
+    y = ys[k] * (1.0 - s) + ys[k + 1] * s
+    return y, k, (y - ys[k]) / (ys[k + 1] - ys[k])
 
 
 def quadrilateral(corners, nc: int, ns: int, chordwise="uniform", spanwise="uniform") -> Mesh:

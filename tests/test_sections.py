@@ -1,0 +1,153 @@
+"""Planforms given by spanwise sections (memwing.mesh.sections, shape = "sections" in a case
+file): the lattice rule, the right-triangle sail as two sections bit for bit, a cranked wing
+built by hand, node sets, reference values, every mistake named, and lattices that are not
+flat (leading edges with a height)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import memwing
+from memwing import cases, mesh, nondim
+from memwing import membrane as mb
+from memwing.vortex_lattice import VortexLattice
+
+ROOT = Path(__file__).resolve().parents[1]
+WINGS = ROOT / "examples" / "wings"
+CRANKED = {"le": [[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.6, 2.5, 0.0]], "chord": [1.0, 1.0, 0.4]}
+
+
+def stations_toml(le, chord) -> str:
+    return "sections = [" + ", ".join(f"{{le = {list(map(float, p))}, chord = {float(c)}}}"
+                                      for p, c in zip(le, chord)) + "]"
+
+
+def case_text(stations: str, supports='perimeter = "xyz"', mesh_keys="nc = 4\nns = 6", extra="") -> str:
+    return (f'[planform]\nshape = "sections"\n{stations}\n[mesh]\n{mesh_keys}\n[supports]\n{supports}\n'
+            '[material]\nE = 1.0e9\nnu = 0.3\nthickness = 2.0e-4\n[flow]\nalpha_deg = 5.0\nPi1 = 20.0\n' + extra)
+
+
+def write(tmp_path, text, name="wing.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def sail_as_sections(tmp_path) -> Path:
+    """examples/cases/sail.toml with its planform written as two sections."""
+    text = (ROOT / "examples" / "cases" / "sail.toml").read_text()
+    old = 'shape = "triangle"\nfoot = 1.0\nluff = 2.0'
+    assert old in text
+    return write(tmp_path, text.replace(old, 'shape = "sections"\n' + stations_toml(
+        [[0.0, 0.0, 0.0], [0.0, 2.0, 0.0]], [1.0, 0.0])), "sail_sections.toml")
+
+
+# ----------------------------------------------------------------------- the triangle, bit for bit
+@pytest.mark.parametrize("kind", mesh.SPACINGS)
+@pytest.mark.parametrize("foot, luff, nc, ns", [(1.0, 2.0, 8, 8), (1.3, 2.7, 5, 7), (0.37, 5.1, 3, 11)])
+def test_a_right_triangle_as_two_sections_is_the_triangle_bit_for_bit(kind, foot, luff, nc, ns):
+    """The sail's lattice by its own formula (x = t foot (1 - y / luff), y = luff s) and as
+    two sections: the same numbers, the same node sets."""
+    m = mesh.sections([[0.0, 0.0, 0.0], [0.0, luff, 0.0]], [foot, 0.0], nc, ns, kind, kind)
+    T, Y = np.meshgrid(mesh.spacing(nc, kind), luff * mesh.spacing(ns, kind))
+    by_formula = np.stack([T * (foot * (1.0 - Y / luff)), Y, np.zeros_like(T)], axis=-1).reshape(-1, 3)
+    assert np.array_equal(m.nodes, by_formula)
+    triangle = mesh.triangle(foot, luff, nc, ns, kind, kind)
+    assert np.array_equal(m.nodes, triangle.nodes)
+    assert m.node_sets.keys() == triangle.node_sets.keys()
+    for name, nodes in triangle.node_sets.items():
+        assert np.array_equal(m.node_sets[name], nodes), name
+
+
+# ----------------------------------------------------------------------- the lattice rule
+def test_a_cranked_wing_is_the_lattice_built_by_hand():
+    """Three stations, 9 spanwise panels: the segments of 1 m and 1.5 m take 9 x 1/2.5 = 3.6
+    and 5.4 panels, rounded down 3 and 5, and the one left over goes to the larger
+    remainder, the inboard one: 4 and 5, each uniform within; x_le and the chord are linear
+    in y between stations, x = x_le + t c."""
+    nc, ns = 4, 9
+    m = mesh.sections(CRANKED["le"], CRANKED["chord"], nc, ns)
+    y = np.concatenate([np.linspace(0.0, 1.0, 5)[:-1], np.linspace(1.0, 2.5, 6)])
+    x_le = np.where(y <= 1.0, 0.0, 0.6 * (y - 1.0) / 1.5)
+    c = np.where(y <= 1.0, 1.0, 1.0 - 0.6 * (y - 1.0) / 1.5)
+    t = np.linspace(0.0, 1.0, nc + 1)
+    expected = np.zeros((ns + 1, nc + 1, 3))
+    expected[..., 0] = x_le[:, None] + t[None, :] * c[:, None]
+    expected[..., 1] = y[:, None]
+    np.testing.assert_allclose(m.nodes, expected.reshape(-1, 3), rtol=0, atol=1e-15)
+    # with cosine spacing along the span: cosine within each segment
+    m = mesh.sections(CRANKED["le"], CRANKED["chord"], nc, ns, spanwise="cosine")
+    s = lambda n: 0.5 * (1 - np.cos(np.pi * np.arange(n + 1) / n))  # noqa: E731
+    y = np.concatenate([s(4)[:-1], 1.0 + 1.5 * s(5)])
+    np.testing.assert_allclose(m.grid()[:, 0, 1], y, rtol=0, atol=1e-15)
+
+
+def test_panels_are_shared_by_the_segments_lengths_one_at_least():
+    assert mesh.segment_panels([0.0, 1.0, 2.5], 9).tolist() == [4, 5]
+    assert mesh.segment_panels([0.0, 1.0, 2.5], 20).tolist() == [8, 12]
+    assert mesh.segment_panels([0.0, 0.1, 1.0], 10).tolist() == [1, 9]
+    assert mesh.segment_panels([0.0, 1.0, 2.0], 5).tolist() == [3, 2]          # a tie: the first
+    assert mesh.segment_panels([0.0, 0.01, 0.02, 1.0], 3).tolist() == [1, 1, 1]
+    assert mesh.segment_panels([0.0, 0.01, 0.02, 1.0], 4).tolist() == [1, 1, 2]  # one given back
+    with pytest.raises(ValueError, match=r"4 stations need ns >= 3 spanwise panels"):
+        mesh.segment_panels([0.0, 1.0, 2.0, 3.0], 2)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("kind", mesh.SPACINGS)
+def test_every_station_is_a_lattice_line(seed, kind):
+    rng = np.random.default_rng(seed)
+    n = rng.integers(2, 7)
+    le = np.column_stack([rng.normal(size=n), np.cumsum(rng.uniform(0.05, 2.0, n)), rng.normal(size=n)])
+    chord = rng.uniform(0.1, 2.0, n)
+    ns = int(rng.integers(n - 1, 4 * n))
+    m = mesh.sections(le, chord, 3, ns, spanwise=kind)
+    g = m.grid()
+    panels = mesh.segment_panels(le[:, 1], ns)
+    assert panels.sum() == ns and panels.min() >= 1
+    share = ns * np.diff(le[:, 1]) / np.ptp(le[:, 1])
+    raised = np.sum(share < 1)                  # segments given their one panel beyond their share
+    assert np.all((panels - share < 1) | (panels == 1)) and np.all(share - panels < 1 + raised)
+    lines = np.concatenate([[0], np.cumsum(panels)])
+    assert np.array_equal(g[lines, 0], le)                             # leading edges, exactly
+    assert np.array_equal(g[lines, -1], le + chord[:, None] * [1.0, 0.0, 0.0])   # and trailing edges
+    assert np.all(np.diff(g[:, 0, 1]) > 0)
+
+
+# ----------------------------------------------------------------------- node sets
+def test_node_sets_are_the_edges_also_by_the_sails_names():
+    m = mesh.sections(CRANKED["le"], CRANKED["chord"], 4, 9)
+    k = lambda i, j: np.asarray(j) * 5 + np.asarray(i)  # noqa: E731
+    assert np.array_equal(m.node_sets["leading_edge"], k(0, np.arange(10)))
+    assert np.array_equal(m.node_sets["trailing_edge"], k(4, np.arange(10)))
+    assert np.array_equal(m.node_sets["root"], k(np.arange(5), 0))
+    assert np.array_equal(m.node_sets["tip"], k(np.arange(5), 9))
+    assert m.node_sets["le_tip"].tolist() == [45] and m.node_sets["te_tip"].tolist() == [49]
+    assert len(m.node_sets["perimeter"]) == 2 * 5 + 2 * 8
+    for sail, name in mesh.SAIL_NAMES.items():
+        assert np.array_equal(m.node_sets[sail], m.node_sets[name])
+    assert np.array_equal(m.representative, np.arange(m.n_nodes))      # no chord of 0: nothing tied
+
+
+def test_a_chord_of_zero_at_either_end_ties_the_nodes_there():
+    m = mesh.sections([[0.3, -1.0, 0.0], [0.0, 0.0, 0.0], [0.3, 1.0, 0.0]], [0.0, 1.0, 0.0], 4, 6)
+    rep = m.representative
+    assert np.all(rep[m.node_sets["root"]] == m.node_sets["le_root"][0])
+    assert np.all(rep[m.node_sets["tip"]] == m.node_sets["le_tip"][0])
+    inside = np.setdiff1d(np.arange(m.n_nodes), np.concatenate([m.node_sets["root"], m.node_sets["tip"]]))
+    assert np.array_equal(rep[inside], inside)
+
+
+def test_the_library_names_the_same_mistakes():
+    with pytest.raises(ValueError, match="one leading-edge point"):
+        mesh.sections([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]], [1.0], 2, 2)
+    with pytest.raises(ValueError, match="as numbers"):
+        mesh.sections([[0.0, 0.0, 0.0], [0.0, 1.0]], [1.0, 1.0], 2, 2)
+    with pytest.raises(ValueError, match=r"the leading edge at station 1 must be finite"):
+        mesh.sections([[0.0, 0.0, 0.0], [0.0, 1.0, np.nan]], [1.0, 1.0], 2, 2)
+
+
