@@ -63,6 +63,26 @@ def test_a_right_triangle_as_two_sections_is_the_triangle_bit_for_bit(kind, foot
         assert np.array_equal(m.node_sets[name], nodes), name
 
 
+def test_the_sail_file_as_sections_is_the_sails_case(tmp_path):
+    sections, sail = cases.get(str(sail_as_sections(tmp_path)), nc=8, ns=8), cases.get("sail", nc=8, ns=8)
+    assert np.array_equal(sections.mesh.nodes, sail.mesh.nodes)
+    assert all(np.array_equal(sections.mesh.node_sets[k], v) for k, v in sail.mesh.node_sets.items())
+    assert (sections.S_ref, sections.c_ref, sections.span) == (sail.S_ref, sail.c_ref, sail.span) == (1.0, 1.0, 2.0)
+    assert sections.constraints == sail.constraints
+    assert sections.moment_point == (0.0, 0.0, 0.0)       # the tack, the sail's default too
+
+
+@pytest.mark.slow
+def test_the_sail_as_sections_gives_the_sails_coefficients_bit_for_bit(tmp_path):
+    fmus = tmp_path / "fmus"
+    sail = memwing.run("sail", mesh=(8, 8), fmu_dir=fmus)
+    sections = memwing.run(sail_as_sections(tmp_path), mesh=(8, 8), fmu_dir=fmus)
+    assert sail.converged and sections.converged
+    for key in ("CL", "CDi", "CM_le"):
+        assert sections.coefficients[key] == sail.coefficients[key], key
+    assert np.array_equal(sections.positions, sail.positions)
+
+
 # ----------------------------------------------------------------------- the lattice rule
 def test_a_cranked_wing_is_the_lattice_built_by_hand():
     """Three stations, 9 spanwise panels: the segments of 1 m and 1.5 m take 9 x 1/2.5 = 3.6
@@ -118,6 +138,25 @@ def test_every_station_is_a_lattice_line(seed, kind):
     assert np.all(np.diff(g[:, 0, 1]) > 0)
 
 
+def test_reference_values_of_a_planform_given_by_sections(tmp_path):
+    le = [[0.0, 0.0, 0.0], [0.1, 0.7, 0.05], [0.5, 2.0, 0.2], [0.9, 2.6, 0.3]]
+    chord = [1.2, 1.0, 0.6, 0.2]
+    case = cases.load(write(tmp_path, case_text(stations_toml(le, chord), mesh_keys="nc = 3\nns = 7")))[0]
+    y, c = np.array(le)[:, 1], np.array(chord)
+    area = sum(0.5 * (c[k] + c[k + 1]) * (y[k + 1] - y[k]) for k in range(3))
+    assert case.S_ref == pytest.approx(area, rel=1e-15)
+    # the trapezoids are exact for the linear lattice: its panels' area projected on x-y
+    lattice = VortexLattice(3, 7).reference(case.mesh.nodes)
+    assert lattice["S_ref"] == pytest.approx(area, rel=1e-13)
+    assert (case.c_ref, case.span, case.moment_point) == (1.2, 2.6, (0.0, 0.0, 0.0))
+    # given ones win; a first chord of 0 has no root chord to offer, so c_ref must be given
+    pointed = stations_toml(le, [0.0, 1.0, 0.6, 0.2])
+    with pytest.raises(ValueError, match=r"first chord is 0.*give 'c_ref' in \[reference\]"):
+        cases.load(write(tmp_path, case_text(pointed), "p.toml"))
+    given = cases.load(write(tmp_path, case_text(pointed, extra="[reference]\nc_ref = 0.8\nmoment_point = [0.2, 1.0, 0.0]\n"), "g.toml"))[0]
+    assert (given.c_ref, given.moment_point) == (0.8, (0.2, 1.0, 0.0))
+
+
 # ----------------------------------------------------------------------- node sets
 def test_node_sets_are_the_edges_also_by_the_sails_names():
     m = mesh.sections(CRANKED["le"], CRANKED["chord"], 4, 9)
@@ -140,6 +179,45 @@ def test_a_chord_of_zero_at_either_end_ties_the_nodes_there():
     assert np.all(rep[m.node_sets["tip"]] == m.node_sets["le_tip"][0])
     inside = np.setdiff1d(np.arange(m.n_nodes), np.concatenate([m.node_sets["root"], m.node_sets["tip"]]))
     assert np.array_equal(rep[inside], inside)
+
+
+# ----------------------------------------------------------------------- every mistake named
+BAD = [
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}]", r"'sections' in \[planform\]: a planform needs two stations at least, got 1"),
+    ("sections = []", r"two stations at least, got 0"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = nan}]",
+     r"'chord' at station 1 must be a finite number, got nan"),
+    ("sections = [{le = [0.0, 0.0, inf], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = 1.0}]",
+     r"'le' at station 0 must be a finite number, got inf"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = -0.5}]",
+     r"the chord at station 1 must be finite and >= 0, got -0.5"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = 0.0}, "
+     "{le = [0.0, 2.0, 0.0], chord = 1.0}]", r"the chord at station 1 is 0: only the first or the last"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = 1.0}, "
+     "{le = [0.0, 1.0, 0.0], chord = 1.0}]", r"y at station 2 \(1.0\) must be above y at station 1 \(1.0\)"),
+    ("sections = [{le = [0.0, 1.0, 0.0], chord = 1.0}, {le = [0.0, 0.0, 0.0], chord = 1.0}]",
+     r"y at station 1 \(0.0\) must be above y at station 0 \(1.0\)"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0, twist = 2.0}, {le = [0.0, 1.0, 0.0], chord = 1.0}]",
+     r"'twist' at station 0 is no key of a station, which takes le, chord"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0]}]", r"'chord' at station 1 is missing"),
+    ("sections = [{le = [0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = 1.0}]",
+     r"'le' at station 0 must be three numbers \[x, y, z\] in m, got \[0.0, 0.0\]"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, \"one\", 0.0], chord = 1.0}]",
+     r"'le' at station 1 must be a finite number, got 'one'"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, [0.0, 1.0, 0.0, 1.0]]", r"must be a list of tables .* at station 1"),
+    ("sections = {le = [0.0, 0.0, 0.0], chord = 1.0}", r"'sections' in \[planform\] must be a list"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 0.0}, {le = [0.0, 1.0, 0.0], chord = 0.0}]", r"the planform has no area"),
+    (stations_toml([[0, y, 0] for y in range(8)], [1.0] * 8), r"8 stations need ns >= 7 spanwise panels .* got ns = 6"),
+    ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = 1.0}]\nchord = 1.0",
+     r"'chord' in \[planform\] does not apply to a sections"),
+    ("", r"a sections needs 'sections' in \[planform\]"),
+]
+
+
+@pytest.mark.parametrize("stations, message", BAD)
+def test_every_mistake_in_the_stations_is_named(tmp_path, stations, message):
+    with pytest.raises(ValueError, match=message):
+        cases.load(write(tmp_path, case_text(stations)))
 
 
 def test_the_library_names_the_same_mistakes():

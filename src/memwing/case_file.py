@@ -36,14 +36,16 @@ SHAPES = {                     # planform shape -> its keys (one of each tuple)
     "ellipse": (("root_chord",), ("span", "aspect_ratio")),
     "triangle": (("foot",), ("luff",)),
     "quadrilateral": (("corners",),),
+    "sections": (("sections",),),
 }
+STATION_KEYS = ("le", "chord")   # a station of a planform given by sections
 EXCLUSIVE = {"flow": ("V_inf", "Pi1"), "planform": ("span", "aspect_ratio"), "material": ("pretension", "Pi2")}
 # table -> key -> (type, default); the planform's keys depend on its shape
 SCHEMA = {
     "": {"name": (str, None), "analysis": (str, "aeroelastic"), "description": (str, "")},
     "planform": {"shape": (str, REQUIRED), "chord": (float, None), "span": (float, None),
                  "aspect_ratio": (float, None), "root_chord": (float, None), "foot": (float, None),
-                 "luff": (float, None), "corners": (list, None)},
+                 "luff": (float, None), "corners": (list, None), "sections": (list, None)},
     "mesh": {"nc": (int, REQUIRED), "ns": (int, REQUIRED), "chordwise": (str, "uniform"),
              "spanwise": (str, "uniform")},
     "material": {"E": (float, REQUIRED), "nu": (float, REQUIRED), "thickness": (float, REQUIRED),
@@ -140,7 +142,8 @@ def _positive(where: str, value: float) -> float:
 
 
 def _planform(p: dict, nc: int, ns: int, chordwise: str, spanwise: str):
-    """The lattice and the planform's own reference values (S_ref, c_ref, b)."""
+    """The lattice and the planform's own reference values: S_ref, c_ref (None: none to
+    offer), b and the moment point (None: the lattice's default)."""
     shape = p["shape"]
     if shape not in SHAPES:
         raise ValueError(f"unknown shape {shape!r} in [planform]; choose one of {', '.join(SHAPES)}")
@@ -158,14 +161,16 @@ def _planform(p: dict, nc: int, ns: int, chordwise: str, spanwise: str):
     if shape == "rectangle":
         c = p["chord"]
         b = p.get("span", c * p.get("aspect_ratio", 0.0))
-        return meshes.rectangle(c, b, nc, ns, chordwise, spanwise), c * b, c, b
+        return meshes.rectangle(c, b, nc, ns, chordwise, spanwise), c * b, c, b, None
     if shape == "ellipse":
         c = p["root_chord"]
         b = p.get("span", math.pi * c * p.get("aspect_ratio", 0.0) / 4.0)
-        return meshes.ellipse(c, b, nc, ns, chordwise, spanwise), math.pi * c * b / 4.0, c, b
+        return meshes.ellipse(c, b, nc, ns, chordwise, spanwise), math.pi * c * b / 4.0, c, b, None
     if shape == "triangle":
         return (meshes.triangle(p["foot"], p["luff"], nc, ns, chordwise, spanwise),
-                0.5 * p["foot"] * p["luff"], p["foot"], p["luff"])
+                0.5 * p["foot"] * p["luff"], p["foot"], p["luff"], None)
+    if shape == "sections":
+        return _sections(p["sections"], nc, ns, chordwise, spanwise)
     try:
         corners = np.array(p["corners"], dtype=float)
     except (TypeError, ValueError):
@@ -173,7 +178,45 @@ def _planform(p: dict, nc: int, ns: int, chordwise: str, spanwise: str):
     m = meshes.quadrilateral(corners, nc, ns, chordwise, spanwise)
     x, y = corners.T
     area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    return m, float(area), float(np.hypot(*(corners[1] - corners[0]))), float(np.ptp(y))
+    return (m, float(area), float(np.hypot(*(corners[1] - corners[0]))), float(np.ptp(y)),
+            (float(x[0]), float(y[0]), 0.0))
+
+
+def _stations(given: list) -> tuple[list, list]:
+    """The leading-edge points and chords of 'sections' in [planform]: a list of tables
+    {le = [x, y, z], chord = c}, checked key by key."""
+    le, chord = [], []
+    for k, station in enumerate(given):
+        name = lambda key: f"'sections' in [planform]: {key!r} at station {k}"  # noqa: E731
+        if not isinstance(station, dict):
+            raise ValueError(f"'sections' in [planform] must be a list of tables {{le = [x, y, z], "
+                             f"chord = c}}, got {station!r} at station {k}")
+        unknown = sorted(set(station) - set(STATION_KEYS))
+        if unknown:
+            raise ValueError(f"{name(unknown[0])} is no key of a station, which takes {', '.join(STATION_KEYS)}")
+        missing = [key for key in STATION_KEYS if key not in station]
+        if missing:
+            raise ValueError(f"{name(missing[0])} is missing")
+        point = station["le"]
+        if not isinstance(point, list) or len(point) != 3:
+            raise ValueError(f"{name('le')} must be three numbers [x, y, z] in m, got {point!r}")
+        le.append([_typed(name("le"), v, float) for v in point])
+        chord.append(_typed(name("chord"), station["chord"], float))
+    return le, chord
+
+
+def _sections(given: list, nc: int, ns: int, chordwise: str, spanwise: str):
+    """:func:`_planform` of a planform given by sections: S_ref the area (trapezoids between
+    stations), c_ref the first station's chord (None if 0), b the extent in y, and the
+    moment point the first station's leading edge."""
+    le, chord = _stations(given)
+    try:
+        m = meshes.sections(le, chord, nc, ns, chordwise, spanwise)
+    except ValueError as exc:
+        raise ValueError(f"'sections' in [planform]: {exc}") from None
+    y, c = np.array(le)[:, 1], np.array(chord)
+    area = float(np.sum(0.5 * (c[1:] + c[:-1]) * np.diff(y)))
+    return m, area, (float(c[0]) if c[0] > 0 else None), float(y[-1] - y[0]), tuple(le[0])
 
 
 def _supports(spec: dict, m: meshes.Mesh, analysis: str) -> dict:
@@ -211,8 +254,11 @@ def case_arguments(spec: dict) -> tuple[dict, dict]:
     for key in ("chordwise", "spanwise"):
         if grid[key] not in meshes.SPACINGS:
             raise ValueError(f"{key!r} in [mesh] must be one of {', '.join(meshes.SPACINGS)}, got {grid[key]!r}")
-    m, S_ref, c_ref, b = _planform(_table(spec, "planform"), grid["nc"], grid["ns"],
-                                   grid["chordwise"], grid["spanwise"])
+    m, S_ref, c_ref, b, point = _planform(_table(spec, "planform"), grid["nc"], grid["ns"],
+                                          grid["chordwise"], grid["spanwise"])
+    if c_ref is None and "c_ref" not in reference:
+        raise ValueError("the planform's first chord is 0, so it has no root chord to refer CM_le to: "
+                         "give 'c_ref' in [reference]")
     args = dict(name=top["name"], notes=top["description"], mesh=m, constraints=_supports(spec, m, top["analysis"]),
                 analysis=top["analysis"], S_ref=reference.get("S_ref", S_ref),
                 c_ref=reference.get("c_ref", c_ref), span=reference.get("b", b),
@@ -229,8 +275,8 @@ def case_arguments(spec: dict) -> tuple[dict, dict]:
         if len(point) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in point):
             raise ValueError(f"'moment_point' in [reference] must be [x, y, z] in m, got {point!r}")
         args["moment_point"] = tuple(float(v) for v in point)
-    elif spec["planform"].get("shape") == "quadrilateral":
-        args["moment_point"] = (*np.asarray(spec["planform"]["corners"], dtype=float)[0], 0.0)
+    elif point is not None:
+        args["moment_point"] = point
     if ("V_inf" in flow) == ("Pi1" in flow):
         raise ValueError("give the speed in [flow] as one of 'V_inf' (m/s) or 'Pi1'")
     if "V_inf" in flow:
