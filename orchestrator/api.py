@@ -262,7 +262,8 @@ def run(case_or_file, mesh=None, aero=None, *, overrides=None, aero_parameters=N
     from (:func:`run_case`); ``sequence``: coarser meshes (nc, ns) solved first, each
     starting from the one before, the last giving the start of this one (mesh sequencing);
     "auto" (default): :func:`auto_sequence` for a case file or name with memwing's own aero
-    FMUs, none otherwise; "none" or []: no coarser meshes.
+    FMUs (less the levels the file cannot make: too few spanwise panels for its sections),
+    none otherwise; "none" or []: no coarser meshes.
     Raises ValueError for bad input, CouplingError when the coupled solve fails.
     """
     case, solver = resolve_case(case_or_file, mesh, overrides)
@@ -278,7 +279,8 @@ def run_levels(case_or_file, overrides, case: cases.Case, options: Options, sequ
     automatic = sequence == "auto"
     if automatic:
         own = aero is None and not isinstance(case_or_file, cases.Case) and start is None
-        sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if own else []
+        sequence = [coarse for coarse in (auto_sequence(case.mesh.nc, case.mesh.ns) if own else [])
+                    if builds(case_or_file, coarse, overrides)]
     t0, levels, fallback = time.perf_counter(), [], None
 
     def path():        # the finished levels' history rows, coarsest first
@@ -339,6 +341,16 @@ GAS_DENSITY = 10.0           # kg/m3: below this the fluid is taken for air (wat
 INCOMPRESSIBLE_MACH = 0.3    # where compressibility starts to matter (about 5 % in the pressures)
 SLOW_COUPLING = 40        # implicit iterations above which a membrane run points to --bending (the robustness
                           # matrix: 12-33 up to 24x24, 53-115 from 32x32 on; 10-17 with bending)
+
+
+def builds(case_or_file, mesh, overrides=None) -> bool:
+    """Whether the case file gives a case on the lattice ``mesh`` (nc, ns): a planform given by
+    sections needs a spanwise panel per segment, so a coarse level may have too few."""
+    try:
+        resolve_case(case_or_file, mesh, overrides)
+    except ValueError:
+        return False
+    return True
 
 
 def sequence_meshes(sequence):

@@ -229,3 +229,97 @@ def test_the_library_names_the_same_mistakes():
         mesh.sections([[0.0, 0.0, 0.0], [0.0, 1.0, np.nan]], [1.0, 1.0], 2, 2)
 
 
+# ----------------------------------------------------------------------- lattices that are not flat
+def rolled(theta: float, n: int) -> mesh.Mesh:
+    """The unit square turned by theta about the x axis, as two sections."""
+    return mesh.sections([[0.0, 0.0, 0.0], [0.0, math.cos(theta), math.sin(theta)]], [1.0, 1.0], n, n)
+
+
+def test_a_membrane_turned_out_of_the_x_y_plane_deflects_turned_with_it():
+    """The element works in its initial local frame: the clamped square turned by 25 degrees
+    about x and loaded by the same follower pressure takes the flat one's displacements,
+    turned; unloaded, neither has an internal force."""
+    E, d, theta = 1.0e6, 1.0e-3, math.radians(25.0)
+    R = np.array([[1, 0, 0], [0, math.cos(theta), -math.sin(theta)], [0, math.sin(theta), math.cos(theta)]])
+    p = nondim.dynamic_pressure(10.0, E, d, 1.0)
+    u = []
+    for m in (rolled(0.0, 8), rolled(theta, 8)):
+        M = mb.Membrane(m, E, 0.3, d, {"perimeter": "xyz"}, span=1.0)
+        assert np.abs(M.internal_force()).max() == 0.0
+        mb.load_stepping(M, p, n_steps=10, prestrain=1e-3)
+        u.append(M.u.copy())
+    assert np.abs(u[0]).max() > 0.02
+    np.testing.assert_allclose(u[1], u[0] @ R.T, rtol=0, atol=1e-12)
+
+
+def test_a_v_shaped_membrane_deflects_symmetrically():
+    """Dihedral: two panels rising 20 degrees either side of y = 0 give a kinked lattice of flat
+    trapezoids; clamped all round under a pressure it deflects as its mirror image."""
+    h = math.tan(math.radians(20.0))
+    m = mesh.sections([[0.0, -1.0, h], [0.0, 0.0, 0.0], [0.0, 1.0, h]], [1.0, 1.0, 1.0], 6, 8)
+    n = mesh.panel_normals(m.grid())
+    assert np.ptp(n[..., 1] / np.linalg.norm(n, axis=-1)) > 0.6           # two planes, 40 degrees apart
+    M = mb.Membrane(m, 1.0e6, 0.3, 1.0e-3, {"perimeter": "xyz"}, span=2.0)
+    mb.load_stepping(M, nondim.dynamic_pressure(10.0, 1.0e6, 1.0e-3, 2.0), n_steps=10, prestrain=1e-3)
+    u = M.u.reshape(9, 7, 3)
+    mirror = u[::-1] * [1.0, -1.0, 1.0]
+    assert np.abs(u).max() > 0.01
+    np.testing.assert_allclose(u, mirror, rtol=0, atol=1e-10)
+
+
+def test_transfer_between_lattices_with_a_height():
+    le, chord = [[0.3, -1.3, -0.75], [0.0, 0.0, 0.0], [0.3, 1.3, -0.75]], [0.5, 1.0, 0.5]
+    coarse, fine = mesh.sections(le, chord, 4, 6), mesh.sections(le, chord, 7, 10)
+    field = lambda m: np.column_stack([1 + m.nodes[:, 0] - 2 * m.nodes[:, 1], 3 * m.nodes[:, 1]])  # noqa: E731
+    np.testing.assert_allclose(mesh.transfer(coarse, field(coarse), fine), field(fine), atol=1e-12)
+    # a lattice folded over the x-y plane (a rectangle's y < 0 half turned up over its other
+    # half) names some (x, y) twice: refused
+    flat = mesh.rectangle(1.0, 2.0, 2, 4)
+    nodes = flat.nodes.copy()
+    nodes[:, 1], nodes[:, 2] = np.abs(flat.nodes[:, 1]), -np.minimum(flat.nodes[:, 1], 0.0)
+    with pytest.raises(ValueError, match="without a fold"):
+        mesh.transfer(flat.with_nodes(nodes), field(flat), flat)
+
+
+KITE = case_text(stations_toml([[0.3, -1.299, -0.75], [0.1, -0.75, -0.201], [0.0, 0.0, 0.0], [0.1, 0.75, -0.201],
+                                [0.3, 1.299, -0.75]], [0.5, 0.85, 1.0, 0.85, 0.5]),
+                 supports='leading_edge = "xyz"\nside_edges = "xyz"', mesh_keys="nc = 8\nns = 8",
+                 extra="[reference]\nc_ref = 1.0\nmoment_point = [0.0, 0.0, 0.0]\n")
+
+
+@pytest.mark.slow
+def test_a_kite_with_a_curved_leading_edge_runs_and_is_sequenced(tmp_path):
+    """A full-span kite whose leading edge arcs down to its tips: coupled through the FMUs it
+    converges, and started from a coarser lattice (mesh.transfer over the x-y plane) it
+    finds the same equilibrium."""
+    file, fmus = write(tmp_path, KITE, "kite.toml"), tmp_path / "fmus"
+    cold = memwing.run(file, fmu_dir=fmus)
+    warm = memwing.run(file, sequence=[(4, 4)], fmu_dir=fmus)
+    assert cold.converged and warm.converged and "mesh sequencing" in warm.notes[0]
+    assert 0.2 < cold.CL < 0.6 and cold.CDi > 0
+    for key in ("CL", "CDi", "CM_le"):
+        assert warm.coefficients[key] == pytest.approx(cold.coefficients[key], rel=1e-8)
+
+
+def test_an_automatic_level_too_coarse_for_the_stations_is_left_out(tmp_path, monkeypatch):
+    """Six stations need five spanwise panels: the automatic 4 x 4 level of an 8 x 8 lattice
+    cannot be made, so the lattice ramps from rest, as if no level had been chosen."""
+    from orchestrator import api
+
+    le = [[0.0, y, 0.0] for y in (0.0, 0.4, 0.8, 1.2, 1.6, 2.0)]
+    file = write(tmp_path, case_text(stations_toml(le, [1.0, 0.9, 0.8, 0.7, 0.6, 0.5]), mesh_keys="nc = 8\nns = 8"))
+    monkeypatch.setattr(api, "SEQUENCE_ABOVE", 16)
+    monkeypatch.setattr(api, "SEQUENCE_COARSEST", 16)
+    assert api.auto_sequence(8, 8) == [(4, 4)]
+    assert not api.builds(file, (4, 4)) and api.builds(file, (4, 5))
+    result = memwing.run(file, fmu_dir=tmp_path / "fmus")
+    assert result.converged and not result.levels and result.n_explicit_steps > 0
+    assert not any("mesh sequencing" in note for note in result.notes)
+
+
+def test_bending_on_a_lattice_with_a_height_is_refused_before_any_build(tmp_path):
+    """The plate term is written for a flat membrane: refused with the command's exit 2."""
+    file = write(tmp_path, KITE.replace("thickness = 2.0e-4", "thickness = 2.0e-4\nbending = true"), "kite.toml")
+    with pytest.raises(ValueError, match="the bending stiffness needs a flat initial membrane"):
+        memwing.run(file, fmu_dir=tmp_path / "fmus")
+    assert not (tmp_path / "fmus").exists()

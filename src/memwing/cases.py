@@ -18,7 +18,7 @@ import numpy as np
 
 from . import case_file
 from . import mesh as meshes
-from .bending import film_stiffness
+from .bending import film_stiffness, reference_plane
 from .membrane import Membrane
 from .nondim import dynamic_pressure, pi2
 from .wrinkle import check_material
@@ -129,11 +129,14 @@ class Case:
 
     def check_structure(self) -> None:
         """ValueError if this case's membrane cannot be solved: a degenerate lattice, a
-        support set that names nothing or leaves a rigid-body motion free. Nothing to check
-        for a rigid analysis. Cheap: callers run it before any FMU is built."""
+        support set that names nothing or leaves a rigid-body motion free, a bending
+        stiffness on a membrane that is not flat. Nothing to check for a rigid analysis.
+        Cheap: callers run it before any FMU is built."""
         if self.analysis != "rigid":
             # NumPy kernels: the check loads no numba; the plate term changes no support
             self.membrane(bending=0.0, compiled=False).check_supports()
+        if self.bending:
+            reference_plane(self.mesh.nodes, self.mesh.quads)    # the plate term needs a flat membrane
 
     def membrane(self, **options) -> Membrane:
         """A fresh membrane for this case (options go to :class:`Membrane`)."""

@@ -344,11 +344,22 @@ def quadrilateral(corners, nc: int, ns: int, chordwise="uniform", spanwise="unif
     return Mesh(nodes, nc, ns, _edge_sets(nc, ns, {}))
 
 
+def over_xy(m: Mesh) -> bool:
+    """Whether a lattice lies flat in the x-y plane, or over it without a fold (every panel's
+    normal on the same side of the plane), so that (x, y) names each of its points once."""
+    if np.ptp(m.nodes[:, 2]) <= 1e-9 * np.ptp(m.nodes[:, :2]):
+        return True
+    n = panel_normals(m.grid())
+    up = n[..., 2] / np.maximum(np.linalg.norm(n, axis=-1), 1e-300)
+    return bool(np.all(up > 1e-9) or np.all(up < -1e-9))
+
+
 def transfer(source: Mesh, values: np.ndarray, target: Mesh) -> np.ndarray:
     """Nodal ``values`` (source.n_nodes, k) of a lattice carried to the nodes of another
     lattice of the same planform: piecewise-linear interpolation over a triangulation of
     the source's initial nodes in the x-y plane (coincident nodes counted once), nearest
-    node outside it. Mesh sequencing starts a fine lattice from a coarse one's shape."""
+    node outside it. Mesh sequencing starts a fine lattice from a coarse one's shape. The
+    lattices lie flat in the x-y plane, or over it without a fold (sections with heights)."""
     from scipy.spatial import Delaunay, cKDTree    # not scipy.interpolate: 0.25 s to import against 0.08 s
 
     values = np.asarray(values, dtype=float)
@@ -356,9 +367,8 @@ def transfer(source: Mesh, values: np.ndarray, target: Mesh) -> np.ndarray:
         raise ValueError(f"values must have one row per source node ({source.n_nodes}), got {values.shape}")
     own = np.unique(source.representative)
     points, known = source.nodes[own, :2], values[own].reshape(len(own), -1)
-    if np.ptp(source.nodes[:, 2]) > 1e-9 * np.ptp(source.nodes[:, :2]) or \
-            np.ptp(target.nodes[:, 2]) > 1e-9 * np.ptp(target.nodes[:, :2]):
-        raise ValueError("transfer needs flat lattices (in the x-y plane)")
+    if not (over_xy(source) and over_xy(target)):
+        raise ValueError("transfer needs lattices that lie flat in the x-y plane or over it without a fold")
     p = target.nodes[:, :2]
     triangulation = Delaunay(points)
     simplex = triangulation.find_simplex(p)
