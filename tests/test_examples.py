@@ -1,4 +1,5 @@
-"""The runnable examples under examples/ run as a user would run them."""
+"""The runnable examples under examples/ run as a user would run them, and every case file
+there loads."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from memwing import cases
+from orchestrator import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,3 +30,21 @@ def test_python_api_example_runs(tmp_path):
     data = json.loads((out / "results.json").read_text())
     assert data["case"] == "tapered-swept-stiff" and data["converged"]
     assert (out / "manifest.json").exists() and (out / "shape.vtu").exists()
+
+
+def test_every_example_case_file_loads():
+    files = sorted((ROOT / "examples").glob("**/*.toml"))
+    assert {f.name for f in files} >= {"sail.toml", "roach_sail.toml", "cranked_wing.toml"}
+    for file in files:
+        case, _ = cases.load(file)
+        case.check_structure()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, mesh", [("roach_sail", "8x8"), ("cranked_wing", "6x10")])
+def test_the_examples_given_by_sections_run_from_the_command(tmp_path, name, mesh):
+    out = tmp_path / "out"
+    assert cli.main(["run", str(ROOT / "examples" / "wings" / f"{name}.toml"), "--mesh", mesh,
+                     "--out", str(out), "--fmu-dir", str(tmp_path / "fmus")]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert data["converged"] and data["CL"] > 0

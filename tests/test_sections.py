@@ -323,3 +323,22 @@ def test_bending_on_a_lattice_with_a_height_is_refused_before_any_build(tmp_path
     with pytest.raises(ValueError, match="the bending stiffness needs a flat initial membrane"):
         memwing.run(file, fmu_dir=tmp_path / "fmus")
     assert not (tmp_path / "fmus").exists()
+
+
+def test_the_examples_are_what_they_say():
+    """The roach sail: the paper's sail's luff, foot and supports, its leech convex (the
+    trailing edge x = c(y) concave in y) and beyond the straight leech, deepest at
+    mid-height; the cranked wing: its crank on a lattice line."""
+    roach, sail = cases.get(str(WINGS / "roach_sail.toml")), cases.get("sail")
+    g = roach.mesh.grid()
+    y, chord = g[:, 0, 1], g[:, -1, 0] - g[:, 0, 0]
+    assert roach.constraints == sail.constraints and (roach.span, roach.c_ref) == (2.0, 1.0)
+    assert np.all(g[:, 0, 0] == 0.0) and chord[-1] == 0.0
+    slopes = np.diff(chord) / np.diff(y)
+    assert np.all(np.diff(slopes) <= 1e-12)                               # convex leech
+    roach_depth = chord - (1.0 - y / 2.0)
+    assert np.all(roach_depth[1:-1] > 0) and y[np.argmax(roach_depth)] == 1.0
+    assert roach.S_ref == pytest.approx(1.06, rel=1e-14)
+    wing = cases.get(str(WINGS / "cranked_wing.toml"))
+    assert mesh.segment_panels([0.0, 1.0, 2.5], wing.mesh.ns).tolist() == [8, 12]
+    assert wing.mesh.grid()[8, 0, 1] == 1.0 and wing.S_ref == pytest.approx(1.0 + 0.5 * 1.4 * 1.5, rel=1e-14)
