@@ -83,6 +83,14 @@ def test_the_sail_as_sections_gives_the_sails_coefficients_bit_for_bit(tmp_path)
     assert np.array_equal(sections.positions, sail.positions)
 
 
+def test_the_stations_as_an_array_of_tables_are_the_same_list(tmp_path):
+    tables = "".join(f"[[planform.sections]]\nle = {p}\nchord = {c}\n" for p, c in zip(CRANKED["le"], CRANKED["chord"]))
+    inline = case_text(stations_toml(CRANKED["le"], CRANKED["chord"]))
+    headers = inline.replace(stations_toml(CRANKED["le"], CRANKED["chord"]) + "\n", "").replace("[mesh]", tables + "[mesh]")
+    a, b = cases.load(write(tmp_path, inline, "a.toml"))[0], cases.load(write(tmp_path, headers, "b.toml"))[0]
+    assert np.array_equal(a.mesh.nodes, b.mesh.nodes) and (a.S_ref, a.c_ref, a.span) == (b.S_ref, b.c_ref, b.span)
+
+
 # ----------------------------------------------------------------------- the lattice rule
 def test_a_cranked_wing_is_the_lattice_built_by_hand():
     """Three stations, 9 spanwise panels: the segments of 1 m and 1.5 m take 9 x 1/2.5 = 3.6
@@ -209,8 +217,8 @@ BAD = [
     ("sections = [{le = [0.0, 0.0, 0.0], chord = 0.0}, {le = [0.0, 1.0, 0.0], chord = 0.0}]", r"the planform has no area"),
     (stations_toml([[0, y, 0] for y in range(8)], [1.0] * 8), r"8 stations need ns >= 7 spanwise panels .* got ns = 6"),
     ("sections = [{le = [0.0, 0.0, 0.0], chord = 1.0}, {le = [0.0, 1.0, 0.0], chord = 1.0}]\nchord = 1.0",
-     r"'chord' in \[planform\] does not apply to a sections"),
-    ("", r"a sections needs 'sections' in \[planform\]"),
+     r"'chord' in \[planform\] does not apply to a planform given by sections"),
+    ("", r"a planform given by sections needs 'sections' in \[planform\]"),
 ]
 
 

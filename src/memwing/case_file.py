@@ -147,14 +147,15 @@ def _planform(p: dict, nc: int, ns: int, chordwise: str, spanwise: str):
     shape = p["shape"]
     if shape not in SHAPES:
         raise ValueError(f"unknown shape {shape!r} in [planform]; choose one of {', '.join(SHAPES)}")
+    what = "planform given by sections" if shape == "sections" else shape
     allowed = {"shape", *(k for group in SHAPES[shape] for k in group)}
     extra = sorted(set(p) - allowed)
     if extra:
-        raise ValueError(f"{extra[0]!r} in [planform] does not apply to a {shape}; it takes "
+        raise ValueError(f"{extra[0]!r} in [planform] does not apply to a {what}; it takes "
                          f"{', '.join(sorted(allowed - {'shape'}))}")
     for group in SHAPES[shape]:
         if not any(k in p for k in group):
-            raise ValueError(f"a {shape} needs {' or '.join(repr(k) for k in group)} in [planform]")
+            raise ValueError(f"a {what} needs {' or '.join(repr(k) for k in group)} in [planform]")
     for key in ("chord", "span", "aspect_ratio", "root_chord", "foot", "luff"):
         if key in p:
             _positive(f"{key!r} in [planform]", p[key])

@@ -235,7 +235,7 @@ def triangle(foot: float, luff: float, nc: int, ns: int, chordwise="uniform",
              spanwise="uniform", camber: Callable | None = None) -> Mesh:
     """Right-triangle sail: luff along the y axis from the tack (0, 0) to the head
     (0, luff), foot along x to the clew (foot, 0); chord c(y) = foot (1 - y/luff), so the
-    top row of elements degenerates to triangles at the head. Two :func:`sections`."""
+    top row of elements degenerates to triangles at the head: :func:`sections` of two stations."""
     _check_sizes(foot=foot, luff=luff)
     return sections([[0.0, 0.0, 0.0], [0.0, luff, 0.0]], [foot, 0.0], nc, ns, chordwise, spanwise, camber)
 
@@ -252,13 +252,13 @@ def sections(le, chord, nc: int, ns: int, chordwise="uniform", spanwise="uniform
     station). Leading edge, height and chord are linear in y between stations, each
     station lies on a lattice line (:func:`station_lines`), and an optional camber z(t, y)
     adds to the height. Node sets: the edges and corners, also by the sail's names."""
-    le, chord = check_stations(le, chord)
+    le, chord = _check_stations(le, chord)
     y, k, u = station_lines(le[:, 1], ns, spanwise)
     at = lambda v: v[k] * (1.0 - u) + v[k + 1] * u  # noqa: E731  (exact at the stations)
     return _lattice(nc, y, at(le[:, 0]), at(chord), chordwise, camber, SAIL_NAMES, z_le=at(le[:, 2]))
 
 
-def check_stations(le, chord) -> tuple[np.ndarray, np.ndarray]:
+def _check_stations(le, chord) -> tuple[np.ndarray, np.ndarray]:
     """The stations of :func:`sections` as arrays; ValueError naming the first bad one."""
     try:
         le, chord = np.array(le, dtype=float), np.array(chord, dtype=float)
