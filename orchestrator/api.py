@@ -101,7 +101,8 @@ def run_levels(case_or_file, overrides, case: cases.Case, settings: Settings, ae
     automatic = sequence == "auto"
     if automatic:
         own = aero is None and not isinstance(case_or_file, cases.Case) and start is None
-        sequence = auto_sequence(case.mesh.nc, case.mesh.ns) if own else []
+        sequence = [coarse for coarse in (auto_sequence(case.mesh.nc, case.mesh.ns) if own else [])
+                    if builds(case_or_file, coarse, overrides)]
     t0, levels, fallback = time.perf_counter(), [], None
     # The coarse levels take the compiled kernels where the finest level pays numba's cost
     # anyway (memwing.compiled.COMPILED_FROM).
@@ -147,6 +148,16 @@ def run_levels(case_or_file, overrides, case: cases.Case, settings: Settings, ae
 def _path(levels) -> list:
     """The finished levels' history rows, coarsest first."""
     return [row for level in levels for row in level.history]
+
+
+def builds(case_or_file, mesh, overrides=None) -> bool:
+    """Whether the case file gives a case on the lattice ``mesh`` (nc, ns): a planform given by
+    sections needs a spanwise panel per segment, so a coarse level may have too few."""
+    try:
+        resolve_case(case_or_file, mesh, overrides)
+    except ValueError:
+        return False
+    return True
 
 
 def run_case(case: cases.Case, settings: Settings, aero=None, fmu_dir=None, progress=None,

@@ -307,18 +307,23 @@ class LoadedFMU:
             self._call("fmi2FreeFMUstate", self.fmu.freeFMUState, state)
 
     def close(self):
-        """Terminate and free the instance (after fmi2Fatal only free it, the one call FMI
-        allows then); any later call raises FMUUnusable. The FMU's shared library stays
-        loaded: a pythonfmu binary hands objects to this interpreter that the garbage
-        collector may still visit, and unloading it under them crashed the process."""
+        """Terminate and free the instance; any later call raises FMUUnusable. After
+        fmi2Fatal nothing is called (FMI allows only fmi2FreeInstance then, and requires
+        none): freeing a pythonfmu 0.7 instance whose Python raised released one of its
+        objects a second time, and a later garbage collection crashed the process. The FMU's
+        shared library stays loaded: a pythonfmu binary hands objects to this interpreter
+        that the garbage collector may still visit, and unloading it under them crashed the
+        process."""
         if self.unusable is not None and self.unusable.startswith("is closed"):
             return
+        fatal = self.unusable is not None
         try:
-            if self.unusable is None:
+            if not fatal:
                 self.fmu.terminate()
         finally:
             self.unusable = "is closed"
-            self.fmu.fmi2FreeInstance(self.fmu.component)
+            if not fatal:
+                self.fmu.fmi2FreeInstance(self.fmu.component)
             _LOG_TARGETS.pop(self.instance_name, None)
 
 

@@ -1,5 +1,5 @@
 """Case files: the format (every key, every error), the paper's cases as files, and users'
-own wings run from a file, from memwing.run and from a Case built in Python, alike."""
+own wings run from a file, from orchestrator.run and from a Case built in Python, alike."""
 
 from __future__ import annotations
 

@@ -65,7 +65,7 @@ def test_check_aero_survives_a_failing_aero_fmu(hostile, tmp_path, mode):
     assert "checks failed" in check.stdout
 
 
-def test_an_instance_after_fatal_or_close_is_only_freed(hostile):
+def test_an_instance_after_fatal_or_close_is_never_called_again(hostile):
     fmu = LoadedFMU(hostile["raise"]).initialize()
     state = fmu.get_state()
     with pytest.raises(FMUStepError) as failed:
@@ -76,8 +76,14 @@ def test_an_instance_after_fatal_or_close_is_only_freed(hostile):
         with pytest.raises(FMUUnusable, match="returned fmi2Fatal in fmi2DoStep"):
             call()
     fmu.free_state(state)              # nothing: its states went with it
-    fmu.close()
+    fmu.close()                        # nothing is called (freeing it corrupted the interpreter)
     fmu.close()                        # twice is nothing too
+    import gc
+
+    for _ in range(50):                # a garbage collection then crashed the process
+        junk = [[{} for _ in range(50)] for _ in range(50)]
+        gc.collect()
+    del junk
     with pytest.raises(FMUUnusable, match="is closed"):
         fmu.get("dp")
     ok = LoadedFMU(hostile["ok"]).initialize()
