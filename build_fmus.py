@@ -31,8 +31,9 @@ from pathlib import Path
 from xml.etree import ElementTree
 from xml.sax.saxutils import quoteattr
 
-from fmus.memwing_fmi import CASE_FILE, LIB_DIR   # where the slaves look for them
+from fmus.memwing_fmi import CASE_FILE, LIB_DIR, RAMP_TIME   # where the slaves look for them
 from memwing.cases import parse_override
+from memwing.engine_coupling import PAIRING
 from memwing.options import argparse_type, parse_mesh
 
 ROOT = Path(__file__).resolve().parent
@@ -145,19 +146,25 @@ def build_aero(script, case, nc: int | None = None, ns: int | None = None, out=N
 # ----------------------------------------------------------------------------- SSP
 SSD_NS = ('xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription" '
           'xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon" '
-          'xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"')
+          'xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues" '
+          'xmlns:oms="https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"')
+# OMSimulator's command line gives a system a type only from its own annotation: a fixed-step
+# co-simulation master with steps of 1 (the pseudo-time of velocity stepping)
+OMS_MASTER = ('<ssd:Annotations><ssc:Annotation type="org.openmodelica"><oms:Annotations><oms:SimulationInformation>'
+              '<oms:FixedStepMaster description="oms-ma" stepSize="1"/></oms:SimulationInformation></oms:Annotations>'
+              '</ssc:Annotation></ssd:Annotations>')
 
 
-def _connectors(names, kind):
-    return "".join(f'<ssd:Connector name={quoteattr(n)} kind="{kind}"><ssc:Real/></ssd:Connector>'
+def _connectors(names, kind, type_="Real"):
+    return "".join(f'<ssd:Connector name={quoteattr(n)} kind="{kind}"><ssc:{type_}/></ssd:Connector>'
                    for n in names)
 
 
 def _bindings(values: dict) -> str:
     if not values:
         return ""
-    params = "".join(f'<ssv:Parameter name={quoteattr(k)}><ssv:Real value="{float(v)!r}"/></ssv:Parameter>'
-                     for k, v in values.items())
+    params = "".join(f'<ssv:Parameter name={quoteattr(k)}>' + (f'<ssv:Integer value="{v}"/>' if isinstance(v, int)
+                     else f'<ssv:Real value="{float(v)!r}"/>') + '</ssv:Parameter>' for k, v in values.items())
     return ('<ssd:ParameterBindings><ssd:ParameterBinding><ssd:ParameterValues>'
             f'<ssv:ParameterSet version="1.0" name="parameters"><ssv:Parameters>{params}'
             '</ssv:Parameters></ssv:ParameterSet></ssd:ParameterValues></ssd:ParameterBinding>'
@@ -165,18 +172,27 @@ def _bindings(values: dict) -> str:
 
 
 def system_structure(nc: int, ns: int, aero: str = "VortexLattice", structure_parameters=None,
-                     aero_parameters=None, stop_time=None,
+                     aero_parameters=None, stop_time=None, pairing=PAIRING,
                      structure_source="resources/MembraneStructure.fmu", aero_source=None) -> str:
     """SystemStructure.ssd text coupling the structure (instance ``structure``) with an
-    aerodynamic FMU (instance ``aero``): positions structure -> aero, dp aero -> structure."""
+    aerodynamic FMU (instance ``aero``): positions structure -> aero, dp aero -> structure,
+    and the ``pairing`` connections of PAIRING that both have (the shape counter and the
+    speed, by which the structure pairs each dp with its shape and sees the flow change)."""
     aero_source = aero_source or f"resources/{aero}.fmu"
     n_nodes, n_panels = (nc + 1) * (ns + 1), nc * ns
     xyz = [f"{a}[{k}]" for a in "xyz" for k in range(1, n_nodes + 1)]
     dp = [f"dp[{p}]" for p in range(1, n_panels + 1)]
     links = [("structure", n, "aero", n) for n in xyz] + [("aero", n, "structure", n) for n in dp]
+    links += [link[:4] for link in pairing]
     connections = "".join(
         f'<ssd:Connection startElement="{a}" startConnector={quoteattr(b)} endElement="{c}" '
         f'endConnector={quoteattr(d)}/>' for a, b, c, d in links)
+    ends = {"structure": {"output": [], "input": []}, "aero": {"output": [], "input": []}}
+    for start, out, end, into, type_ in pairing:
+        ends[start]["output"].append((out, type_))
+        ends[end]["input"].append((into, type_))
+    extra = {who: "".join(_connectors([n], kind, t) for kind, items in sides.items() for n, t in items)
+             for who, sides in ends.items()}
     stop = "" if stop_time is None else f' stopTime="{float(stop_time)!r}"'
     return (
         '<?xml version="1.0" encoding="UTF-8"?>\n'
@@ -184,30 +200,68 @@ def system_structure(nc: int, ns: int, aero: str = "VortexLattice", structure_pa
         '<ssd:System name="memwing">\n<ssd:Elements>\n'
         f'<ssd:Component name="structure" source={quoteattr(structure_source)} '
         'type="application/x-fmu-sharedlibrary">'
-        f'<ssd:Connectors>{_connectors(xyz, "output")}{_connectors(dp, "input")}</ssd:Connectors>'
+        f'<ssd:Connectors>{_connectors(xyz, "output")}{_connectors(dp, "input")}{extra["structure"]}</ssd:Connectors>'
         f'{_bindings(structure_parameters or {})}</ssd:Component>\n'
         f'<ssd:Component name="aero" source={quoteattr(aero_source)} '
         'type="application/x-fmu-sharedlibrary">'
-        f'<ssd:Connectors>{_connectors(xyz, "input")}{_connectors(dp, "output")}</ssd:Connectors>'
+        f'<ssd:Connectors>{_connectors(xyz, "input")}{_connectors(dp, "output")}{extra["aero"]}</ssd:Connectors>'
         f'{_bindings(aero_parameters or {})}</ssd:Component>\n'
-        f'</ssd:Elements>\n<ssd:Connections>{connections}</ssd:Connections>\n</ssd:System>\n'
+        f'</ssd:Elements>\n<ssd:Connections>{connections}</ssd:Connections>\n{OMS_MASTER}\n</ssd:System>\n'
         f'<ssd:DefaultExperiment startTime="0.0"{stop}/>\n'
         '</ssd:SystemStructureDescription>\n'
     )
 
 
 def write_ssp(fmus: dict, nc: int, ns: int, aero: str = "VortexLattice", path=None,
-              structure_parameters=None, aero_parameters=None, stop_time=None) -> Path:
+              structure_parameters=None, aero_parameters=None, stop_time=None, pairing=PAIRING) -> Path:
     """Write ``<aero>.ssp`` (a zip of SystemStructure.ssd and the two FMUs) next to the FMUs.
     ``fmus`` maps model names to FMU files: MembraneStructure and the aero model ``aero``
     (memwing's own, or any FMU that honours the aero contract, docs/fmus.md)."""
     path = Path(path) if path is not None else Path(fmus[aero]).parent / f"{aero}.ssp"
-    ssd = system_structure(nc, ns, aero, structure_parameters, aero_parameters, stop_time)
+    ssd = system_structure(nc, ns, aero, structure_parameters, aero_parameters, stop_time, pairing)
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("SystemStructure.ssd", ssd)
         z.write(fmus["MembraneStructure"], "resources/MembraneStructure.fmu")
         z.write(fmus[aero], f"resources/{aero}.fmu")
     return path
+
+
+def write_osp(fmus: dict, nc: int, ns: int, aero: str = "VortexLattice", structure_parameters=None,
+              aero_parameters=None, pairing=PAIRING) -> Path:
+    """Write ``<aero>_OspSystemStructure.xml`` next to the FMUs: the system of :func:`write_ssp`
+    in libcosim's own format. libcosim's SSP loader copies both components' connector lists
+    into every connection, which takes memory quadratic in the lattice (1.7 GB at 24x24, more
+    than 23 GB at 48x48); its loader of this file does not (0.1 GB at 24x24)."""
+    folder = Path(fmus["MembraneStructure"]).parent
+    n_nodes, n_panels = (nc + 1) * (ns + 1), nc * ns
+    links = [("structure", f"{a}[{k}]", "aero", f"{a}[{k}]") for a in "xyz" for k in range(1, n_nodes + 1)]
+    links += [("aero", f"dp[{p}]", "structure", f"dp[{p}]") for p in range(1, n_panels + 1)]
+    links += [link[:4] for link in pairing]
+    connections = "".join(f'<VariableConnection><Variable simulator="{a}" name={quoteattr(b)}/>'
+                          f'<Variable simulator="{c}" name={quoteattr(d)}/></VariableConnection>' for a, b, c, d in links)
+
+    def simulator(name, source, values):
+        initial = "".join(f'<InitialValue variable={quoteattr(k)}>' + (f'<Integer value="{v}"/>' if isinstance(v, int)
+                          else f'<Real value="{float(v)!r}"/>') + '</InitialValue>' for k, v in (values or {}).items())
+        return (f'<Simulator name="{name}" source={quoteattr(Path(source).name)}>'
+                f'<InitialValues>{initial}</InitialValues></Simulator>')
+
+    path = folder / f"{aero}_OspSystemStructure.xml"
+    path.write_text('<?xml version="1.0" encoding="UTF-8"?>\n'
+                    '<OspSystemStructure xmlns="http://opensimulationplatform.com/MSMI/OSPSystemStructure" '
+                    'version="0.1"><BaseStepSize>1.0</BaseStepSize><Algorithm>fixedStep</Algorithm><Simulators>'
+                    + simulator("structure", fmus["MembraneStructure"], structure_parameters)
+                    + simulator("aero", fmus[aero], aero_parameters)
+                    + f'</Simulators><Connections>{connections}</Connections></OspSystemStructure>\n')
+    return path
+
+
+def default_stop_time(ramp_steps: float) -> float:
+    """The stop time of an SSP: the ramp, then the implicit iterations at most, twice (a
+    Jacobi engine pairs every other step)."""
+    from memwing.options import OPTIONS
+
+    return float(ramp_steps + 2 * OPTIONS["max_iterations"].default)
 
 
 def main(argv=None) -> int:
@@ -224,11 +278,12 @@ def main(argv=None) -> int:
                         metavar="KEY=VALUE", help="override a case-file key, e.g. flow.alpha_deg=10 "
                         "or alpha_deg=10 (repeatable)")
     parser.add_argument("--ssp", action="store_true", help="also write VortexLattice.ssp and UniformPressure.ssp")
-    parser.add_argument("--ramp-steps", type=float, default=20.0,
-                        help="ramp_time of the aero FMU in the SSP files (steps of size 1; default 20)")
+    parser.add_argument("--ramp-steps", type=float, default=RAMP_TIME,
+                        help="ramp_time of the aero FMU and the structure in the SSP files (steps of size 1)")
     parser.add_argument("--relaxation", type=float, default=1.0,
                         help="factor on the structure's Newton increments (Eq. 2c) in the SSP files")
-    parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment")
+    parser.add_argument("--stop-time", type=float, default=None, help="stopTime of the SSP's DefaultExperiment "
+                        "(default: the ramp, then twice the implicit iterations at most, max_iterations)")
     parser.add_argument("--aero-fmu", type=Path, default=None, metavar="PATH",
                         help="with --ssp: couple MembraneStructure with this aero FMU (any FMU "
                              "that honours the contract of docs/fmus.md) in MODEL.ssp")
@@ -275,12 +330,25 @@ def main(argv=None) -> int:
                       "stepping will apply the full speed at once", file=sys.stderr)
             fmus[name] = args.aero_fmu
             aeros = {name: parameters}
+        stop = args.stop_time if args.stop_time is not None else default_stop_time(args.ramp_steps)
         for aero, aero_parameters in aeros.items():
+            links = PAIRING if aero in AERO_MODELS else _pairing(args.aero_fmu)
+            structure = {"relaxation": args.relaxation, "coupling": 1, "ramp_time": args.ramp_steps}
             ssp = write_ssp(fmus, nc, ns, aero, path=Path(fmus["MembraneStructure"]).parent / f"{aero}.ssp",
-                            structure_parameters={"relaxation": args.relaxation},
-                            aero_parameters=aero_parameters, stop_time=args.stop_time)
+                            structure_parameters=structure, aero_parameters=aero_parameters, stop_time=stop,
+                            pairing=links)
             print(f"SSP {aero}: {ssp}")
+            if aero in AERO_MODELS:      # (a foreign aero FMU lives elsewhere than the folder's FMUs)
+                print(f"libcosim {aero}: {write_osp(fmus, nc, ns, aero, structure, aero_parameters, links)}")
     return 0
+
+
+def _pairing(path: Path) -> tuple:
+    """The connections of PAIRING that the aero FMU at ``path`` has variables for."""
+    from orchestrator.fmu import read_interface
+
+    names = {v.name for v in read_interface(path).variables}
+    return tuple(link for link in PAIRING if (link[1] if link[0] == "aero" else link[3]) in names)
 
 
 def _foreign_aero(path: Path, case, nc: int, ns: int, ramp_steps: float) -> tuple[str, dict]:

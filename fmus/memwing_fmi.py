@@ -30,11 +30,12 @@ from typing import Any, Dict, List
 from xml.etree.ElementTree import Element, SubElement
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Status
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 CASE_FILE = "memwing_case.json"
+RAMP_TIME = 20.0      # the speed ramp an engine that knows nothing of velocity stepping gets
 COMPILED_OPTIONS = {-1: None, 0: False, 1: True}   # compiled_kernels -> the library's compiled=
 LIB_DIR = "memwing_lib"
 
@@ -261,6 +262,15 @@ class BufferedSlave(Fmi2Slave):
         self.register_variable(Integer(name, description=description, causality=causality,
                                        variability=variability, initial=initial), nested=False)
 
+    def add_boolean(self, name, description, causality=Fmi2Causality.output,
+                    variability=Fmi2Variability.discrete):
+        """A Boolean variable held in the attribute ``name`` (outputs only here: initial exact)."""
+        initial = Fmi2Initial.exact if causality == Fmi2Causality.output else None
+        self._int_names.append(name)            # (its value goes into the FMU state with the Integers)
+        self._real_of_vr.append(-1)
+        self.register_variable(Boolean(name, description=description, causality=causality,
+                                       variability=variability, initial=initial), nested=False)
+
     def add_compiled_kernels(self, what: str):
         """The fixed Integer parameter ``compiled_kernels``: which implementation of ``what``
         runs (read by :meth:`compiled_option`)."""
@@ -368,16 +378,21 @@ class BufferedSlave(Fmi2Slave):
             var.setter(int(value))
 
     def _no_such_variables(self, vrs, what):
-        if len(vrs):   # memwing FMUs have no Boolean and no String variables
+        if len(vrs):   # memwing FMUs have no String variables
             self.log(f"a master {what} value references {list(vrs)[:10]}: this FMU has no such "
                      "variables; ignored", Fmi2Status.error)
 
     def get_boolean(self, vrs):
-        self._no_such_variables(vrs, "read Boolean")
-        return [False] * len(vrs)
+        return [bool(var.getter()) if var is not None else False for var in self._typed(vrs, Boolean, "read")]
 
     def set_boolean(self, vrs, values):
-        self._no_such_variables(vrs, "set Boolean")
+        for var, value in zip(self._typed(vrs, Boolean, "set"), values):
+            if var is None:
+                continue
+            if var.causality == Fmi2Causality.output:
+                self.log(f"output {var.name} cannot be set; the new value is ignored", Fmi2Status.error)
+                continue
+            var.setter(bool(value))
 
     def get_string(self, vrs):
         self._no_such_variables(vrs, "read String")
@@ -473,7 +488,7 @@ class BufferedSlave(Fmi2Slave):
         return {
             "identity": self._identity(),
             "buf": self._buf.copy(),
-            "ints": {name: int(getattr(self, name)) for name in self._int_names},
+            "ints": {name: getattr(self, name) for name in self._int_names},
             "steps_done": self.steps_done,
             "failure": self.failure,
             # model_state() is a snapshot already: it copies what changes in place and shares
@@ -496,7 +511,7 @@ class BufferedSlave(Fmi2Slave):
     def _restore_fmu_state(self, state):
         self._buf = np.array(state["buf"], dtype=float)
         for name, value in state["ints"].items():
-            setattr(self, name, int(value))
+            setattr(self, name, type(getattr(self, name))(value))
         self.steps_done = int(state["steps_done"])
         self.failure = state["failure"]
         model_state = state.get("model")
@@ -530,6 +545,10 @@ class BufferedSlave(Fmi2Slave):
     # -------------------------------------------------------------------- xml
     def to_xml(self, model_options: Dict[str, str] = dict()) -> Element:
         root = super().to_xml(model_options)
+        # no output depends directly on an input at the same communication point: a step
+        # makes them (engines that look for algebraic loops find none)
+        for unknown in root.iterfind("ModelStructure/Outputs/Unknown"):
+            unknown.set("dependencies", "")
         used = sorted({v.unit for v in self.vars.values() if getattr(v, "unit", None)})
         if used:
             defs = Element("UnitDefinitions")
@@ -562,8 +581,9 @@ class AeroSlave(BufferedSlave):
                           causality=Fmi2Causality.input)
         self.add_real("V_inf", None, V_inf, "m/s", "free-stream speed (final speed of the ramp)",
                       causality=Fmi2Causality.input)
-        self.add_real("ramp_time", None, 0.0, "s",
-                      "pseudo-time over which the speed ramps from 0 to V_inf (0: no ramp)",
+        self.add_real("ramp_time", None, RAMP_TIME, "s",
+                      "pseudo-time over which the speed ramps from 0 to V_inf (0: no ramp; memwing's master, which "
+                      "steps the speed itself, sets 0)",
                       causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable)
         self.add_real("dp", self.n_panels, 0.0, "Pa",
                       "pressure jump p_lower - p_upper on panel p = j*nc + i + 1",
@@ -571,6 +591,19 @@ class AeroSlave(BufferedSlave):
         self.add_real("V_used", None, 0.0, "m/s",
                       "free-stream speed used in the last step (after the ramp)",
                       causality=Fmi2Causality.output)
+        self.shape_id, self.dp_shape_id = 0, -1
+        self.add_integer("shape_id", "the structure's counter of the positions x, y, z (connect it to the "
+                         "structure's shape_id; optional)", causality=Fmi2Causality.input)
+        self.add_integer("dp_shape_id", "the shape_id of the positions the last dp was computed on (-1: none "
+                         "yet); the structure pairs each dp with its shape by it")
+
+    def no_shape_yet(self) -> bool:
+        """Every position at 0: an engine that sets its connectors to 0 before the first
+        exchange (fmpy's simulate_ssp); the step gives dp = 0 without a solve."""
+        return not self._buf[self._slices["x"].start:self._slices["z"].stop].any()
+
+    def commit(self):
+        self.dp_shape_id = self.shape_used
 
     def positions(self):
         return self._buf[self._slices["x"].start:self._slices["z"].stop].reshape(3, -1).T.copy()
@@ -585,4 +618,5 @@ class AeroSlave(BufferedSlave):
         if ramp > 0:
             V_inf *= min(1.0, (current_time + step_size) / ramp)
         self.put("V_used", V_inf)
+        self.shape_used = int(self.shape_id)
         return V_inf

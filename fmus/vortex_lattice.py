@@ -127,6 +127,11 @@ class VortexLattice(AeroSlave):
         # reused with it, so the approximation stays of first order in the change of shape
         method = "reuse" if reuse else exact
         V = self.speed(current_time, step_size)
+        if V == 0 or self.no_shape_yet():          # no flow, or no shape yet: no load, no solve
+            for name in ("dp", "CL", "CDi", "CM_le", "wake_residual"):
+                self.put(name, 0.0)
+            self._solved = None
+            return
         start = method == "krylov" and self.gamma_per_speed is not None   # (only GMRES uses it)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", WakeNotConverged)
@@ -151,6 +156,9 @@ class VortexLattice(AeroSlave):
 
     def commit(self):
         # the LU, the counters and the start of the next GMRES, once the outputs are finite
+        super().commit()
+        if self._solved is None:
+            return
         result, V = self._solved
         self.factorization = result.factorization
         self.gamma_per_speed = result.gamma / V

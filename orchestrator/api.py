@@ -23,7 +23,7 @@ from memwing.exchange import COEFFICIENTS, CouplingError
 from memwing.options import Settings
 from memwing.velocity_stepping import couple
 
-from .fmu import LoadedFMU
+from .fmu import LoadedFMU, master_parameters
 from .fmu_cache import build_or_reuse
 from .result import Result
 from .sequencing import auto_sequence, check_sequence, start_displacement
@@ -61,7 +61,7 @@ def open_fmu(path, case, model=None, extra=None, notes=None, time_limit=None) ->
     if unknown:
         fmu.close()
         raise ValueError(f"the {fmu.model_name} FMU at {path} has no variable {', '.join(unknown)}")
-    wanted = {**cases.fmu_parameters(case, model or fmu.model_name), **(extra or {})}
+    wanted = {**master_parameters(fmu), **cases.fmu_parameters(case, model or fmu.model_name), **(extra or {})}
     lacking = [k for k in wanted if not fmu.has(k)]
     if lacking and notes is not None:
         notes.append(f"the {fmu.model_name} FMU has no parameter {', '.join(lacking)}: "

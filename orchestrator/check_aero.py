@@ -256,7 +256,7 @@ def _run(path, md, variables, nc, ns, add, names):
     """The checks that load the FMU and step it (``names``, in order)."""
     import numpy as np
 
-    from orchestrator.fmu import FMUStepError, LoadedFMU
+    from orchestrator.fmu import FMUStepError, LoadedFMU, master_parameters
 
     load_name, plate_name, lift_name, state_name, zero_name = names
     alpha = variables.get("alpha")
@@ -266,7 +266,7 @@ def _run(path, md, variables, nc, ns, add, names):
     fmu = None
     try:
         fmu = LoadedFMU(path, instance_name="check_aero")
-        fmu.initialize(parameters=parameters)
+        fmu.initialize(parameters={**master_parameters(fmu), **parameters})   # the speed as it is set
     except Exception as exc:
         reasons = [] if fmu is None else [t for s, t in fmu.messages if s >= 2]
         add(load_name, [f"{type(exc).__name__}: {exc}" + (f" ({' | '.join(reasons)})" if reasons else "")],

@@ -285,6 +285,9 @@ class LoadedFMU:
     def set_integer(self, name, value):
         self._call("fmi2SetInteger", self.fmu.setInteger, [self.variables[name].valueReference], [int(value)])
 
+    def get_boolean(self, name) -> bool:
+        return bool(self._call("fmi2GetBoolean", self.fmu.getBoolean, [self.variables[name].valueReference])[0])
+
     def positions(self):
         return self._np.stack([self.get("x"), self.get("y"), self.get("z")], axis=1)
 
@@ -377,11 +380,15 @@ def release_pythonfmu_state(libraries) -> int:
 
 
 def exchange(structure: LoadedFMU, aero: LoadedFMU):
-    """Copy the node positions structure -> aero and the pressures aero -> structure."""
+    """Copy the node positions structure -> aero and the pressures aero -> structure, with
+    the pairing connections both have (memwing.engine_coupling.PAIRING)."""
     positions = [structure.get(axis) for axis in "xyz"]
+    copies = _pairing(structure, aero, "aero")
     structure.set("dp", aero.get("dp"))
     for axis, values in zip("xyz", positions):
         aero.set(axis, values)
+    _copy(copies)
+    _copy(_pairing(structure, aero, "structure"))
 
 
 def jacobi_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
@@ -392,12 +399,33 @@ def jacobi_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
 
 
 def gauss_seidel_step(structure: LoadedFMU, aero: LoadedFMU, t: float, h: float):
-    """Aero solve at the current positions, then one structure iteration with its pressures."""
+    """Aero solve at the current positions, then the structure with its pressures."""
     for axis in "xyz":
         aero.set(axis, structure.get(axis))
+    _copy(_pairing(structure, aero, "aero"))
     aero.step(t, h)
     structure.set("dp", aero.get("dp"))
+    _copy(_pairing(structure, aero, "structure"))
     structure.step(t, h)
+
+
+def _pairing(structure, aero, to: str) -> list:
+    """The values of the PAIRING connections into ``to`` that both FMUs have, read now:
+    (target FMU, variable, type, value)."""
+    from memwing.engine_coupling import PAIRING
+
+    fmus = {"structure": structure, "aero": aero}
+    out = []
+    for start, name, end, into, kind in PAIRING:
+        if end == to and fmus[start].has(name) and fmus[end].has(into):
+            value = fmus[start].get_integer(name) if kind == "Integer" else fmus[start].get(name)
+            out.append((fmus[end], into, kind, value))
+    return out
+
+
+def _copy(copies) -> None:
+    for fmu, name, kind, value in copies:
+        fmu.set_integer(name, value) if kind == "Integer" else fmu.set(name, value)
 
 
 _LOG_TARGETS: dict = {}
@@ -439,6 +467,19 @@ def _callbacks():
 
 
 
+MASTER_PARAMETERS = {"coupling": 0, "ramp_time": 0.0}   # memwing's FMUs as a master that couples them drives them
+
+
+def master_parameters(fmu: LoadedFMU) -> dict:
+    """The parameters with which a master that couples the FMUs itself (memwing's) drives
+    ``fmu``, where it has them: one Newton iteration per structure step (``coupling`` 0),
+    and the speed it sets itself (``ramp_time`` 0)."""
+    return {k: v for k, v in MASTER_PARAMETERS.items() if fmu.has(k)}
+
+
 def load(path, parameters=None, **options) -> LoadedFMU:
-    """Instantiate and initialize the FMU at ``path`` with ``parameters`` (name -> value)."""
-    return LoadedFMU(path, **options).initialize(parameters=parameters)
+    """Instantiate and initialize the FMU at ``path`` with ``parameters`` (name -> value), to be
+    driven as a master that couples the FMUs itself drives them (:func:`master_parameters`,
+    unless ``parameters`` set them)."""
+    fmu = LoadedFMU(path, **options)
+    return fmu.initialize(parameters={**master_parameters(fmu), **(parameters or {})})

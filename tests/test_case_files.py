@@ -166,7 +166,8 @@ def test_solver_keys_are_the_options():
                  sequence="none")
     settings = options.resolve(table, {"max_iterations": 60})
     assert settings == options.Settings(**{**table, "max_iterations": 60, "sequence": []})
-    assert settings.fmu_parameters("MembraneStructure") == {"tangent_reuse": 0.0}
+    assert settings.fmu_parameters("MembraneStructure") == {"tangent_reuse": 0.0, "tol": 1e-9, "interface_tol": 1e-7,
+                                                           "max_iterations": 60, "structure_iterations": 5}
     assert options.resolve({k: None for k in table}) == options.Settings()
     with pytest.raises(ValueError, match="unknown option 'n_step'"):
         options.resolve({"n_step": 3})

@@ -103,8 +103,7 @@ def test_memwing_aero_fmus_conform(fmus, model):
     if model == "UniformPressure":     # no alpha: the sign of the lift is not checked
         assert r["lift is positive"].status == check_aero.SKIPPED
         assert "no alpha parameter" in r["lift is positive"].message
-    else:                              # the lattice refuses a zero speed (fmi2Discard)
-        assert "refuses V_inf = 0" in r["dp at V_inf = 0"].message
+    assert r["dp at V_inf = 0"].message == "dp = 0"    # no flow, no load (the lattice solves nothing)
 
 
 def test_wrong_sign_of_dp_fails(fmus, capsys):
@@ -164,7 +163,8 @@ def test_example_reproduces_thin_airfoil_theory_on_the_flat_wing(fmus):
     case = cases.get("rectangular", nc=NC, ns=NS)
     alpha = math.radians(15.0)
     for A in (0.0, 2.0):
-        fmu = LoadedFMU(fmus["StripTheory"]).initialize(parameters={"alpha": alpha, "aspect_ratio": A})
+        fmu = LoadedFMU(fmus["StripTheory"]).initialize(parameters={"alpha": alpha, "aspect_ratio": A,
+                                                                    "ramp_time": 0.0})
         try:
             for c, axis in enumerate("xyz"):
                 fmu.set(axis, case.mesh.nodes[:, c])

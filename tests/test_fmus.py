@@ -32,11 +32,16 @@ def built(tmp_path_factory):
 
 @pytest.fixture
 def instances():
+    """Open an FMU to drive as memwing's master does (driver.master_parameters, unless a
+    test sets them)."""
     opened = []
 
     def open_(path, **kw):
         fmu = LoadedFMU(path, **kw)
         opened.append(fmu)
+        initialize = fmu.initialize
+        fmu.initialize = lambda start_time=0.0, parameters=None: initialize(
+            start_time, {**driver.master_parameters(fmu), **(parameters or {})})
         return fmu
 
     yield open_
@@ -438,7 +443,7 @@ def test_non_finite_input_is_discarded_and_state_kept(built, instances):
 
 def test_degenerate_panel_is_discarded_with_reason(built, instances):
     A = instances(built["square"]["VortexLattice"]).initialize()
-    A.set("x", 0.0)                    # every node on one line: zero-area panels
+    A.set("x", 1.0)                    # every node on one line: zero-area panels
     A.set("y", 0.0)
     with pytest.raises(FMUStepError, match="discard"):
         A.step(0.0, 1.0)
@@ -471,7 +476,7 @@ except ImportError:
     pass
 sys.path.insert(0, sys.argv[1])
 from orchestrator.fmu import LoadedFMU
-S = LoadedFMU(sys.argv[2]).initialize()
+S = LoadedFMU(sys.argv[2]).initialize(parameters={"coupling": 0})
 S.set("dp", 80.0)
 S.step(0.0, 1.0)
 S.step(1.0, 1.0)

@@ -76,6 +76,7 @@ def test_the_fmu_parameters_carry_the_options_defaults(tmp_path):
         assert variable.get("causality") == "parameter"
         assert float(variable[0].get("start")) == o.default
         assert variable.get("description") == o.help
+        assert variable.get("variability") == ("tunable" if o.name == "tangent_reuse" else "fixed")
 
 
 @pytest.mark.parametrize("page", ["usage.md", "case_files.md"])

@@ -48,6 +48,15 @@ class Constant:
     def reset(self) -> None:
         pass
 
+    def get_state(self) -> dict:
+        """Everything the next updates depend on, as arrays and numbers (lists of columns as
+        one array each)."""
+        return {k: (np.array(v) if isinstance(v, list) else v) for k, v in vars(self).items()}
+
+    def set_state(self, saved: dict) -> None:
+        for k, v in saved.items():
+            setattr(self, k, list(v) if k in ("_V", "_W") else v)
+
     @property
     def factor(self) -> float | None:
         """The relaxation factor of the last step (None for a quasi-Newton step)."""

@@ -161,13 +161,15 @@ class Iterations(Phase):
     ``stall_iterations`` after a restart without a better interface residual, or a failed
     iteration 0, it raises :class:`ImplicitFailed`: the ramp is taken again."""
 
-    def __init__(self, settings, V_final, can_roll_back, state, weights: np.ndarray, step: int):
+    def __init__(self, settings, V_final, can_roll_back, state, weights: np.ndarray, step: int,
+                 in_equilibrium: bool = False):
         super().__init__(settings, V_final, can_roll_back, state)
         self.weights, self.step = weights, step
         self.tol = settings.structure_error
         self.accelerate = acceleration.make(settings.acceleration, settings.omega)
         self.equilibrated = settings.structure_iterations > 1   # then dp -> dp_aero is a map
-        self.iteration = 0 if self.equilibrated else 1
+        # iteration 0 brings the structure into equilibrium, unless it is (``in_equilibrium``)
+        self.iteration = 0 if self.equilibrated and not in_equilibrium else 1
         self.best_residual = self.best_interface = self.previous_interface = math.inf
         self.best_iteration = self.restarts = 0
         self.has_best = self.converged = False
@@ -245,6 +247,22 @@ class Iterations(Phase):
                     self.state.coefficients, event=f"rollback: {exc}", rollbacks=self.state.rollbacks)
         self.iteration += 1
         return Rollback("best", event)
+
+
+    KEPT = ("iteration", "best_residual", "best_interface", "previous_interface", "best_iteration", "restarts",
+            "has_best", "converged", "interface", "dp_aero")
+
+    def get_state(self) -> dict:
+        """Everything the phase's future depends on, as arrays and numbers (for an FMU state)."""
+        return {**{k: getattr(self, k) for k in self.KEPT}, "rollbacks": self.state.rollbacks,
+                "accelerator": self.accelerate.get_state()}
+
+    def set_state(self, saved: dict) -> None:
+        for k in self.KEPT:
+            setattr(self, k, saved[k])
+        self.state.rollbacks = int(saved["rollbacks"])
+        self.accelerate = acceleration.make(self.settings.acceleration, self.settings.omega)
+        self.accelerate.set_state(saved["accelerator"])
 
 
 def no_equilibrium(result) -> str:

@@ -79,6 +79,23 @@ def newton_error(last: float, previous: float) -> float:
     return last * theta / (1.0 - theta) if theta < 0.5 else last
 
 
+def converge(iterate, iterations: int = 1, tol: float = 0.0, name: str = "the structure") -> tuple:
+    """Newton iterations ``iterate()`` (one each: its R_U, Eq. 8, and the loaded equations it
+    held) up to ``iterations``, until the error estimate of :func:`newton_error` is below
+    ``tol``: (R_U of the first, the most equations held, the iterations, whether it converged
+    holding equations: no equilibrium). StepFailed where R_U is not finite."""
+    first, held, previous, error, done, n_held = None, 0, None, math.inf, 0, 0
+    while done < iterations and error >= tol:
+        last, n_held = iterate()
+        if not math.isfinite(last):
+            raise StepFailed(f"{name} reported R_U = {last}")
+        first = last if first is None else first
+        held = max(held, n_held)
+        error = last if previous is None else newton_error(last, previous)
+        previous, done = last, done + 1
+    return first, held, done, bool(error < tol and n_held)
+
+
 class Exchange:
     """The structure and the aero participant, the node positions ``x`` (structure -> aero),
     the pressures ``dp`` last sent (aero -> structure) and the pseudo-time ``t``; keeps the
@@ -143,11 +160,8 @@ class Exchange:
         self._clock("exchange", t0)
 
     def advance_structure(self, iterations: int = 1, tol: float = 0.0) -> tuple:
-        """Newton iterations with the pressures sent, up to ``iterations``, until the error
-        estimate of :func:`newton_error` is below ``tol``: (R_U of the first, the most
-        equations held, the iterations, whether it converged holding equations)."""
-        first, held, previous, error, done, n_held = None, 0, None, math.inf, 0, 0
-        while done < iterations and error >= tol:
+        """Newton iterations of the structure with the pressures sent (:func:`converge`)."""
+        def iterate():
             t1 = time.perf_counter()
             _step(self.structure, self.t)
             self.t += 1.0
@@ -156,13 +170,9 @@ class Exchange:
             last = self.structure.get("residual")
             n_held = self.structure.get_integer("n_held") if self.holds else 0
             self._clock("exchange", t2)
-            if not math.isfinite(last):
-                raise StepFailed(f"{self.structure.model_name} reported R_U = {last}")
-            first = last if first is None else first
-            held = max(held, n_held)
-            error = last if previous is None else newton_error(last, previous)
-            previous, done = last, done + 1
-        return first, held, done, bool(error < tol and n_held)
+            return last, n_held
+
+        return converge(iterate, iterations, tol, self.structure.model_name)
 
     def read_shape(self, advanced: tuple) -> StructureStep:
         """The node positions into ``x``, and the structure's report of ``advanced``."""

@@ -116,10 +116,12 @@ class Settings:
                                              "every this many solves, reused in between), if it has one",
                                              "int", low=1)
     tol: float = option(1e-10, "tolerance on R_U, the structure's residual (Eq. 8)", low=0.0, high=1.0,
-                        open="both")
+                        open="both", fmu=("MembraneStructure", "tol"))
     interface_tol: float = option(1e-8, "tolerance on the interface residual |dp_aero - dp_sent| / |dp_aero| "
-                                  "(area-weighted)", low=0.0, high=1.0, open="both")
-    max_iterations: int = option(300, "implicit iterations at the final speed, restarts included", "int", low=1)
+                                  "(area-weighted)", low=0.0, high=1.0, open="both",
+                                  fmu=("MembraneStructure", "interface_tol"))
+    max_iterations: int = option(300, "implicit iterations at the final speed, restarts included", "int", low=1,
+                                 fmu=("MembraneStructure", "max_iterations"))
     acceleration: str = option("iqn-ils", "accelerator of the implicit phase on the exchanged pressures",
                                "str", choices=ACCELERATIONS)
     omega: float | None = option(None, "the constant relaxation factor, or the first Aitken or IQN-ILS "
@@ -127,7 +129,7 @@ class Settings:
                                  open="low")
     structure_iterations: int = option(50, "implicit phase: structure Newton iterations per aero solve, "
                                        "stopping once their estimated error is below structure_tol",
-                                       "int", low=1)
+                                       "int", low=1, fmu=("MembraneStructure", "structure_iterations"))
     structure_tol: float | None = option(None, "implicit phase: the structure's estimated error bound per aero "
                                          "solve (default: tol / 10)", low=0.0, open="low")
     growth_limit: float = option(10.0, "an implicit iteration whose interface residual grows this many times "
@@ -161,10 +163,15 @@ class Settings:
 
     def fmu_parameters(self, model: str) -> dict:
         """The parameters of the FMU ``model`` that these settings set."""
-        return {o.fmu[1]: getattr(self, o.name) for o in OPTIONS.values() if o.fmu and o.fmu[0] == model}
+        return {o.fmu[1]: getattr(self, o.name) for o in carried_by(model)}
 
 
 OPTIONS = {f.name: Option(name=f.name, **f.metadata["option"]) for f in fields(Settings)}
+
+
+def carried_by(model: str) -> list[Option]:
+    """The options that parameters of the FMU ``model`` carry."""
+    return [o for o in OPTIONS.values() if o.fmu and o.fmu[0] == model]
 
 
 def resolve(*layers: dict | None, where: str = "option") -> Settings:
