@@ -112,7 +112,7 @@ def source_digest() -> str:
     and whether the structure may factorize in METIS's order (pymetis installed: the same)."""
     import build_fmus
     import memwing
-    from memwing import biot_savart, membrane
+    from memwing import biot_savart, membrane, tangent_lu
 
     here = Path(__file__).parent
     files = (sorted(Path(memwing.__file__).parent.glob("*.py")) + sorted(Path(build_fmus.FMU_SOURCES).glob("*.py"))
@@ -120,7 +120,7 @@ def source_digest() -> str:
              + [here / f"{m}.py" for m in ("api", "fmu", "result", "sequencing")])
     h = hashlib.sha256(b"".join(b"compiled " if kernels() else b"numpy "
                                 for kernels in (biot_savart.compiled_kernels, membrane.compiled_kernels)))
-    h.update(f"metis {membrane.metis_version()} ".encode())
+    h.update(f"metis {tangent_lu.metis_version()} ".encode())
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:16]

@@ -5,6 +5,7 @@ import pytest
 
 from memwing import element, mesh, nondim, wrinkle
 from memwing import membrane as mb
+from memwing import tangent_lu
 
 E, D = 1.0e6, 1.0e-3
 K_REF = 0.287  # w/c * Pi1 at nu = 0.3: the reference value of the clamped square (docs/usage.md)
@@ -636,14 +637,14 @@ def _tangent(n):
 
 
 def _lu_entries(K, order):
-    lu = mb._splu(order.matrix(K), "NATURAL")
+    lu = tangent_lu._splu(order.matrix(K), "NATURAL")
     return lu.L.nnz + lu.U.nnz
 
 
 def test_a_symmetric_order_permutes_rows_and_columns_alike():
     _, _, K = _tangent(4)
     p = np.random.default_rng(0).permutation(K.shape[0])        # old -> new
-    order = mb._SymmetricOrder(K, p)
+    order = tangent_lu._SymmetricOrder(K, p)
     np.testing.assert_array_equal(order.new_to_old[p], np.arange(K.shape[0]))
     np.testing.assert_array_equal(order.matrix(K).toarray(), K.toarray()[order.new_to_old][:, order.new_to_old])
 
@@ -653,23 +654,23 @@ def test_the_tangent_is_factorized_in_the_order_with_the_smaller_lu(n, kept):
     """Minimum degree (SuperLU's) against METIS's nested dissection: the membrane keeps the
     order whose LU of its own tangent has fewer entries, both choices taken here."""
     M, _, K = _tangent(n)
-    dissection = mb.nested_dissection(K)
-    assert dissection is not None and mb.metis_version()     # pymetis is a dependency
+    dissection = tangent_lu.nested_dissection(K)
+    assert dissection is not None and tangent_lu.metis_version()     # pymetis is a dependency
     np.testing.assert_array_equal(np.sort(dissection), np.arange(K.shape[0]))
-    orders = {"minimum degree": mb._splu(K, "MMD_AT_PLUS_A").perm_c, "nested dissection": dissection}
-    fills = {name: _lu_entries(K, mb._SymmetricOrder(K, p)) for name, p in orders.items()}
+    orders = {"minimum degree": tangent_lu._splu(K, "MMD_AT_PLUS_A").perm_c, "nested dissection": dissection}
+    fills = {name: _lu_entries(K, tangent_lu._SymmetricOrder(K, p)) for name, p in orders.items()}
     assert fills[kept] == min(fills.values()) < max(fills.values())
-    np.testing.assert_array_equal(M._order.old_to_new, orders[kept])
-    assert _lu_entries(K, M._order) == fills[kept]
+    np.testing.assert_array_equal(M._lu.order.old_to_new, orders[kept])
+    assert _lu_entries(K, M._lu.order) == fills[kept]
 
 
 def test_the_order_changes_the_newton_path_only_by_rounding(monkeypatch):
     """The same iterations in SuperLU's minimum-degree order (no pymetis) and in nested
     dissection (16x16): the displacements agree to rounding."""
     M, dp, _ = _tangent(16)
-    monkeypatch.setattr(mb, "nested_dissection", lambda K: None)
+    monkeypatch.setattr(tangent_lu, "nested_dissection", lambda K: None)
     N, _, _ = _tangent(16)
-    assert not np.array_equal(M._order.old_to_new, N._order.old_to_new)
+    assert not np.array_equal(M._lu.order.old_to_new, N._lu.order.old_to_new)
     for _ in range(4):
         M.newton_iteration(dp)
         N.newton_iteration(dp)
@@ -681,5 +682,5 @@ def test_without_pymetis_the_order_is_minimum_degree(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "pymetis", None)     # import pymetis: ImportError
     M, _, K = _tangent(16)
-    assert mb.nested_dissection(K) is None and mb.metis_version() is None
-    np.testing.assert_array_equal(M._order.old_to_new, mb._splu(K, "MMD_AT_PLUS_A").perm_c)
+    assert tangent_lu.nested_dissection(K) is None and tangent_lu.metis_version() is None
+    np.testing.assert_array_equal(M._lu.order.old_to_new, tangent_lu._splu(K, "MMD_AT_PLUS_A").perm_c)

@@ -14,20 +14,19 @@ from types import SimpleNamespace
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from . import element, wrinkle
 from .bending import bending_matrix
 from .compiled import COMPILED_FROM, load as load_kernels, pick
 from .element import H_GAUSS, element_geometry
 from .mesh import Mesh, fold_defect, folded_panel, panel_normals
+from .tangent_lu import TangentLU
 
 PRESTRAIN_SCALE = 0.05
 MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton step may make
 MIN_STEP_LENGTH = 2.0**-20
 DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
 ISOTROPIC = np.array([1.0, 1.0, 0.0])   # an equal biaxial strain (1, 1, 0), Voigt
-DIAG_PIVOT = 1e-3        # SuperLU's diagonal-pivot threshold for the tangent (Membrane._solve)
 
 # the element routines and the material law evaluated in NumPy (memwing.element, memwing.wrinkle)
 NUMPY_KERNELS = SimpleNamespace(strain=element.strain, respond=wrinkle.respond,
@@ -82,58 +81,6 @@ def _direction(v: np.ndarray) -> str:
     if abs(v[k]) > 1 - 1e-6:
         return "xyz"[k]
     return "(" + ", ".join(f"{a:.3g}" for a in v + 0.0) + ")"
-
-
-class _SymmetricOrder:
-    """A symmetric permutation of a fixed CSC pattern, K[p][:, p] with p = new_to_old,
-    applied to any matrix of that pattern by one gather of its values."""
-
-    def __init__(self, K: sp.csc_matrix, perm_c: np.ndarray):
-        self.old_to_new = np.asarray(perm_c, dtype=np.int64)       # SuperLU's column order
-        self.new_to_old = np.argsort(self.old_to_new)
-        p = self.new_to_old
-        positions = sp.csc_matrix((np.arange(1.0, K.nnz + 1), K.indices, K.indptr), shape=K.shape)
-        permuted = positions[p][:, p].tocsc()
-        permuted.sort_indices()
-        self.gather = permuted.data.astype(np.int64) - 1
-        self.indices, self.indptr, self.shape = permuted.indices, permuted.indptr, K.shape
-
-    def matrix(self, K: sp.csc_matrix) -> sp.csc_matrix:
-        return sp.csc_matrix((K.data[self.gather], self.indices, self.indptr), shape=self.shape)
-
-
-def _splu(A: sp.csc_matrix, permc_spec: str, threshold: float = DIAG_PIVOT):
-    """SuperLU's LU of A in symmetric mode, with the diagonal-pivot ``threshold``
-    (:meth:`Membrane._solve`)."""
-    return spla.splu(A, permc_spec=permc_spec, diag_pivot_thresh=threshold, options={"SymmetricMode": True})
-
-
-def _pymetis():
-    """The pymetis module, or None where it is not installed or does not import."""
-    try:
-        import pymetis
-    except ImportError:
-        return None
-    return pymetis
-
-
-def metis_version() -> str | None:
-    """The version of pymetis (METIS's nested dissection) that orders the tangent here, or None."""
-    module = _pymetis()
-    return None if module is None else str(module.version)
-
-
-def nested_dissection(K: sp.csc_matrix) -> np.ndarray | None:
-    """METIS's nested-dissection order (old -> new equation numbers) of the graph of K's
-    symmetric pattern, or None where pymetis is not installed."""
-    pymetis = _pymetis()
-    if pymetis is None:
-        return None
-    columns = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
-    off = K.indices != columns
-    starts = np.concatenate([[0], np.cumsum(np.bincount(columns[off], minlength=K.shape[0]))])
-    _, old_to_new = pymetis.nested_dissection(pymetis.CSRAdjacency(starts, K.indices[off]))
-    return np.asarray(old_to_new, dtype=np.int64)
 
 
 def check_pretension(value: float) -> float:
@@ -247,7 +194,7 @@ class Membrane:
         self.held = 0             # loaded equations the last iteration held at a zero increment
         self.residual = np.inf
         self.last_step_length = 1.0
-        self._order = None     # the fill-reducing order of the first factorization
+        self._lu = TangentLU()   # the tangent's LU, in the order chosen at its first factorization
         self._tangent = None   # the last factorized tangent, for tangent_reuse
         self._cached_state = None  # (material, u, _material_state(u)) of the last state asked for
 
@@ -502,52 +449,6 @@ class Membrane:
         rhs[eqs] = 0.0
         return K, rhs
 
-    def _solve(self, K: sp.csc_matrix, rhs: np.ndarray):
-        """U with K U = rhs (no zero diagonal: see :meth:`_new_tangent_step`), and a function
-        that solves with the same factorization."""
-        # The pattern is symmetric and the matrix nearly so: a fill-reducing order of K^T + K
-        # (:meth:`_fill_reducing_order`), symmetric mode and a weak diagonal-pivot threshold
-        # keep the fill low. The pattern never changes, so the order is found once and every
-        # matrix is factorized in it (ordering was a quarter of a factorization at 24 x 24;
-        # one path for all also makes a restored state repeat its run bit for bit). In-plane
-        # and transverse stiffnesses differ by orders of magnitude, so strict partial pivoting
-        # would wreck the ordering; if the weak pivots lose accuracy, factorize again with
-        # threshold 1 (partial pivoting).
-        try:
-            if self._order is None:
-                self._order = self._fill_reducing_order(K)
-            order = self._order
-            A, b = order.matrix(K), rhs[order.new_to_old]
-            for threshold in (DIAG_PIVOT, 1.0):
-                lu = _splu(A, "NATURAL", threshold)
-                U = lu.solve(b)[order.old_to_new]
-                if np.linalg.norm(K @ U - rhs) <= 1e-8 * np.linalg.norm(rhs):
-                    break
-        except RuntimeError as exc:
-            raise ValueError(f"singular system ({exc}); check the boundary conditions") from exc
-        return U, lambda b: lu.solve(b[order.new_to_old])[order.old_to_new]
-
-    def _fill_reducing_order(self, K: sp.csc_matrix) -> "_SymmetricOrder":
-        """The symmetric order of K's fixed pattern with the smaller LU: SuperLU's minimum
-        degree on K^T + K, or METIS's nested dissection of that graph (pymetis, where it is
-        installed), compared on a diagonally dominant matrix of the pattern, on which SuperLU
-        pivots on the diagonal, so that the choice depends on the pattern alone. Measured on
-        the sail (L + U entries, factorization): minimum degree has 4-7 % fewer at 12 x 12 and
-        24 x 24, nested dissection 8-16 % fewer and a factorization 1.2-1.4 times faster at
-        100 x 100; where the two change places depends on the lattice (the clamped square
-        takes nested dissection at 16 x 16). Costs two factorizations, once per membrane."""
-        pattern = sp.csc_matrix((np.full(K.nnz, -1.0), K.indices, K.indptr), shape=K.shape)
-        pattern.data[self._k_diagonal] = 1.0 + np.diff(K.indptr)      # each column's entries, +1
-        first = _splu(pattern, "MMD_AT_PLUS_A")
-        best, fill = _SymmetricOrder(K, first.perm_c), first.L.nnz + first.U.nnz
-        dissection = nested_dissection(K)
-        if dissection is not None:
-            order = _SymmetricOrder(K, dissection)
-            lu = _splu(order.matrix(pattern), "NATURAL")
-            if lu.L.nnz + lu.U.nnz < fill:
-                best = order
-        return best
-
     def _new_tangent_step(self, dp, prestrain):
         """Increment from a newly assembled and factorized tangent: the system K, rhs, U, its
         solve function, the number of equations without stiffness (after the first
@@ -568,7 +469,7 @@ class Membrane:
             scale = np.abs(self.load(dp)).max()
             loaded = int(np.count_nonzero(np.abs(rhs[dead]) > 1e-12 * scale))
             K, rhs = self._hold(K, rhs, dead)
-        U, solve = self._solve(K, rhs)
+        U, solve = self._lu.solve(K, rhs)
         return K, rhs, U, solve, len(dead), loaded
 
     def _reusable_tangent(self, dp):
@@ -580,7 +481,7 @@ class Membrane:
         if np.linalg.norm(dp - t["dp"]) > self.tangent_reuse * np.linalg.norm(t["dp"]):
             return None
         if t["solve"] is None:   # the same factorization again: not counted a second time
-            _, t["solve"] = self._solve(*self.system(t["dp"], u=t["u"]))
+            _, t["solve"] = self._lu.solve(*self.system(t["dp"], u=t["u"]))
         return t["solve"]
 
     def _describe(self, eqs: np.ndarray) -> str:
@@ -623,7 +524,7 @@ class Membrane:
         for mu in 10.0 ** np.arange(-6, 4):
             damped = K.copy()
             damped.data[diagonal] += mu * scale
-            U, _ = self._solve(damped, rhs)
+            U, _ = self._lu.solve(damped, rhs)
             if self.step_length(relaxation * self.expand(U)) == 1.0:
                 return U, 1.0
         return U, 0.0
