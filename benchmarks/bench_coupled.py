@@ -17,6 +17,7 @@ import time
 from threadpoolctl import threadpool_limits
 
 from memwing import cases
+from memwing.newton import NewtonSolver
 from memwing.options import argparse_type, parse_mesh
 from orchestrator.api import open_fmu
 from orchestrator.fmu_cache import build_or_reuse
@@ -25,15 +26,15 @@ from memwing.velocity_stepping import couple as run
 
 
 def newton_yardstick(case, positions, dp, repeat=5, number=10):
-    """Best time of one Membrane.newton_iteration (new tangent) at this state, seconds."""
-    membrane = case.membrane()
+    """Best time of one NewtonSolver.iterate (new tangent) at this state, seconds."""
+    solver = NewtonSolver(case.membrane())
     state = {"u": positions - case.mesh.nodes, "iteration": 1, "residual": 1.0}
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
         for _ in range(number):
-            membrane.set_state(state)
-            membrane.newton_iteration(dp)
+            solver.set_state(state)
+            solver.iterate(dp)
         best = min(best, (time.perf_counter() - t0) / number)
     return best
 

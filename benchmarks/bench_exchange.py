@@ -10,7 +10,7 @@ get dp; set dp), with numpy-backed fmi2GetReal/fmi2SetReal calls.
 
 For the first grid (24 x 24 by default) it also times a Gauss-Seidel coupled iteration
 (positions -> lattice solve -> pressures -> Newton iteration) through the FMUs and the
-same library calls in-process (VortexLattice.solve, Membrane.newton_iteration,
+same library calls in-process (VortexLattice.solve, NewtonSolver.iterate,
 Membrane.counts), checks that both give the same positions, and prints the ratio
 (goal: at most 1.10).
 """
@@ -32,6 +32,7 @@ import build_fmus  # noqa: E402
 from orchestrator import fmu as driver  # noqa: E402
 from orchestrator.fmu import LoadedFMU  # noqa: E402
 from memwing import cases  # noqa: E402
+from memwing.newton import NewtonSolver  # noqa: E402
 from memwing.vortex_lattice import VortexLattice  # noqa: E402
 
 CASE = "square"
@@ -65,6 +66,7 @@ def fmu_iterations(fmus, case, n_iter):
 
 def library_iterations(case, n_iter):
     m = case.membrane()
+    solver = NewtonSolver(m)
     lattice = VortexLattice(case.mesh.nc, case.mesh.ns)
     moment_point = lattice.reference(lattice.grid(case.mesh.nodes))["moment_point"]
     # as the FMU: the first solve factorizes, the next ones go by GMRES on its LU, each
@@ -77,7 +79,7 @@ def library_iterations(case, n_iter):
                           S_ref=case.S_ref, c_ref=case.c_ref, moment_point=moment_point,
                           factorization=factorization, method="krylov", guess=None if r is None else r.gamma)
         factorization = r.factorization
-        m.newton_iteration(r.dp, prestrain=m.first_prestrain(r.dp, case.prestrain), relaxation=1.0)
+        solver.iterate(r.dp, prestrain=solver.first_prestrain(r.dp, case.prestrain), relaxation=1.0)
         m.counts()
     elapsed = time.perf_counter() - t0
     return elapsed / n_iter, m.positions

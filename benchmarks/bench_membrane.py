@@ -11,6 +11,7 @@ import numpy as np
 
 from memwing import mesh
 from memwing.membrane import Membrane
+from memwing.newton import NewtonSolver
 
 
 def deformed_square(n):
@@ -40,11 +41,12 @@ def main():
     for n in args.sizes:
         M = deformed_square(n)
         t_asm = best(lambda: M.system(1.0), args.repeat)
-        state = M.get_state()
+        solver = NewtonSolver(M)
+        state = solver.get_state()
 
         def iteration():
-            M.set_state(state)
-            M.newton_iteration(1.0)
+            solver.set_state(state)
+            solver.iterate(1.0)
 
         t_it = best(iteration, args.repeat)
         print(f"{n:>4}x{n:<4} {3 * M.mesh.n_nodes:>7} {t_asm:>17.3f} {t_it:>16.3f} {1e6 * t_asm / n**2:>17.2f}")

@@ -1,16 +1,17 @@
 """FMU ``MembraneStructure``: the membrane of a memwing case as an FMI 2.0 co-simulation slave.
 
-One ``do_step`` = one modified Newton-Raphson iteration of :class:`memwing.membrane.Membrane`
-with the pressure jumps ``dp`` it holds; the first iteration uses the artificial
-prestrain (parameter ``prestrain``), unless the membrane carries a real, persistent
-isotropic prestrain (parameter ``pretension``, eps0 of Pi2 = eps0 E d / (q b)), which makes
-that device unnecessary. Outputs are the current node positions, the residual R_U of that
-iteration and the Gauss-point counts of the wrinkle states.
+One ``do_step`` = one modified Newton-Raphson iteration (:meth:`memwing.newton.NewtonSolver.iterate`)
+on the case's :class:`memwing.membrane.Membrane` with the pressure jumps ``dp`` it holds; the
+first iteration uses the artificial prestrain (parameter ``prestrain``), unless the membrane
+carries a real, persistent isotropic prestrain (parameter ``pretension``, eps0 of Pi2 =
+eps0 E d / (q b)), which makes that device unnecessary. Outputs are the current node
+positions, the residual R_U of that iteration and the Gauss-point counts of the wrinkle
+states.
 """
 
 import numpy as np
 from memwing_fmi import BufferedSlave, Fmi2Causality, Fmi2Variability
-from memwing.membrane import check_tangent_reuse
+from memwing.newton import NewtonSolver
 from memwing.options import OPTIONS
 
 
@@ -75,39 +76,40 @@ class MembraneStructure(BufferedSlave):
     def initialize_model(self):
         from memwing.membrane import compiled_kernels
 
-        self.model = self.case(E=self.value("E"), nu=self.value("nu"),
-                               thickness=self.value("thickness"),
-                               prestrain=self.value("prestrain")).membrane(
+        membrane = self.case(E=self.value("E"), nu=self.value("nu"),
+                             thickness=self.value("thickness"),
+                             prestrain=self.value("prestrain")).membrane(
             pretension=self.value("pretension"), bending=self.value("bending_stiffness"),
             compiled=self.compiled_option(compiled_kernels, "element_compiled"))
+        self.model = NewtonSolver(membrane)   # its tangent_reuse is set at every step
         start = np.stack([self.value(f"u_start_{axis}") for axis in "xyz"], axis=1)
         if start.any():
-            self.model.start_from(start)
+            membrane.start_from(start)
             for c, axis in enumerate("xyz"):
-                self.put(axis, self.model.positions[:, c])
-        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
+                self.put(axis, membrane.positions[:, c])
+        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in membrane.counts())
 
     def step(self, current_time, step_size):
         dp = self.value("dp")
-        if self.model.iteration == 0 and not dp.any() and not self.model.u.any():
+        solver, membrane = self.model, self.model.membrane
+        if solver.iteration == 0 and not dp.any() and not membrane.u.any():
             # Unloaded and undeformed: that is the equilibrium (R_U = 0); the iteration would
             # give U = 0 and spend the prestrain, leaving the next (loaded) tangent singular.
             self.log("no load yet: iteration skipped, prestrain kept for the first loaded one")
             self.put("residual", 0.0)
             return
-        prestrain = self.model.first_prestrain(dp, self.value("prestrain"))
-        self.model.tangent_reuse = check_tangent_reuse(self.value("tangent_reuse"))
-        residual = self.model.newton_iteration(dp, prestrain=prestrain,
-                                               relaxation=self.value("relaxation"))
-        self.iteration = int(self.model.iteration)
-        self.factorizations = int(self.model.factorizations)
-        self.n_held = int(self.model.held)
-        positions = self.model.positions
+        prestrain = solver.first_prestrain(dp, self.value("prestrain"))
+        solver.tangent_reuse = self.value("tangent_reuse")     # checked there
+        residual = solver.iterate(dp, prestrain=prestrain, relaxation=self.value("relaxation"))
+        self.iteration = int(solver.iteration)
+        self.factorizations = int(solver.factorizations)
+        self.n_held = int(solver.held)
+        positions = membrane.positions
         for c, axis in enumerate("xyz"):
             self.put(axis, positions[:, c])
         self.put("residual", residual)
-        self.put("step_length", self.model.last_step_length)
-        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
+        self.put("step_length", solver.last_step_length)
+        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in membrane.counts())
 
     def model_state(self):
         return self.model.get_state()

@@ -8,6 +8,7 @@ import scipy.sparse.linalg as spla
 import orchestrator
 from memwing import cases, mesh
 from memwing import membrane as mb
+from memwing.newton import NewtonSolver
 from memwing.bending import bending_matrix, film_stiffness
 from memwing.richardson import richardson
 
@@ -147,7 +148,7 @@ def test_bending_membrane_equilibrium_under_pressure():
     out = {}
     for D_b in (0.0, 5.0):
         M = mb.Membrane(m, 1.0e6, 0.3, 1e-3, {"perimeter": "xyz"}, bending=D_b)
-        result = mb.load_stepping(M, 10.0, n_steps=4)    # raises if it does not converge
+        result = NewtonSolver(M).load_stepping(10.0, n_steps=4)    # raises if it does not converge
         assert result.residual[-1] < 1e-10
         out[D_b] = M.u[m.node(4, 4), 2]
     assert 0 < out[5.0] < out[0.0]
@@ -160,12 +161,11 @@ def test_newton_with_bending_converges_below_the_double_precision_plate_rounding
     to the rounding of the solves (1e-15). Summed in double precision, the plate force's
     fourth differences held it near 1e-13 (1e-11 at 50x50, 1e-9 at 100x100)."""
     case = cases.get("sail", nc=32, ns=32, bending=True)
-    M = case.membrane()
-    dp = np.full(M.mesh.n_panels, 0.3 * case.q)
+    S = NewtonSolver(case.membrane())
+    dp = np.full(case.mesh.n_panels, 0.3 * case.q)
     residuals = []
     for k in range(70):
-        residuals.append(M.newton_iteration(dp, prestrain=M.first_prestrain(dp),
-                                            relaxation=0.5 if k < 4 else 1.0))
+        residuals.append(S.iterate(dp, prestrain=S.first_prestrain(dp), relaxation=0.5 if k < 4 else 1.0))
         if residuals[-1] < 1e-14:
             break
     assert min(residuals) < 1e-14, residuals[-6:]

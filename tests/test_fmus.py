@@ -17,6 +17,7 @@ import build_fmus  # noqa: E402
 from orchestrator import fmu as driver  # noqa: E402
 from orchestrator.fmu import FMUStepError, LoadedFMU  # noqa: E402
 from memwing import cases, membrane  # noqa: E402
+from memwing.newton import NewtonSolver  # noqa: E402
 
 from fmpy import validation as fmpy_validation  # noqa: E402
 
@@ -110,11 +111,11 @@ def centre(case):
     return int(case.mesh.node(case.mesh.nc // 2, case.mesh.ns // 2))
 
 
-N_STEPS = 10   # load steps of the FMU-driven square, as in memwing.membrane.load_stepping
+N_STEPS = 10   # load steps of the FMU-driven square, as in NewtonSolver.load_stepping
 
 
 def run_uniform_load_stepping(S, A, case, tol=1e-10, max_iterations=50):
-    """Drive the pair exactly as memwing.membrane.load_stepping applies the pressure."""
+    """Drive the pair exactly as memwing.newton.NewtonSolver.load_stepping applies the pressure."""
     t = 0.0
     for step in range(1, N_STEPS + 1):
         A.set("p", case.q * step / N_STEPS)
@@ -130,8 +131,8 @@ def test_uniform_pressure_with_membrane_reproduces_library_square(built, instanc
     nc, ns = MESHES["square"]
     case = cases.get("square", nc=nc, ns=ns)
     m = case.membrane()
-    history = membrane.load_stepping(m, np.full(case.mesh.n_panels, case.q), n_steps=N_STEPS,
-                                     prestrain=case.prestrain)
+    history = NewtonSolver(m).load_stepping(np.full(case.mesh.n_panels, case.q), n_steps=N_STEPS,
+                                            prestrain=case.prestrain)
     S = instances(built["square"]["MembraneStructure"]).initialize(parameters={"tangent_reuse": 0.0})
     A = instances(built["square"]["UniformPressure"]).initialize(parameters={"V_ref": 0.0})
     run_uniform_load_stepping(S, A, case)

@@ -1,11 +1,13 @@
-"""Verification of the membrane element, assembly and load stepping (paper Sec. II.A, III.A)."""
+"""Verification of the membrane element, assembly, the Newton iteration and load stepping
+(paper Sec. II.A-B, III.A)."""
 
 import numpy as np
 import pytest
 
 from memwing import element, mesh, nondim, wrinkle
 from memwing import membrane as mb
-from memwing import tangent_lu
+from memwing import newton, tangent_lu
+from memwing.newton import NewtonSolver
 
 E, D = 1.0e6, 1.0e-3
 K_REF = 0.287  # w/c * Pi1 at nu = 0.3: the reference value of the clamped square (docs/usage.md)
@@ -19,7 +21,7 @@ def clamped_square(n, nu=0.3, **options):
 def centre_deflection(n, Pi1, nu=0.3):
     M = clamped_square(n, nu)
     p = nondim.dynamic_pressure(Pi1, E, D, 1.0)
-    history = mb.load_stepping(M, p, n_steps=10, prestrain=1e-3)
+    history = NewtonSolver(M).load_stepping(p, n_steps=10, prestrain=1e-3)
     return M, M.u[M.mesh.node(n // 2, n // 2), 2], history
 
 
@@ -303,29 +305,30 @@ def test_unconstrained_and_singular_systems_are_named():
     with pytest.raises(ValueError, match="unconstrained.*z"):
         mb.Membrane(m, E, 0.3, D, {"perimeter": "xy"})
     M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
+    S = NewtonSolver(M)
     with pytest.raises(ValueError, match=r"singular system: no stiffness at node \d+ [xyz].*prestrain"):
-        M.newton_iteration(1.0)  # flat and unstressed, no prestrain
+        S.iterate(1.0)  # flat and unstressed, no prestrain
     assert np.all(M.u == 0)
-    M.iteration = 1                # later on: shrunk in its plane, every point is slack
+    S.iteration = 1                # later on: shrunk in its plane, every point is slack
     M.u = -0.1 * (m.nodes - m.nodes.mean(axis=0)) * np.array([1.0, 1.0, 0.0])
     assert M.counts()[2] == 81
     with pytest.raises(ValueError, match=r"no stiffness anywhere.*slack.*steps"):
-        M.newton_iteration(1.0)
+        S.iterate(1.0)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_non_finite_pressure_is_rejected(bad):
-    M = clamped_square(3)
+    S = NewtonSolver(clamped_square(3))
     dp = np.ones(9)
     dp[4] = bad
     with pytest.raises(ValueError, match="finite"):
-        M.newton_iteration(dp, prestrain=1e-3)
+        S.iterate(dp, prestrain=1e-3)
 
 
 def test_non_converging_newton_raises_with_history_and_no_nan():
     M = clamped_square(6)
-    with pytest.raises(mb.ConvergenceError) as err:
-        mb.load_stepping(M, 1e3 * E * D, n_steps=1, prestrain=1e-3, max_iterations=4)
+    with pytest.raises(newton.ConvergenceError) as err:
+        NewtonSolver(M, max_iterations=4).load_stepping(1e3 * E * D, n_steps=1, prestrain=1e-3)
     assert len(err.value.history) == 4
     assert np.all(np.isfinite(M.u))
 
@@ -335,69 +338,72 @@ def test_scaled_prestrain_gives_the_same_equilibrium():
     fixed, the converged deflection is the same."""
     _, w_fixed, _ = centre_deflection(12, 10.0)
     M = clamped_square(12)
-    mb.load_stepping(M, nondim.dynamic_pressure(10.0, E, D, 1.0), n_steps=10)
+    S = NewtonSolver(M)
+    S.load_stepping(nondim.dynamic_pressure(10.0, E, D, 1.0), n_steps=10)
     assert M.u[M.mesh.node(6, 6), 2] == pytest.approx(w_fixed, rel=1e-9)
-    assert M.scaled_prestrain(1.0) == pytest.approx(mb.PRESTRAIN_SCALE * (1.0 / (E * D)) ** (2 / 3))
+    assert S.scaled_prestrain(1.0) == pytest.approx(newton.PRESTRAIN_SCALE * (1.0 / (E * D)) ** (2 / 3))
     with pytest.raises(ValueError, match="zero"):
-        M.scaled_prestrain(0.0)
+        S.scaled_prestrain(0.0)
 
 
 # -- modified Newton: tangent reuse near a factorization -------------------------------
 
 def converged_square(n=12, **options):
-    M = clamped_square(n, **options)
+    """The clamped square converged at every load step: (its NewtonSolver with ``options``,
+    the pressure, the history)."""
+    S = NewtonSolver(clamped_square(n), tol=1e-12, **options)
     p = nondim.dynamic_pressure(10.0, E, D, 1.0)
-    history = mb.load_stepping(M, p, n_steps=10, prestrain=1e-3, converge_every_step=True, tol=1e-12)
-    return M, p, history
+    history = S.load_stepping(p, n_steps=10, prestrain=1e-3, converge_every_step=True)
+    return S, p, history
 
 
 def test_tangent_reuse_reaches_the_same_equilibrium_with_fewer_factorizations():
     full, p, h_full = converged_square()
     assert full.factorizations == len(h_full.residual)
     for reuse in (1e-6, 1e-3):
-        M, _, h = converged_square(tangent_reuse=reuse)
-        np.testing.assert_allclose(M.u, full.u, rtol=0, atol=1e-10 * np.abs(full.u).max())
+        S, _, h = converged_square(tangent_reuse=reuse)
+        np.testing.assert_allclose(S.membrane.u, full.membrane.u, rtol=0, atol=1e-10 * np.abs(full.membrane.u).max())
         # measured: 47 and 37 factorizations for 58 and 62 iterations (58 in full Newton)
-        assert M.factorizations < 0.85 * len(h.residual)
+        assert S.factorizations < 0.85 * len(h.residual)
         assert len(h.residual) <= len(h_full.residual) + 6
 
 
 def test_tangent_reuse_refactorizes_when_the_pressure_or_shape_moves():
-    M, p, _ = converged_square(tangent_reuse=1e-6)
-    n = M.factorizations
-    M.newton_iteration(p)                       # at equilibrium: the stored tangent serves
-    assert M.factorizations == n
-    M.newton_iteration(1.01 * p)                # 1 % more pressure: beyond 1e-6
-    assert M.factorizations == n + 1
-    while M.newton_iteration(1.01 * p) > 1e-13:
+    S, p, _ = converged_square(tangent_reuse=1e-6)
+    n = S.factorizations
+    S.iterate(p)                                # at equilibrium: the stored tangent serves
+    assert S.factorizations == n
+    S.iterate(1.01 * p)                         # 1 % more pressure: beyond 1e-6
+    assert S.factorizations == n + 1
+    while S.iterate(1.01 * p) > 1e-13:
         pass
-    n = M.factorizations
-    M.u = 0.999 * M.u                           # a shape set from outside, far from the tangent's
-    M.newton_iteration(1.01 * p)
-    assert M.factorizations == n + 1
-    while M.newton_iteration(1.01 * p) > 1e-13:
+    n = S.factorizations
+    S.membrane.u = 0.999 * S.membrane.u         # a shape set from outside, far from the tangent's
+    S.iterate(1.01 * p)
+    assert S.factorizations == n + 1
+    while S.iterate(1.01 * p) > 1e-13:
         pass
-    n = M.factorizations
-    buffer = np.full(M.mesh.n_panels, 1.01 * p)  # one pressure buffer, refilled in place
-    M.newton_iteration(buffer)
-    assert M.factorizations == n
+    n = S.factorizations
+    buffer = np.full(S.membrane.mesh.n_panels, 1.01 * p)  # one pressure buffer, refilled in place
+    S.iterate(buffer)
+    assert S.factorizations == n
     buffer *= 1.02
-    M.newton_iteration(buffer)
-    assert M.factorizations == n + 1
+    S.iterate(buffer)
+    assert S.factorizations == n + 1
     with pytest.raises(ValueError, match="tangent_reuse"):
-        clamped_square(4, tangent_reuse=-1.0)
+        NewtonSolver(clamped_square(4), tangent_reuse=-1.0)
 
 
 def test_state_round_trip_with_a_stored_tangent_is_bit_identical():
-    M, p, _ = converged_square(tangent_reuse=1e-3)
-    M.newton_iteration(1.0001 * p)              # a new tangent, then reuse it
-    state = M.get_state()
+    S, p, _ = converged_square(tangent_reuse=1e-3)
+    S.iterate(1.0001 * p)                       # a new tangent, then reuse it
+    state = S.get_state()
     assert state["tangent"] is not None
-    first = [M.newton_iteration(1.0001 * p) for _ in range(3)], M.u.copy(), M.factorizations
-    fresh = clamped_square(12, tangent_reuse=1e-3)
-    for target in (M, fresh):                   # the same instance and a new one
+    first = [S.iterate(1.0001 * p) for _ in range(3)], S.membrane.u.copy(), S.factorizations
+    fresh = NewtonSolver(clamped_square(12), tangent_reuse=1e-3)
+    for target in (S, fresh):                   # the same instance and a new one
         target.set_state(state)
-        again = [target.newton_iteration(1.0001 * p) for _ in range(3)], target.u.copy()
+        again = [target.iterate(1.0001 * p) for _ in range(3)], target.membrane.u.copy()
         assert again[0] == first[0]
         np.testing.assert_array_equal(again[1], first[1])
 
@@ -409,8 +415,9 @@ def test_node_surrounded_by_slack_material_is_held_and_newton_recovers():
     plane: every Gauss point around that node is slack, so it has no stiffness. The
     iteration holds it (U = 0) instead of failing, and Newton returns to the equilibrium."""
     M = clamped_square(8)
+    S = NewtonSolver(M, tol=1e-12)
     p = nondim.dynamic_pressure(10.0, E, D, 1.0)
-    mb.load_stepping(M, p, n_steps=10, prestrain=1e-3, tol=1e-12)
+    S.load_stepping(p, n_steps=10, prestrain=1e-3)
     u_eq = M.u.copy()
     X, c = M.mesh.nodes, M.mesh.node(4, 4)
     near = np.flatnonzero(np.max(np.abs(X[:, :2] - X[c, :2]), axis=1) < 0.13)   # 3 x 3 nodes
@@ -418,27 +425,27 @@ def test_node_surrounded_by_slack_material_is_held_and_newton_recovers():
     g = M.gauss_state()
     around = np.any(M.mesh.quads == c, axis=1)
     assert np.all(g.state[around] == wrinkle.SLACK)
-    residuals = [M.newton_iteration(p)]
-    assert M.held == 1      # the centre node's z; its x and y carry no load (the slope is 0 there)
+    residuals = [S.iterate(p)]
+    assert S.held == 1      # the centre node's z; its x and y carry no load (the slope is 0 there)
     while residuals[-1] > 1e-13 and len(residuals) < 20:
-        residuals.append(M.newton_iteration(p))
-    assert M.held == 0 and len(residuals) < 12
+        residuals.append(S.iterate(p))
+    assert S.held == 0 and len(residuals) < 12
     np.testing.assert_allclose(M.u, u_eq, rtol=0, atol=1e-12 * np.abs(u_eq).max())
 
 
 def test_load_stepping_does_not_accept_an_iteration_that_held_equations():
-    class Stuck(mb.Membrane):           # converges, but only by holding three equations
-        def newton_iteration(self, dp, prestrain=0.0, relaxation=1.0):
+    class Stuck(NewtonSolver):           # converges, but only by holding three equations
+        def iterate(self, dp, prestrain=0.0, relaxation=1.0):
             self.iteration, self.held = self.iteration + 1, 3
             return 0.0
 
-    with pytest.raises(mb.ConvergenceError, match="no equilibrium, 3 equations are held"):
-        mb.load_stepping(Stuck(mesh.rectangle(1.0, 1.0, 2, 2, y0=0.0), E, 0.3, D, {"perimeter": "xyz"}),
-                         1.0, n_steps=1)
+    with pytest.raises(newton.ConvergenceError, match="no equilibrium, 3 equations are held"):
+        Stuck(mb.Membrane(mesh.rectangle(1.0, 1.0, 2, 2, y0=0.0), E, 0.3, D, {"perimeter": "xyz"})).load_stepping(
+            1.0, n_steps=1)
 
 
 def test_cached_material_state_follows_in_place_changes_of_u():
-    M, p, _ = converged_square(6)
+    M = converged_square(6)[0].membrane
     before = M.counts(), M.internal_force().copy()
     g = M.gauss_state()
     g.stress[:] = 0.0                      # the caller's copy, not the cache
@@ -457,11 +464,11 @@ def test_bad_constraints_and_inputs_are_named():
             mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"}, extra_constraints=((nodes, "z"),))
     M = mb.Membrane(m, E, 0.3, D, {"perimeter": "xyz"})
     with pytest.raises(ValueError, match="5 values for a lattice of 16 panels"):
-        M.newton_iteration(np.ones(5))
+        NewtonSolver(M).iterate(np.ones(5))
     with pytest.raises(ValueError, match=r"shape \(25, 3\)"):
         M.u = np.zeros((24, 3))
     with pytest.raises(ValueError, match="lacks"):
-        M.set_state({"u": np.zeros((25, 3))})
+        NewtonSolver(M).set_state({"u": np.zeros((25, 3))})
     with pytest.raises(ValueError, match="nothing to solve"):
         mb.Membrane(mesh.rectangle(1.0, 1.0, 1, 1, y0=0.0), E, 0.3, D, {"perimeter": "xyz"})
 
@@ -469,9 +476,10 @@ def test_bad_constraints_and_inputs_are_named():
 def test_a_mechanism_is_named_before_newton_wanders_along_it():
     """Held at one corner only, the membrane can rotate freely: named at the first iteration."""
     M = mb.Membrane(mesh.rectangle(1.0, 1.0, 4, 4, y0=0.0), E, 0.3, D, {"le_root": "xyz"})
+    S = NewtonSolver(M)
     with pytest.raises(ValueError, match=r"3 rigid-body motions free .*rotation about the axis along . through \(0, 0, 0\) m"):
-        M.newton_iteration(100.0, prestrain=1e-3)
-    assert M.iteration == 0 and not M.u.any()
+        S.iterate(100.0, prestrain=1e-3)
+    assert S.iteration == 0 and not M.u.any()
 
 
 @pytest.mark.parametrize("supports, motion", [
@@ -497,10 +505,10 @@ def test_a_crushed_sliver_is_explained():
     u[:, 0] = -0.05 * m.nodes[:, 0]            # and contracted across: wrinkled
     M.u = u
     assert (M.gauss_state().state == wrinkle.WRINKLED).all()
-    assert "times longer than wide and 9 of its 9 Gauss points are wrinkled" in M._sliver_note(0, 1)
-    assert M._sliver_note(4, 1) == ""          # the middle panel is not a sliver
+    assert "times longer than wide and 9 of its 9 Gauss points are wrinkled" in newton._sliver_note(M, 0, 1)
+    assert newton._sliver_note(M, 4, 1) == ""          # the middle panel is not a sliver
     M.u = np.stack([0.05 * m.nodes[:, 0], 0.05 * m.nodes[:, 1], 0 * m.nodes[:, 0]], axis=1)
-    assert M._sliver_note(0, 1) == ""          # taut
+    assert newton._sliver_note(M, 0, 1) == ""          # taut
 
 
 # -- compiled element kernels (memwing.element_compiled) --------------------------------
@@ -555,7 +563,7 @@ def test_compiled_membrane_takes_the_same_newton_path():
     states = []
     for compiled in (False, True):
         M = clamped_square(8, compiled=compiled)
-        h = mb.load_stepping(M, 20.0, n_steps=4, prestrain=1e-3)
+        h = NewtonSolver(M).load_stepping(20.0, n_steps=4, prestrain=1e-3)
         P = mixed_state(pretension=1e-3, compiled=compiled)
         states.append((M.u, np.array(h.residual), P.system(0.7, prestrain=2e-3)[0].toarray(), P.out_of_balance(0.7)))
     for a, b in zip(*states):
@@ -630,10 +638,12 @@ def test_element_kernels_without_numba(monkeypatch):
 
 
 def _tangent(n):
+    """A clamped square's NewtonSolver after its first iteration, the pressure, the tangent."""
     M = clamped_square(n)
+    S = NewtonSolver(M)
     dp = np.full(M.mesh.n_panels, nondim.dynamic_pressure(10.0, E, D, 1.0))
-    M.newton_iteration(dp, prestrain=1e-3)
-    return M, dp, M.system(dp)[0]
+    S.iterate(dp, prestrain=1e-3)
+    return S, dp, M.system(dp)[0]
 
 
 def _lu_entries(K, order):
@@ -653,34 +663,34 @@ def test_a_symmetric_order_permutes_rows_and_columns_alike():
 def test_the_tangent_is_factorized_in_the_order_with_the_smaller_lu(n, kept):
     """Minimum degree (SuperLU's) against METIS's nested dissection: the membrane keeps the
     order whose LU of its own tangent has fewer entries, both choices taken here."""
-    M, _, K = _tangent(n)
+    S, _, K = _tangent(n)
     dissection = tangent_lu.nested_dissection(K)
     assert dissection is not None and tangent_lu.metis_version()     # pymetis is a dependency
     np.testing.assert_array_equal(np.sort(dissection), np.arange(K.shape[0]))
     orders = {"minimum degree": tangent_lu._splu(K, "MMD_AT_PLUS_A").perm_c, "nested dissection": dissection}
     fills = {name: _lu_entries(K, tangent_lu._SymmetricOrder(K, p)) for name, p in orders.items()}
     assert fills[kept] == min(fills.values()) < max(fills.values())
-    np.testing.assert_array_equal(M._lu.order.old_to_new, orders[kept])
-    assert _lu_entries(K, M._lu.order) == fills[kept]
+    np.testing.assert_array_equal(S.lu.order.old_to_new, orders[kept])
+    assert _lu_entries(K, S.lu.order) == fills[kept]
 
 
 def test_the_order_changes_the_newton_path_only_by_rounding(monkeypatch):
     """The same iterations in SuperLU's minimum-degree order (no pymetis) and in nested
     dissection (16x16): the displacements agree to rounding."""
-    M, dp, _ = _tangent(16)
+    S, dp, _ = _tangent(16)
     monkeypatch.setattr(tangent_lu, "nested_dissection", lambda K: None)
-    N, _, _ = _tangent(16)
-    assert not np.array_equal(M._lu.order.old_to_new, N._lu.order.old_to_new)
+    T, _, _ = _tangent(16)
+    assert not np.array_equal(S.lu.order.old_to_new, T.lu.order.old_to_new)
     for _ in range(4):
-        M.newton_iteration(dp)
-        N.newton_iteration(dp)
-    np.testing.assert_allclose(M.u, N.u, rtol=0, atol=1e-12 * np.abs(N.u).max())
+        S.iterate(dp)
+        T.iterate(dp)
+    np.testing.assert_allclose(S.membrane.u, T.membrane.u, rtol=0, atol=1e-12 * np.abs(T.membrane.u).max())
 
 
 def test_without_pymetis_the_order_is_minimum_degree(monkeypatch):
     import sys
 
     monkeypatch.setitem(sys.modules, "pymetis", None)     # import pymetis: ImportError
-    M, _, K = _tangent(16)
+    S, _, K = _tangent(16)
     assert tangent_lu.nested_dissection(K) is None and tangent_lu.metis_version() is None
-    np.testing.assert_array_equal(M._lu.order.old_to_new, tangent_lu._splu(K, "MMD_AT_PLUS_A").perm_c)
+    np.testing.assert_array_equal(S.lu.order.old_to_new, tangent_lu._splu(K, "MMD_AT_PLUS_A").perm_c)

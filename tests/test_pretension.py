@@ -14,6 +14,7 @@ import pytest
 
 from memwing import cases, mesh, nondim
 from memwing import membrane as mb
+from memwing.newton import NewtonSolver
 from test_membrane import check_tangent, irregular_patch
 
 E, D, NU = 1.0e6, 1.0e-3, 0.3
@@ -47,15 +48,16 @@ def test_undeformed_membrane_carries_the_isotropic_prestress():
 
 def test_pretension_needs_no_artificial_prestrain():
     M = clamped_square(6)
-    assert M.first_prestrain(1.0) == 0.0
-    assert M.first_prestrain(1.0, prestrain=1e-3) == 0.0   # ignored: documented
+    S = NewtonSolver(M, tol=1e-12)
+    assert S.first_prestrain(1.0) == 0.0
+    assert S.first_prestrain(1.0, prestrain=1e-3) == 0.0   # ignored: documented
     # the very first tangent is the prestressed one: no singular system, no prestrain
-    mb.load_stepping(M, 1e-3, n_steps=1, tol=1e-12)
+    S.load_stepping(1e-3, n_steps=1)
     assert centre_w(M) > 0
-    unstressed = clamped_square(6, pretension=0.0)
+    unstressed = NewtonSolver(clamped_square(6, pretension=0.0))
     assert unstressed.first_prestrain(1.0) == unstressed.scaled_prestrain(1.0) > 0
     with pytest.raises(ValueError, match="singular system.*prestrain, or a pretension"):
-        unstressed.newton_iteration(1e-3)
+        unstressed.iterate(1e-3)
 
 
 @pytest.mark.parametrize("bad", [-1e-3, np.nan, np.inf, -np.inf, None, "0.001"])
@@ -102,7 +104,7 @@ def test_tangent_with_pretension_matches_finite_difference_of_internal_force(reg
 def test_follower_pressure_tangent_with_pretension_converges_quadratically():
     M = clamped_square(12)
     p = nondim.dynamic_pressure(10.0, E, D, 1.0)           # Pi2 = eps0 Pi1^3 = 1
-    h = mb.load_stepping(M, p, n_steps=4, tol=1e-13)
+    h = NewtonSolver(M, tol=1e-13).load_stepping(p, n_steps=4)
     last = np.array([r for s, r in zip(h.step, h.residual) if s == 4])
     tail = last[last > 1e-13][-3:]
     order = np.log(tail[2] / tail[1]) / np.log(tail[1] / tail[0])
@@ -132,8 +134,9 @@ def w_over_linear(n, w_lin_over_a, a=1.0, n_steps=1):
     c = poisson_centre_coefficient()
     p = w_lin_over_a * TENSION / (c * a)
     M = clamped_square(n, a=a)
-    h = mb.load_stepping(M, p, n_steps=n_steps, tol=1e-12)
-    assert M.held == 0 and h.residual[-1] < 1e-12
+    S = NewtonSolver(M, tol=1e-12)
+    h = S.load_stepping(p, n_steps=n_steps)
+    assert S.held == 0 and h.residual[-1] < 1e-12
     return centre_w(M) / (c * p * a * a / TENSION), M
 
 
@@ -182,7 +185,7 @@ def test_pretension_stiffens_and_vanishes_as_pi2_goes_to_zero():
 
     def w(Pi2):
         M = clamped_square(16, pretension=nondim.pretension(Pi2, E, D, p, 1.0))
-        mb.load_stepping(M, p, n_steps=10, tol=1e-12)
+        NewtonSolver(M, tol=1e-12).load_stepping(p, n_steps=10)
         return centre_w(M)
 
     w0 = w(0.0)
@@ -272,7 +275,7 @@ def test_zero_pretension_reproduces_the_unstressed_membrane_bit_for_bit():
     runs = []
     for kwargs in ({}, {"pretension": 0.0}):
         M = mb.Membrane(mesh.rectangle(1.0, 1.0, 8, 8, y0=0.0), E, 0.3, D, {"perimeter": "xyz"}, **kwargs)
-        h = mb.load_stepping(M, p, n_steps=10)
+        h = NewtonSolver(M).load_stepping(p, n_steps=10)
         runs.append((M, h))
     (a, ha), (b, hb) = runs
     np.testing.assert_array_equal(a.u, b.u)
@@ -291,15 +294,15 @@ def test_zero_pretension_reproduces_the_unstressed_membrane_bit_for_bit():
 
 
 def test_state_round_trip_with_pretension():
-    M = clamped_square(8, tangent_reuse=1e-3)
+    S = NewtonSolver(clamped_square(8), tangent_reuse=1e-3)
     p = nondim.dynamic_pressure(10.0, E, D, 1.0)
     for _ in range(3):
-        M.newton_iteration(p)
-    state = M.get_state()
-    first = [M.newton_iteration(p) for _ in range(3)], M.u.copy()
-    fresh = clamped_square(8, tangent_reuse=1e-3)     # the pretension is configuration, like E
+        S.iterate(p)
+    state = S.get_state()
+    first = [S.iterate(p) for _ in range(3)], S.membrane.u.copy()
+    fresh = NewtonSolver(clamped_square(8), tangent_reuse=1e-3)     # the pretension is configuration, like E
     fresh.set_state(state)
-    again = [fresh.newton_iteration(p) for _ in range(3)], fresh.u.copy()
+    again = [fresh.iterate(p) for _ in range(3)], fresh.membrane.u.copy()
     assert again[0] == first[0]
     np.testing.assert_array_equal(again[1], first[1])
 
@@ -345,7 +348,8 @@ def test_fmu_with_pretension_matches_the_library(structure_fmu):
     try:
         assert S.get("pretension") == eps0
         reuse = S.get("tangent_reuse")
-        M = case.membrane(pretension=eps0, tangent_reuse=reuse)
+        M = case.membrane(pretension=eps0)
+        solver = NewtonSolver(M, tangent_reuse=reuse)
         t = 0.0
         for step in range(1, 6):                    # 5 load steps, the last one converged
             dp = case.q * step / 5
@@ -353,19 +357,19 @@ def test_fmu_with_pretension_matches_the_library(structure_fmu):
             for _ in range(30 if step == 5 else 1):
                 S.step(t, 1.0)
                 t += 1.0
-                r = M.newton_iteration(dp, M.first_prestrain(dp, case.prestrain))
+                r = solver.iterate(dp, solver.first_prestrain(dp, case.prestrain))
                 assert np.abs(S.positions() - M.positions).max() <= 1e-10
                 assert S.get("residual") == pytest.approx(r, rel=1e-10, abs=1e-300)
                 if step == 5 and r < 1e-12:
                     break
         assert r < 1e-12 and M.u[:, 2].max() > 0.01
-        assert S.get_integer("iteration") == M.iteration
+        assert S.get_integer("iteration") == solver.iteration
         assert (S.get_integer("n_taut"), S.get_integer("n_wrinkled"), S.get_integer("n_slack")) == M.counts()
-        assert S.get_integer("factorizations") == M.factorizations
+        assert S.get_integer("factorizations") == solver.factorizations
         assert not [text for status, text in S.messages if status >= 2]
         # and it is not the unstressed membrane's equilibrium
         unstressed = case.membrane()
-        mb.load_stepping(unstressed, case.q, n_steps=10)
+        NewtonSolver(unstressed).load_stepping(case.q, n_steps=10)
         assert M.u[:, 2].max() < 0.9 * unstressed.u[:, 2].max()
     finally:
         S.close()

@@ -14,6 +14,7 @@ import pytest
 import orchestrator
 from memwing import cases, mesh, nondim
 from memwing import membrane as mb
+from memwing.newton import NewtonSolver
 from memwing.vortex_lattice import VortexLattice
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -254,7 +255,7 @@ def test_a_membrane_turned_out_of_the_x_y_plane_deflects_turned_with_it():
     for m in (rolled(0.0, 8), rolled(theta, 8)):
         M = mb.Membrane(m, E, 0.3, d, {"perimeter": "xyz"}, span=1.0)
         assert np.abs(M.internal_force()).max() == 0.0
-        mb.load_stepping(M, p, n_steps=10, prestrain=1e-3)
+        NewtonSolver(M).load_stepping(p, n_steps=10, prestrain=1e-3)
         u.append(M.u.copy())
     assert np.abs(u[0]).max() > 0.02
     np.testing.assert_allclose(u[1], u[0] @ R.T, rtol=0, atol=1e-12)
@@ -268,7 +269,7 @@ def test_a_v_shaped_membrane_deflects_symmetrically():
     n = mesh.panel_normals(m.grid())
     assert np.ptp(n[..., 1] / np.linalg.norm(n, axis=-1)) > 0.6           # two planes, 40 degrees apart
     M = mb.Membrane(m, 1.0e6, 0.3, 1.0e-3, {"perimeter": "xyz"}, span=2.0)
-    mb.load_stepping(M, nondim.dynamic_pressure(10.0, 1.0e6, 1.0e-3, 2.0), n_steps=10, prestrain=1e-3)
+    NewtonSolver(M).load_stepping(nondim.dynamic_pressure(10.0, 1.0e6, 1.0e-3, 2.0), n_steps=10, prestrain=1e-3)
     u = M.u.reshape(9, 7, 3)
     mirror = u[::-1] * [1.0, -1.0, 1.0]
     assert np.abs(u).max() > 0.01

@@ -9,6 +9,7 @@ import pytest
 
 import orchestrator
 from memwing import cases, mesh
+from memwing.newton import NewtonSolver
 from orchestrator.fmu import load
 from orchestrator.fmu_cache import build_or_reuse
 
@@ -54,7 +55,7 @@ def test_start_from_zeroes_the_supports_and_ties_coincident_nodes():
     np.testing.assert_array_equal(m.u, m.u[rep])
     free = (m.dof_eq >= 0) & (rep == np.arange(len(rep)))[:, None]
     np.testing.assert_array_equal(m.u[free], u[free])
-    assert m.first_prestrain(np.ones(case.mesh.n_panels)) == 0.0     # deformed: no artificial prestrain
+    assert NewtonSolver(m).first_prestrain(np.ones(case.mesh.n_panels)) == 0.0     # deformed: no artificial prestrain
 
 
 def test_structure_fmu_starts_from_u_start(tmp_path):
@@ -70,7 +71,7 @@ def test_structure_fmu_starts_from_u_start(tmp_path):
         dp = np.full(case.mesh.n_panels, 2.0)
         fmu.set("dp", dp)
         fmu.step(0.0, 1.0)
-        r = expected.newton_iteration(dp)
+        r = NewtonSolver(expected).iterate(dp)
         assert fmu.get("residual") == pytest.approx(r, rel=1e-12)
         np.testing.assert_allclose(fmu.positions(), expected.positions, rtol=0, atol=1e-12)
     finally:

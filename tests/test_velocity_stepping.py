@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from memwing import cases, membrane, vortex_lattice
+from memwing import cases, vortex_lattice
 from orchestrator import cli
 from orchestrator.api import open_fmu
 from orchestrator.fmu import load
 from orchestrator.fmu_cache import build_or_reuse
 from memwing import velocity_stepping as vs
 from memwing.exchange import CouplingError, check_grids, newton_error
+from memwing.newton import NewtonSolver
 from memwing.options import Settings
 from memwing.velocity_stepping import couple as run
 
@@ -58,8 +59,9 @@ def test_rectangular_wing_converges_and_matches_the_library(fmu_root):
     # and the shape is an equilibrium of the library's membrane under those pressures
     m = case.membrane()
     m.u = result.positions - case.mesh.nodes
-    m.newton_iteration(lib.dp)
-    assert m.residual < 1e-8
+    S = NewtonSolver(m)
+    S.iterate(lib.dp)
+    assert S.residual < 1e-8
 
 
 def test_converged_answer_does_not_depend_on_the_path(fmu_root):
@@ -233,7 +235,7 @@ def test_memwing_run_square_reproduces_k(tmp_path, fmu_root):
     # the same as the library's load stepping to 1e-8
     case = cases.get("square", nc=16, ns=16, Pi1=10.0)
     m = case.membrane()
-    membrane.load_stepping(m, case.q, n_steps=10)
+    NewtonSolver(m).load_stepping(case.q, n_steps=10)
     assert data["w_centre_over_c"] == pytest.approx(m.u[case.mesh.node(8, 8), 2], rel=1e-6)
 
 

@@ -1,9 +1,9 @@
-"""The membrane structure: assembly, supports, and the modified Newton-Raphson iteration
-with its step control (paper Sec. II.A-B, Eqs. 2-8).
+"""The membrane problem: supports, equations, assembly of the tangent K and the
+out-of-balance force R - F (paper Sec. II.A, Eqs. 2-6, A2).
 
 The element arrays come from :mod:`memwing.element`; assembly is one scatter of them into a
-fixed sparse pattern. A Newton step is cut so that no element folds or turns too far, and
-turns to a damped (Levenberg-Marquardt) step when that leaves too little of it.
+fixed sparse pattern. The modified Newton-Raphson iteration on K and R - F is
+:mod:`memwing.newton`, the tangent's LU :mod:`memwing.tangent_lu`.
 """
 
 from __future__ import annotations
@@ -19,13 +19,8 @@ from . import element, wrinkle
 from .bending import bending_matrix
 from .compiled import COMPILED_FROM, load as load_kernels, pick
 from .element import H_GAUSS, element_geometry
-from .mesh import Mesh, fold_defect, folded_panel, panel_normals
-from .tangent_lu import TangentLU
+from .mesh import Mesh
 
-PRESTRAIN_SCALE = 0.05
-MAX_ROTATION = 0.5       # rad: the largest turn of an element normal one Newton step may make
-MIN_STEP_LENGTH = 2.0**-20
-DAMPING_THRESHOLD = 2.0**-3   # a Newton step cut shorter than this turns to a damped one
 ISOTROPIC = np.array([1.0, 1.0, 0.0])   # an equal biaxial strain (1, 1, 0), Voigt
 
 # the element routines and the material law evaluated in NumPy (memwing.element, memwing.wrinkle)
@@ -52,14 +47,6 @@ def compiled_kernels():
     run (:func:`memwing.compiled.load`); the answer is kept for the process."""
     module = load_kernels("element_compiled", _warm_up, "membrane element kernels")
     return None if module is None else SimpleNamespace(**{name: getattr(module, name) for name in vars(NUMPY_KERNELS)})
-
-
-class ConvergenceError(RuntimeError):
-    """A Newton iteration that diverged or did not converge; ``history`` holds R_U."""
-
-    def __init__(self, message: str, history=()):
-        super().__init__(message)
-        self.history = list(history)
 
 
 _COMPONENTS = {"x": 0, "y": 1, "z": 2, "1": 0, "2": 1, "3": 2}
@@ -95,13 +82,6 @@ def check_pretension(value: float) -> float:
     return float(value)
 
 
-def check_tangent_reuse(value: float) -> float:
-    """``value`` if it is a valid Membrane.tangent_reuse (finite, >= 0), else ValueError."""
-    if not np.isfinite(value) or value < 0:
-        raise ValueError(f"tangent_reuse must be finite and >= 0, got {value!r}")
-    return value
-
-
 @dataclass
 class GaussState:
     """Per-Gauss-point results, arrays shaped (elements, 9, ...)."""
@@ -122,7 +102,9 @@ class GaussState:
 
 @dataclass
 class Membrane:
-    """An elastic membrane on a :class:`~memwing.mesh.Mesh` with its boundary conditions.
+    """An elastic membrane on a :class:`~memwing.mesh.Mesh` with its boundary conditions:
+    the problem :class:`memwing.newton.NewtonSolver` solves, by the tangent K and the
+    out-of-balance force R - F of :meth:`system` (Eq. 6) at the displacements :attr:`u`.
 
     ``constraints`` maps node-set names of the mesh (or integer node arrays given as
     ``(nodes, components)`` pairs in ``extra_constraints``) to the fixed displacement
@@ -131,17 +113,12 @@ class Membrane:
     ``span`` is the length b of Eq. (8) (default: the mesh's extent along y).
     ``consistent`` selects the exact wrinkled tangent (default) or the paper's C_W;
     ``load_stiffness`` adds the follower-pressure stiffness (non-symmetric) to the tangent.
-    ``tangent_reuse`` > 0 lets :meth:`newton_iteration` solve with the tangent factorized at an
-    earlier iteration (the modified Newton–Raphson of Eq. 6) while the state is that close to
-    it: the displacements lie within ``tangent_reuse`` of those it was factorized at (in the
-    measure of Eq. 8, sum |u - u_f| / b), the pressures within ``tangent_reuse`` relative of
-    its, and the last reused solve with unchanged pressures contracted the increment by 4.
-    0 (default) factorizes a new tangent every iteration.
     ``pretension`` is a real, persistent initial isotropic prestrain eps0 >= 0 (Pi2 =
     eps0 E d / (q b), Eq. 11): the material law (stress, internal force, both parts of the
     tangent) sees the Green strain + eps0 (1, 1, 0) throughout the solve, so the undeformed
     membrane carries the isotropic prestress E eps0 / (1 - nu). It is unrelated to the
-    artificial ``prestrain`` of the first iteration (:meth:`first_prestrain`), which it makes
+    artificial ``prestrain`` of the first iteration
+    (:meth:`memwing.newton.NewtonSolver.first_prestrain`), which it makes
     unnecessary. 0 (default) is the unstressed membrane.
     ``bending`` is the film's bending stiffness D >= 0 (N m; :func:`memwing.bending.film_stiffness`
     gives E d^3 / (12 (1 - nu^2))): a plate term on the deflection of a flat membrane
@@ -162,14 +139,12 @@ class Membrane:
     span: float | None = None
     consistent: bool = True
     load_stiffness: bool = True
-    tangent_reuse: float = 0.0
     pretension: float = 0.0
     bending: float = 0.0
     compiled: bool | None = None
 
     def __post_init__(self):
         wrinkle.check_material(self.E, self.nu)
-        check_tangent_reuse(self.tangent_reuse)
         self.pretension = check_pretension(self.pretension)
         if not np.isfinite(self.thickness) or self.thickness <= 0:
             raise ValueError(f"thickness must be positive and finite, got {self.thickness!r}")
@@ -189,13 +164,6 @@ class Membrane:
             raise ValueError(f"span b must be positive, got {self.span!r}")
         self._number_equations(quads)
         self._u = np.zeros((self.mesh.n_nodes, 3))
-        self.iteration = 0
-        self.factorizations = 0   # iterations with a new tangent (fewer under tangent_reuse)
-        self.held = 0             # loaded equations the last iteration held at a zero increment
-        self.residual = np.inf
-        self.last_step_length = 1.0
-        self._lu = TangentLU()   # the tangent's LU, in the order chosen at its first factorization
-        self._tangent = None   # the last factorized tangent, for tangent_reuse
         self._cached_state = None  # (material, u, _material_state(u)) of the last state asked for
 
     @property
@@ -307,8 +275,6 @@ class Membrane:
         self._k_indices = (unique % self.n_eq).astype(np.int32)
         self._k_indptr = np.concatenate(
             [[0], np.cumsum(np.bincount(unique // self.n_eq, minlength=self.n_eq))]).astype(np.int32)
-        self._k_columns = np.repeat(np.arange(self.n_eq), np.diff(self._k_indptr))   # column of each entry
-        self._k_diagonal = np.flatnonzero(self._k_indices == self._k_columns)
         self._f_keep = np.flatnonzero(nodal.ravel() >= 0)
         self._f_slot = nodal.ravel()[self._f_keep]
 
@@ -347,7 +313,8 @@ class Membrane:
         """Current node positions ^t x = ^0 x + ^t u (Eq. 2d)."""
         return self.mesh.nodes + self.u
 
-    def _check_pressure(self, dp):
+    def check_pressure(self, dp):
+        """The panel pressures dp (a number or one per panel) as an array of n_panels, checked."""
         dp = np.asarray(dp, dtype=float)
         if dp.shape not in ((), (1,), (self.mesh.n_panels,)):
             raise ValueError(f"pressures dp: {dp.size} values for a lattice of {self.mesh.n_panels} panels")
@@ -402,14 +369,14 @@ class Membrane:
     def out_of_balance(self, dp, u=None) -> np.ndarray:
         """R - F on the free DOFs at displacement u, the right-hand side of Eq. (6)."""
         x, F, _, resp = self._material_state(u)
-        dp = self._check_pressure(dp)
+        dp = self.check_pressure(dp)
         k = self.kernels
         return (self.assemble_vector(k.pressure_load(x, dp) - k.internal_force(F, resp.stress, self.geometry))
                 - self._bending_force(u))
 
     def load(self, dp, u=None) -> np.ndarray:
         """Assembled follower pressure load R on the free DOFs (Eq. A2d)."""
-        return self.assemble_vector(self.kernels.pressure_load(self._material_state(u)[0], self._check_pressure(dp)))
+        return self.assemble_vector(self.kernels.pressure_load(self._material_state(u)[0], self.check_pressure(dp)))
 
     def system(self, dp, u=None, prestrain: float = 0.0):
         """Tangent K = K_L + K_NL (- dR/du) and out-of-balance force R - F at u (Eq. 6).
@@ -419,7 +386,7 @@ class Membrane:
         membrane take its first step (Sec. III.A). The ``pretension``, by contrast, is in
         both (it is part of the material's strain).
         """
-        dp = self._check_pressure(dp)
+        dp = self.check_pressure(dp)
         x, F, e, resp = self._material_state(u)
         if prestrain:
             prestrained = self.material_strain(e, prestrain)
@@ -431,213 +398,7 @@ class Membrane:
             Ke -= self.kernels.pressure_stiffness(x, dp)
         return self.assemble_matrix(Ke), self.out_of_balance(dp, u)
 
-    @staticmethod
-    def _dead_equations(K: sp.csc_matrix) -> np.ndarray:
-        """Equations without stiffness (a zero diagonal)."""
-        diag = np.abs(K.diagonal())
-        return np.flatnonzero(diag <= 1e-14 * max(diag.max(initial=0.0), 1e-300))
-
-    def _hold(self, K: sp.csc_matrix, rhs: np.ndarray, eqs: np.ndarray):
-        """K and rhs with the equations ``eqs`` replaced by U_eqs = 0."""
-        K = K.copy()
-        cols = self._k_columns
-        hold = np.zeros(K.shape[0], dtype=bool)
-        hold[eqs] = True
-        K.data[hold[K.indices] | hold[cols]] = 0.0
-        K.data[self._k_diagonal[hold]] = 1.0
-        rhs = rhs.copy()
-        rhs[eqs] = 0.0
-        return K, rhs
-
-    def _new_tangent_step(self, dp, prestrain):
-        """Increment from a newly assembled and factorized tangent: the system K, rhs, U, its
-        solve function, the number of equations without stiffness (after the first
-        iteration), held at U = 0, and how many of those carry an out-of-balance force (so are
-        not in equilibrium)."""
-        K, rhs = self.system(dp, prestrain=prestrain)
-        dead = self._dead_equations(K)
-        if len(dead) and self.iteration == 0:
-            raise ValueError(f"singular system: no stiffness at {self._describe(dead)} (a flat, "
-                             "unstressed membrane needs the artificial prestrain, or a pretension)")
-        if len(dead) == self.n_eq:
-            raise ValueError("singular system: no stiffness anywhere (all the material is slack); "
-                             "take more load or velocity steps, or relax the Newton increments more")
-        loaded = 0
-        if len(dead):
-            # nodes surrounded by slack material have no stiffness: they stay where they are
-            # for this iteration while the rest moves (the equilibrium is unchanged)
-            scale = np.abs(self.load(dp)).max()
-            loaded = int(np.count_nonzero(np.abs(rhs[dead]) > 1e-12 * scale))
-            K, rhs = self._hold(K, rhs, dead)
-        U, solve = self._lu.solve(K, rhs)
-        return K, rhs, U, solve, len(dead), loaded
-
-    def _reusable_tangent(self, dp):
-        """The solve function of the stored tangent if ``tangent_reuse`` allows it here
-        (refactorized from its state after :meth:`set_state`), else None."""
-        t = self._tangent
-        if t is None or not np.abs(self.u - t["u"]).sum() / self.span < self.tangent_reuse:
-            return None
-        if np.linalg.norm(dp - t["dp"]) > self.tangent_reuse * np.linalg.norm(t["dp"]):
-            return None
-        if t["solve"] is None:   # the same factorization again: not counted a second time
-            _, t["solve"] = self._lu.solve(*self.system(t["dp"], u=t["u"]))
-        return t["solve"]
-
-    def _describe(self, eqs: np.ndarray) -> str:
-        node, comp = np.nonzero(np.isin(self.dof_eq, eqs))
-        items = [f"node {n} {'xyz'[c]}" for n, c in zip(node[:8], comp[:8])]
-        more = f" and {len(node) - 8} more" if len(node) > 8 else ""
-        return ", ".join(items) + more
-
-    def step_length(self, dU: np.ndarray) -> float:
-        """The largest lambda in 1, 1/2, 1/4, ... 2^-20 with which u + lambda dU folds no
-        element (:func:`memwing.mesh.fold_defect`) and turns no element normal by more than
-        MAX_ROTATION: a trust region on the rotations, which the linearization of Eq. (6)
-        describes only while they are small. 0 if there is none."""
-        grid = self.mesh.grid
-        n0 = panel_normals(grid(self.positions))
-        n0 /= np.linalg.norm(n0, axis=-1, keepdims=True)
-        cos_max = np.cos(MAX_ROTATION)
-        step = 1.0
-        while step >= MIN_STEP_LENGTH:
-            trial = grid(self.positions + step * dU)
-            n1 = panel_normals(trial)
-            if fold_defect(trial, n1) is None:
-                turn = np.einsum("...k,...k->...", n0, n1) / np.linalg.norm(n1, axis=-1)
-                if turn.min() >= cos_max:
-                    return step
-            step *= 0.5
-        return 0.0
-
-    def _damped_step(self, K: sp.csc_matrix, rhs: np.ndarray, relaxation: float):
-        """A Levenberg–Marquardt increment, (K + mu D) U = rhs, D = diag(|K_ii| + mean |K_ii|),
-        with the smallest mu in
-        1e-6, 1e-5, ... 1e3 whose full step :meth:`step_length` admits: where K is nearly
-        singular (material without stiffness across its tension, a follower load that
-        softens it) the Newton direction is dominated by that near-mechanism, and the
-        damped one turns from it toward the out-of-balance force. (U, 1.0), or (U, 0.0)
-        if none is admitted."""
-        diagonal = self._k_diagonal
-        scale = np.abs(K.data[diagonal])
-        scale += scale.mean()       # equations with almost no stiffness are damped too
-        for mu in 10.0 ** np.arange(-6, 4):
-            damped = K.copy()
-            damped.data[diagonal] += mu * scale
-            U, _ = self._lu.solve(damped, rhs)
-            if self.step_length(relaxation * self.expand(U)) == 1.0:
-                return U, 1.0
-        return U, 0.0
-
-    def _describe_stuck(self, dU) -> str:
-        trial = self.mesh.grid(self.positions + MIN_STEP_LENGTH * dU)
-        found = folded_panel(trial)
-        why = f"element normals turn by more than {MAX_ROTATION:g} rad" if found is None else \
-            found[0] + self._sliver_note(*found[1])
-        return (f"Newton iteration {self.iteration + 1}: no step along the increment, down to "
-                f"{MIN_STEP_LENGTH:.2g} of it and damped, keeps the membrane whole ({why})")
-
-    def _sliver_note(self, i: int, j: int) -> str:
-        """Why panel (i, j) may fold: it is a sliver of material without stiffness across its
-        wrinkles (tension-field theory), which nothing stops from being crushed; '' otherwise."""
-        grid = self.mesh.grid()
-        corners = grid[[j, j, j + 1, j + 1], [i, i + 1, i + 1, i]]
-        edges = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
-        area = 0.5 * np.linalg.norm(panel_normals(grid)[j, i])
-        aspect = edges.max() ** 2 / area
-        state = self._material_state()[3].state[j * self.mesh.nc + i]
-        loose = int(np.count_nonzero(state != wrinkle.TAUT))
-        if aspect < 4 or not loose:
-            return ""
-        return (f"; that panel is {aspect:.0f} times longer than wide and {loose} of its {state.size} Gauss "
-                "points are wrinkled or slack, without stiffness across the wrinkles, so nothing keeps "
-                "the sliver from being crushed: a spacing less clustered there (at a free edge) avoids it")
-
-    def scaled_prestrain(self, dp, scale: float = PRESTRAIN_SCALE) -> float:
-        """An artificial prestrain sized to the load: scale * (mean|dp| b / (E d))^(2/3).
-
-        A flat membrane's first (linear) step deflects as w ~ dp / prestrain, while its
-        equilibrium deflects as w ~ dp^(1/3) (the membrane law behind Pi1, Eq. 11), with
-        strains ~ (dp b / (E d))^(2/3). Against that scale, ``scale`` = 0.05 lands the first
-        step a few times beyond equilibrium, from where Newton approaches the stiffening
-        membrane safely; a prestrain too large leaves the next tangent nearly singular.
-        """
-        mean = float(np.abs(self._check_pressure(dp)).mean())
-        if mean == 0.0:
-            raise ValueError("cannot size the artificial prestrain: every pressure is zero")
-        return scale * (mean * self.span / (self.E * self.thickness)) ** (2.0 / 3.0)
-
-    def first_prestrain(self, dp, prestrain: float = 0.0) -> float:
-        """The artificial prestrain for the next iteration with pressures dp: ``prestrain``,
-        or :meth:`scaled_prestrain` if it is 0, on the first iteration; 0 after it.
-
-        Always 0 for a membrane that starts deformed (:meth:`start_from`) and for one with
-        ``pretension`` > 0: its real prestress already gives
-        the flat membrane its transverse stiffness (the first tangent is the prestressed
-        membrane's own, the linear membrane of tension E d eps0 / (1 - nu)), so no
-        artificial device is needed and ``prestrain`` is ignored.
-        """
-        if self.iteration or self.pretension > 0 or self.u.any():
-            return 0.0
-        return prestrain or self.scaled_prestrain(dp)
-
-    def newton_iteration(self, dp, prestrain: float = 0.0, relaxation: float = 1.0) -> float:
-        """One modified Newton–Raphson iteration (Eq. 6) with under-relaxation (Eq. 2c).
-
-        Solves K U = R - F, sets ^{t+dt}u = ^t u + relaxation * U and returns
-        R_U = sum |U / b| over the unconstrained DOFs (Eq. 8) of the unrelaxed increment.
-        K is the tangent at ^t u, or an earlier one under ``tangent_reuse``. Equations
-        without stiffness (a node surrounded by slack material) get U = 0 for this iteration;
-        ``held`` counts those that carry an out-of-balance force: R_U says nothing of them, so
-        an iteration that held some is no proof of equilibrium. The state is left unchanged
-        if the increment is not finite.
-        """
-        if not 0.0 < relaxation <= 1.0 or not np.isfinite(relaxation):
-            raise ValueError(f"relaxation must lie in (0, 1], got {relaxation!r}")
-        if prestrain < 0 or not np.isfinite(prestrain):
-            raise ValueError(f"prestrain must be finite and >= 0, got {prestrain!r}")
-        dp = self._check_pressure(dp)
-        if self.iteration == 0:
-            self.check_supports()
-        solve = None if prestrain or not self.tangent_reuse else self._reusable_tangent(dp)
-        reused = solve is not None
-        if reused:
-            U, n_dead, held = solve(self.out_of_balance(dp)), 0, 0
-            dU = relaxation * self.expand(U)
-            reused = np.all(np.isfinite(U)) and self.step_length(dU) == 1.0   # else a new tangent
-        if not reused:
-            K, rhs, U, solve, n_dead, held = self._new_tangent_step(dp, prestrain)
-        residual = float(np.abs(U).sum() / self.span)
-        if not np.isfinite(residual):
-            raise ConvergenceError(f"Newton iteration {self.iteration + 1} produced a non-finite "
-                                   "increment", [self.residual])
-        if reused:
-            length = 1.0
-        else:
-            dU = relaxation * self.expand(U)
-            length = self.step_length(dU)
-            if length < DAMPING_THRESHOLD:
-                damped, length = self._damped_step(K, rhs, relaxation)
-                if length:
-                    dU = relaxation * self.expand(damped)
-            if not length:
-                raise ConvergenceError(self._describe_stuck(dU), [self.residual])
-        self.held = held
-        if not reused:    # a prestrained or held tangent is not the state's own: never reused
-            self.factorizations += 1
-            keep = self.tangent_reuse and not prestrain and not n_dead
-            self._tangent = {"solve": solve, "u": self.u.copy(), "dp": dp.copy(), "last_dp": None} if keep else None
-        elif np.array_equal(dp, self._tangent["last_dp"]) and residual > 0.25 * self.residual:
-            self._tangent = None   # it no longer contracts the increment well: a new one next
-        if self._tangent is not None:
-            self._tangent["last_dp"] = dp.copy()
-        self.last_step_length = length
-        self.u = self.u + length * dU
-        self.iteration += 1
-        self.residual = residual
-        return residual
-
-    # -- results and state ------------------------------------------------------------
+    # -- results ----------------------------------------------------------------------
     def gauss_state(self) -> GaussState:
         """Wrinkle state, stresses and principal directions at every Gauss point."""
         x, F, e, resp = self._material_state()
@@ -653,91 +414,3 @@ class Membrane:
         """Numbers of taut, wrinkled and slack Gauss points at the current state."""
         c = np.bincount(self._material_state()[3].state.ravel(), minlength=3)
         return int(c[0]), int(c[1]), int(c[2])
-
-    def get_state(self) -> dict:
-        """Everything the membrane's future depends on (stresses follow from u; a stored
-        tangent from the state it was factorized at)."""
-        t = self._tangent
-        tangent = None if t is None else {k: (v.copy() if isinstance(v, np.ndarray) else v)
-                                          for k, v in t.items() if k != "solve"}
-        return {"u": self.u.copy(), "iteration": self.iteration, "residual": self.residual,
-                "factorizations": self.factorizations, "held": self.held,
-                "step_length": self.last_step_length, "tangent": tangent}
-
-    def set_state(self, state: dict) -> None:
-        missing = {"u", "iteration", "residual"} - set(state)
-        if missing:
-            raise ValueError(f"membrane state lacks {sorted(missing)}")
-        u = np.asarray(state["u"], dtype=float)
-        if u.shape != self.u.shape:
-            raise ValueError(f"state has displacements of shape {u.shape}, expected {self.u.shape}")
-        self.u = u.copy()
-        self.iteration = int(state["iteration"])
-        self.residual = float(state["residual"])
-        self.factorizations = int(state.get("factorizations", 0))
-        self.held = int(state.get("held", 0))
-        self.last_step_length = float(state.get("step_length", 1.0))
-        t = state.get("tangent")
-        if t is not None:
-            t = {"u": np.array(t["u"], dtype=float), "dp": np.array(t["dp"], dtype=float),
-                 "last_dp": None if t["last_dp"] is None else np.array(t["last_dp"], dtype=float)}
-            if t["u"].shape != self.u.shape or any(
-                    a is not None and a.shape != (self.mesh.n_panels,) for a in (t["dp"], t["last_dp"])):
-                raise ValueError("state has a stored tangent of the wrong shape for this membrane")
-            t["solve"] = None
-        self._tangent = t
-
-
-@dataclass
-class LoadStepResult:
-    """Convergence history of :func:`load_stepping`: one row per Newton iteration."""
-
-    step: list = field(default_factory=list)
-    iteration: list = field(default_factory=list)
-    residual: list = field(default_factory=list)
-
-    def record(self, step, iteration, residual):
-        self.step.append(step)
-        self.iteration.append(iteration)
-        self.residual.append(residual)
-
-
-def load_stepping(membrane: Membrane, dp, n_steps: int = 10, prestrain: float = 0.0,
-                  relaxation: float = 1.0, tol: float = 1e-10, max_iterations: int = 50,
-                  converge_every_step: bool = False, divergence_factor: float = 1e6) -> LoadStepResult:
-    """Apply pressure dp in n_steps equal increments (Eq. 6, load stepping).
-
-    Each step takes one Newton iteration (explicit) unless ``converge_every_step``; the
-    last step iterates until R_U < tol. The very first iteration uses the artificial
-    prestrain (:meth:`Membrane.first_prestrain`; none with a pretension). Raises ConvergenceError (with the
-    history) on divergence or when the last step does not converge in ``max_iterations``.
-    """
-    if int(n_steps) != n_steps or n_steps < 1:
-        raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
-    dp = membrane._check_pressure(dp)
-    history = LoadStepResult()
-    for step in range(1, n_steps + 1):
-        load = dp * (step / n_steps)
-        iterate = step == n_steps or converge_every_step
-        for it in range(1, (max_iterations if iterate else 1) + 1):
-            try:
-                r = membrane.newton_iteration(load, membrane.first_prestrain(load, prestrain), relaxation)
-            except ConvergenceError as exc:
-                raise ConvergenceError(f"load step {step}: {exc}", history.residual) from exc
-            history.record(step, it, r)
-            if it > 1 and r > divergence_factor * min(history.residual[-it:]):
-                raise ConvergenceError(f"Newton iteration diverged at load step {step} "
-                                       f"(R_U = {r:.3g}); take more load steps or under-relax",
-                                       history.residual)
-            if iterate and r < tol:
-                if membrane.held:
-                    raise ConvergenceError(
-                        f"load step {step}: no equilibrium, {membrane.held} equations are held "
-                        "(nodes surrounded by slack material carry load but have no stiffness)",
-                        history.residual)
-                break
-        else:
-            if iterate:
-                raise ConvergenceError(f"load step {step} did not reach R_U < {tol:g} in "
-                                       f"{max_iterations} iterations (last {r:.3g})", history.residual)
-    return history
