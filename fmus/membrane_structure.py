@@ -4,7 +4,8 @@ With ``coupling`` = 1 (the default, for engines that only step and copy) a ``do_
 brings pressures computed on its last shape brings the membrane into equilibrium with them,
 accelerated at a constant flow (memwing.engine_coupling), and gives a new shape; with
 ``coupling`` = 0 (memwing's own master) one ``do_step`` is one modified Newton-Raphson
-iteration of :class:`memwing.membrane.Membrane` with the pressure jumps ``dp`` it holds. The
+iteration (:meth:`memwing.newton.NewtonSolver.iterate`) on the case's
+:class:`memwing.membrane.Membrane` with the pressure jumps ``dp`` it holds. The
 first iteration uses the artificial prestrain (parameter ``prestrain``), unless the membrane
 carries a real, persistent isotropic prestrain (parameter ``pretension``, eps0 of Pi2 =
 eps0 E d / (q b)), which makes that device unnecessary. Outputs are the current node
@@ -14,7 +15,7 @@ positions, the residual R_U, the Gauss-point counts of the wrinkle states and, w
 
 import numpy as np
 from memwing_fmi import RAMP_TIME, BufferedSlave, Fmi2Causality, Fmi2Variability
-from memwing.membrane import check_tangent_reuse
+from memwing.newton import NewtonSolver
 from memwing.options import Settings, carried_by
 from pythonfmu.enums import Fmi2Status
 
@@ -111,17 +112,18 @@ class MembraneStructure(BufferedSlave):
     def initialize_model(self):
         from memwing.membrane import compiled_kernels
 
-        self.model = self.case(E=self.value("E"), nu=self.value("nu"),
-                               thickness=self.value("thickness"),
-                               prestrain=self.value("prestrain")).membrane(
+        membrane = self.case(E=self.value("E"), nu=self.value("nu"),
+                             thickness=self.value("thickness"),
+                             prestrain=self.value("prestrain")).membrane(
             pretension=self.value("pretension"), bending=self.value("bending_stiffness"),
             compiled=self.compiled_option(compiled_kernels, "element_compiled"))
+        self.model = NewtonSolver(membrane)   # its tangent_reuse is set at every step
         start = np.stack([self.value(f"u_start_{axis}") for axis in "xyz"], axis=1)
         if start.any():
-            self.model.start_from(start)
+            membrane.start_from(start)
             for c, axis in enumerate("xyz"):
-                self.put(axis, self.model.positions[:, c])
-        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
+                self.put(axis, membrane.positions[:, c])
+        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in membrane.counts())
         self.engine = None
         if self.coupling not in (0, 1):
             raise ValueError(f"coupling must be 0 or 1, got {self.coupling}")
@@ -136,17 +138,17 @@ class MembraneStructure(BufferedSlave):
         if self.engine is not None:
             return self.couple(current_time + step_size)
         dp = self.value("dp")
-        if self.model.iteration == 0 and not dp.any() and not self.model.u.any():
+        solver, membrane = self.model, self.model.membrane
+        if solver.iteration == 0 and not dp.any() and not membrane.u.any():
             # Unloaded and undeformed: that is the equilibrium (R_U = 0); the iteration would
             # give U = 0 and spend the prestrain, leaving the next (loaded) tangent singular.
             self.log("no load yet: iteration skipped, prestrain kept for the first loaded one")
             self.put("residual", 0.0)
             return
-        prestrain = self.model.first_prestrain(dp, self.value("prestrain"))
-        self.model.tangent_reuse = check_tangent_reuse(self.value("tangent_reuse"))
-        residual = self.model.newton_iteration(dp, prestrain=prestrain,
-                                               relaxation=self.value("relaxation"))
-        positions = self.model.positions
+        prestrain = solver.first_prestrain(dp, self.value("prestrain"))
+        solver.tangent_reuse = self.value("tangent_reuse")     # checked there
+        residual = solver.iterate(dp, prestrain=prestrain, relaxation=self.value("relaxation"))
+        positions = membrane.positions
         for c, axis in enumerate("xyz"):
             self.put(axis, positions[:, c])
         self.put("residual", residual)
@@ -154,11 +156,12 @@ class MembraneStructure(BufferedSlave):
 
     def report(self):
         """The outputs of the membrane's state (after the positions and the residual)."""
-        self.iteration = int(self.model.iteration)
-        self.factorizations = int(self.model.factorizations)
-        self.n_held = int(self.model.held)
-        self.put("step_length", self.model.last_step_length)
-        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in self.model.counts())
+        solver = self.model
+        self.iteration = int(solver.iteration)
+        self.factorizations = int(solver.factorizations)
+        self.n_held = int(solver.held)
+        self.put("step_length", solver.last_step_length)
+        self.n_taut, self.n_wrinkled, self.n_slack = (int(n) for n in solver.membrane.counts())
 
     def couple(self, t_end):
         """A step of the structure's own coupling; its state is unchanged if it fails."""
@@ -166,7 +169,7 @@ class MembraneStructure(BufferedSlave):
         model_before = self.model.get_state()
         engine.prestrain, engine.relaxation = self.value("prestrain"), self.value("relaxation")
         engine.ramp_time = self.value("ramp_time")
-        self.model.tangent_reuse = check_tangent_reuse(self.value("tangent_reuse"))
+        self.model.tangent_reuse = self.value("tangent_reuse")     # checked there
         try:
             moved = engine.step(self.value("dp"), int(self.dp_shape_id), self.value("V_used"), t_end)
         except Exception:
@@ -182,7 +185,7 @@ class MembraneStructure(BufferedSlave):
                      f"{engine.stopped}", Fmi2Status.warning)
         if moved:
             for c, axis in enumerate("xyz"):
-                self.put(axis, self.model.positions[:, c])
+                self.put(axis, self.model.membrane.positions[:, c])
             self.put("residual", engine.last.residual)
             self.report()
         self.put("interface_residual", engine.interface if np.isfinite(engine.interface) else 1.0)

@@ -37,17 +37,18 @@ SPLITS = 4                # a ramp step the structure cannot take is taken in 2,
 
 
 class StructureCoupling:
-    """The coupling state of a MembraneStructure FMU (``coupling`` = 1) over its membrane
-    ``model`` (memwing.membrane.Membrane with its Newton iteration), with the solver
-    ``settings`` (memwing.options.Settings) and the case's ``ramp_time``."""
+    """The coupling state of a MembraneStructure FMU (``coupling`` = 1) over the Newton
+    iteration ``model`` of its membrane (memwing.newton.NewtonSolver), with the solver
+    ``settings`` (memwing.options.Settings) and the aero model's ``ramp_time``."""
 
     def __init__(self, model, settings, ramp_time: float = 0.0):
         self.model, self.settings, self.ramp_time = model, settings, ramp_time
+        self.membrane = model.membrane
         self.prestrain, self.relaxation = 0.0, 1.0      # the artificial prestrain, the Newton factor
-        grid = model.mesh.grid(model.mesh.nodes)
-        self.weights = np.sqrt(0.5 * np.linalg.norm(panel_normals(grid), axis=-1)).ravel()
+        mesh = self.membrane.mesh
+        self.weights = np.sqrt(0.5 * np.linalg.norm(panel_normals(mesh.grid(mesh.nodes)), axis=-1)).ravel()
         self.shape_id, self.steps, self.pairing = 0, 0, PAIRING_UNKNOWN
-        self.dp_sent = np.zeros(model.mesh.n_panels)
+        self.dp_sent = np.zeros(mesh.n_panels)
         self.V_used = math.nan           # the flow of the last pair
         self.policy: Iterations | None = None
         self.best: dict | None = None
@@ -74,7 +75,7 @@ class StructureCoupling:
         """One engine step with the pressures ``dp``: True if it gave a new shape."""
         self.steps += 1
         fresh = self.fresh(dp_shape_id)
-        if not dp.any() and not self.model.u.any():
+        if not dp.any() and not self.membrane.u.any():
             return False
         if self.flow_changed(V_used, t_end):       # the ramp: lagged pressures are the explicit phase's
             self.V_used, self.policy, self.best, self.converged, self.stopped = V_used, None, None, False, ""
@@ -145,13 +146,13 @@ class StructureCoupling:
         """The structure's Newton iterations with ``dp``, ``iterations`` of them or until their
         estimated error is below the settings' structure_error (memwing.exchange.converge);
         StepFailed where they fail."""
-        from .membrane import ConvergenceError
+        from .newton import ConvergenceError
 
         model, s = self.model, self.settings
 
         def iterate():
             prestrain = model.first_prestrain(dp, self.prestrain)
-            residual = model.newton_iteration(dp, prestrain=prestrain, relaxation=relaxation or self.relaxation)
+            residual = model.iterate(dp, prestrain=prestrain, relaxation=relaxation or self.relaxation)
             return residual, model.held
 
         try:
@@ -159,7 +160,7 @@ class StructureCoupling:
                                                 0.0 if iterations else s.structure_error)
         except (ConvergenceError, ValueError) as exc:
             raise StepFailed(str(exc)) from exc
-        return StructureStep(first, *model.counts(), held, done, stuck=stuck)
+        return StructureStep(first, *self.membrane.counts(), held, done, stuck=stuck)
 
     # -- state
     def get_state(self) -> dict:
