@@ -57,16 +57,8 @@ with its residual (``wake_residual``), the sweeps made (``wake_sweeps``) and
 free-stream wake.
 
 Defaults (:data:`WAKE_DEFAULTS`): 16 panels over 5 c_ref, at most 10 sweeps, 0.01 rad, core
-0.25. From the straight wake the residual falls by a factor 10-200 a sweep on a rectangle
-of aspect ratio 2 at 2-15 deg (a sweep or two to 0.01 rad), by about 2 a sweep on the sail
-at 20 deg, where many lines roll up round the head and the foot (about 4 sweeps to 0.01
-rad at 24 x 24, 7 at 48 x 48): there node k's velocity owes about half to the wake
-downstream of it, which keeps the previous sweep's shape. The loads settle long before the
-far wake: at 0.01 rad CL is within 3e-5, CM_le within 1e-4 and dp within 1e-4 (of its
-largest value) of those of the wake converged to 1e-6 rad, against changes of 1e-3 to 2e-2
-from the fixed wake. Halving or doubling wake_length, wake_panels or wake_core changes the
-wake's effect on CL, CDi and CM_le by up to a quarter of itself (12 x 24 rectangle at 15
-deg, triangle at 20 deg; ``benchmarks/wake_study.py --no-coupled``).
+0.25; how fast the sweeps converge, how far the loads are from those of a converged wake
+and how much the wake's parameters matter: docs/wake.md, "Results".
 
 CL and CDi of a relaxed wake come from the Trefftz plane through the trailing edge: the
 wake's lines projected, normal to the free stream, from where they leave the wing (the same
@@ -75,12 +67,11 @@ wake the far-field lift (the vortex impulse rho V_inf sum gamma y) and induced d
 kinetic energy of the cross flow) are invariants of its evolution downstream, so any plane
 across the wake gives them, and in this one the sheet is still the lattice's trailing edge,
 where the discrete sheet formula is accurate. At the end of the relaxed wake it is not: the
-sheet has rolled up round a few lines, and on a 12 x 24 rectangle at 15 deg CDi computed
-there changed by -38 % to +133 % (from the fixed wake's) with wake_length and wake_panels,
-against -0.14 % to -0.20 % in this plane and -0.15 % to -0.19 % in the near-field drag.
-The fixed and the relaxed CL and CDi are thus the same far-field quantity and their
-difference is the wake's effect on the loading; the near-field values (CL_near, CD_near)
-are, as always, from the panel forces. A reuse solve (``method="reuse"``) keeps the
+sheet has rolled up round a few lines, and CDi computed there depends on wake_length and
+wake_panels far more than in this plane (docs/wake.md, "Method"). The fixed and the
+relaxed CL and CDi are thus the same far-field quantity and their difference is the wake's
+effect on the loading; the near-field values (CL_near, CD_near) are, as always, from the
+panel forces. A reuse solve (``method="reuse"``) keeps the
 factorization's wake, moved with the trailing edge.
 
 Solves and factorizations. A solve's :class:`Factorization` (the LU of Eq. 10a at its
@@ -126,8 +117,7 @@ METHODS = ("direct", "reuse", "krylov")
 # LU solve is of order 1e-15 |A| |x|, so the two agree to about cond(A) 1e-13
 KRYLOV_RTOL = 1e-13
 # GMRES iterations on a single-precision LU of the same system before it is factorized in
-# double instead: each gains about the seven digits of single precision (0-3 are needed,
-# from a good start to none)
+# double instead: each gains about the seven digits of single precision
 SINGLE_LU_ITERATIONS = 10
 
 
@@ -404,8 +394,8 @@ class VortexLattice:
         def excess(log_r):   # reach of n segments first r^k, minus the length: increasing
             return first * np.expm1(n * log_r) / np.expm1(log_r) - length
 
-        # bisection for its root (scipy.optimize would cost a third of a second to import,
-        # in every process that runs the lattice): 2^-60 of the bracket
+        # bisection for its root (not scipy.optimize, whose import every process that runs
+        # the lattice would pay; benchmarks/README.md): 2^-60 of the bracket
         lo, hi = 1e-12, 1.0
         while excess(hi) < 0:
             lo, hi = hi, 2.0 * hi
@@ -659,10 +649,9 @@ class VortexLattice:
         in single precision and solves by GMRES on that LU. Without a factorization, or with
         a single-precision one, "reuse" solves directly. ``prepare_reuse=True`` also
         stores, with a new factorization, the induced velocity at the force points per unit
-        circulation (3 Np^2 numbers, about twice the cost of the system matrix); reuse
-        solves then take the velocity of Eq. 10b from it instead of evaluating Biot–Savart
-        again: an error of the same (first) order in the change of geometry, a few times
-        larger than Biot–Savart's at the new geometry. The result carries the factorization
+        circulation (3 Np^2 numbers); reuse solves then take the velocity of Eq. 10b from it
+        instead of evaluating Biot–Savart again: an error of the same (first) order in the
+        change of geometry as Biot–Savart's at the new geometry. The result carries the factorization
         used or made. ``guess``: horseshoe circulations near this solve's (an earlier solve's
         gamma, scaled by the ratio of the speeds); where its residual is below that of 0 (|b|)
         a krylov solve's GMRES starts one preconditioned step from it and then needs only the
@@ -706,8 +695,8 @@ class VortexLattice:
                                                             KRYLOV_RTOL, int(krylov_max_iterations), start)
             if not converged and not prepare_reuse:
                 # none yet, or too far from the preconditioner's geometry: factorize here, in
-                # single precision (at 6000 panels 2.6 times faster than double, the LU half
-                # the size), and solve by GMRES on that LU
+                # single precision (faster than double, the LU half the size), and solve by
+                # GMRES on that LU
                 factorization = self._factorize(geo, False, matrix=a, single=True)
                 rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs, KRYLOV_RTOL,
                                                       SINGLE_LU_ITERATIONS, start if rings is None else rings)
