@@ -587,6 +587,45 @@ def test_krylov_solve_factorizes_when_gmres_needs_too_many_iterations(monkeypatc
         lattice.solve(bent.nodes, 10.0, ALPHA, factorization=flat_lu, method="krylov", krylov_max_iterations=0)
 
 
+def test_choose_method_takes_what_a_solve_can_and_the_schedule_of_a_stored_factorization():
+    """The method asked for, made "direct" where the solve cannot take it (reuse without a
+    double LU, krylov on a relaxed wake); the schedule of refactor_interval,
+    krylov_max_iterations and the solves a factorization has served, as the FMU uses it."""
+    choose = vortex_lattice.choose_method
+    F = vortex_lattice.Factorization
+    double, prepared = F(np.eye(2), np.arange(2)), F(np.eye(2), np.arange(2), velocity=np.zeros((6, 2)))
+    single = F(np.eye(2, dtype=np.float32), np.arange(2))
+    for fz in (None, double, single):
+        for relaxed in (False, True):
+            assert choose(fz, relaxed, "direct") == "direct"
+            assert choose(fz, relaxed, "reuse") == ("reuse" if fz is double else "direct")
+            assert choose(fz, relaxed, "krylov") == ("direct" if relaxed else "krylov")
+    with pytest.raises(ValueError, match="unknown method 'lu'"):
+        choose(double, False, "lu")
+    with pytest.raises(ValueError, match="unknown method None"):
+        choose(double, False)
+
+    def scheduled(fz, solves, interval, limit=30, prepare=None, relaxed=False):
+        return choose(fz, relaxed, refactor_interval=interval, solves_on_factorization=solves,
+                      krylov_max_iterations=limit, prepare_reuse=interval > 1 if prepare is None else prepare)
+
+    # exact solves: GMRES on the last LU (none yet: its own), a new LU with a limit of 0
+    assert [scheduled(fz, n, 1) for fz, n in ((None, 0), (single, 1), (double, 7))] == ["krylov"] * 3
+    assert scheduled(single, 1, 1, limit=0) == scheduled(double, 1, 1, relaxed=True) == "direct"
+    # an interval of 20: a new LU, then reuse of a prepared double one for 19 solves
+    assert [scheduled(prepared, n, 20) for n in (0, 1, 19, 20, 25)] == ["direct"] + ["reuse"] * 2 + ["direct"] * 2
+    assert scheduled(prepared, 3, 20, relaxed=True) == "reuse"
+    # an LU without the matrix is reused only where none is to be prepared; a single one never
+    assert scheduled(double, 3, 20) == "direct" and scheduled(double, 3, 20, prepare=False) == "reuse"
+    assert scheduled(single, 3, 20, prepare=False) == scheduled(None, 3, 20) == "direct"
+    with pytest.raises(ValueError, match="refactor_interval must be >= 1, got 0"):
+        scheduled(double, 1, 0)
+    with pytest.raises(ValueError, match="krylov_max_iterations must be >= 0, got -1"):
+        scheduled(double, 1, 1, limit=-1)
+    with pytest.raises(TypeError, match="not both"):
+        choose(double, False, "krylov", refactor_interval=1)
+
+
 @pytest.mark.parametrize("velocity_at", VELOCITY_POINTS)
 def test_prepared_reuse_takes_the_force_velocity_from_the_stored_matrix(velocity_at, monkeypatch):
     flat = mesh.rectangle(1.0, 5.0, 6, 16)

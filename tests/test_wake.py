@@ -238,12 +238,16 @@ def test_reuse_keeps_the_wake_of_the_factorization():
 
 
 def test_non_convergence_warns_and_keeps_the_last_wake():
+    """The warning names the caller's line, of a solve (any method) and of factorize."""
     m = rectangle(6, 8)
-    with pytest.warns(WakeNotConverged, match="did not converge in 1 sweeps"):
-        r = VortexLattice(6, 8, wake="relaxed", wake_sweeps=1, wake_tolerance=1e-9).solve(
-            m.nodes, V, np.radians(15.0))
+    lattice = VortexLattice(6, 8, wake="relaxed", wake_sweeps=1, wake_tolerance=1e-9)
+    with pytest.warns(WakeNotConverged, match="did not converge in 1 sweeps") as caught:
+        r = lattice.solve(m.nodes, V, np.radians(15.0))
+        lattice.solve(m.nodes, V, np.radians(15.0), method="krylov")
+        lattice.factorize(m.nodes, np.radians(15.0))
     assert r.wake_converged is False and r.wake_sweeps == 1 and r.wake_residual > 1e-9
     assert np.all(np.isfinite(r.dp)) and np.isfinite(r.CL)
+    assert [w.filename for w in caught] == [__file__] * 3
 
 
 def test_degenerate_tip_and_invariances():

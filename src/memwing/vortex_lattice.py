@@ -75,26 +75,43 @@ panel forces. A reuse solve (``method="reuse"``) keeps the
 factorization's wake, moved with the trailing edge.
 
 Solves and factorizations. A solve's :class:`Factorization` (the LU of Eq. 10a at its
-geometry, a value) comes back in its result and is passed to later solves:
-``method="direct"`` assembles and factorizes at the positions given; ``"reuse"`` takes the
-given factorization as it is (an approximation of first order in the change of shape since
-it was made); ``"krylov"`` assembles the system at the positions given and solves it by
-GMRES (:mod:`memwing.krylov`) preconditioned by the given factorization, to a relative
-residual of :data:`KRYLOV_RTOL`, as exact as the direct solve; without a factorization, or
-when GMRES needs more than ``krylov_max_iterations`` iterations, the assembled system is
-factorized in single precision and solved by GMRES on that LU (in double precision where
-that fails too, or where ``prepare_reuse`` asks for reuse solves). Such a factorization only
-preconditions (:attr:`Factorization.double` is False): a "reuse" solve given one factorizes
-instead. Given a ``guess`` (circulations near the answer, e.g. the last solve's scaled to
-this speed) whose residual is below that of 0 (|b|), GMRES starts one preconditioned step
-from it and needs only the iterations that reduce the residual left there to the tolerance;
-GMRES on a solve's own LU starts from the first GMRES's best answer. A relaxed wake is
-relaxed at every factorizing solve, so a krylov solve of a relaxed lattice factorizes, in
-double precision.
+geometry, a value) comes back in its result and is passed to later solves. One function,
+:func:`choose_method`, decides how a solve goes, from the method asked for or from the
+schedule of a caller that reuses a factorization for a number of solves (the VortexLattice
+FMU's ``refactor_interval`` and ``krylov_max_iterations``), and each way is one method of
+:class:`VortexLattice`:
+
+* ``"direct"`` (:meth:`VortexLattice._solve_direct`) assembles and factorizes Eq. 10a at the
+  positions given, relaxing a relaxed wake first;
+* ``"reuse"`` (:meth:`VortexLattice._solve_reuse`) takes the given factorization as it is:
+  an approximation of first order in the change of shape since it was made, with this
+  geometry's normals in the right-hand side and its bound segments in Eq. 10b, and the
+  velocity of Eq. 10b from the factorization's force-velocity matrix where it has one
+  (``prepare_reuse``: an error of the same order); it keeps the factorization's wake, moved
+  with the trailing edge. It needs a double-precision factorization: without one it is
+  ``"direct"``;
+* ``"krylov"`` (:meth:`VortexLattice._solve_krylov`) assembles the system at the positions
+  given and solves it by GMRES (:mod:`memwing.krylov`) preconditioned by the given
+  factorization, to a relative residual of :data:`KRYLOV_RTOL`, as exact as the direct
+  solve; without a factorization, or when GMRES needs more than ``krylov_max_iterations``
+  iterations, the assembled system is factorized in single precision and solved by GMRES on
+  that LU (in double precision where :data:`SINGLE_LU_ITERATIONS` do not reach the
+  tolerance, or where ``prepare_reuse`` asks for reuse solves, which need a double LU). Such
+  a factorization only preconditions (:attr:`Factorization.double` is False). Given a
+  ``guess`` (circulations near the answer, e.g. the last solve's scaled to this speed) whose
+  residual is below that of 0 (|b|), GMRES starts one preconditioned step from it and needs
+  only the iterations that reduce the residual left there to the tolerance; GMRES on a
+  solve's own LU starts from the first GMRES's best answer. A relaxed wake is relaxed at
+  every factorizing solve, so a krylov solve of a relaxed lattice is ``"direct"``, in
+  double precision.
+
+``prepare_reuse`` stores with a new factorization the induced velocity at the force points
+per unit circulation (3 Np^2 numbers) for later reuse solves.
 """
 
 from __future__ import annotations
 
+import sys
 import warnings
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -236,6 +253,42 @@ class Factorization:
         return x.astype(float, copy=False)
 
 
+def choose_method(factorization: Factorization | None = None, relaxed: bool = False,
+                  method: str | None = None, *, refactor_interval: int | None = None,
+                  solves_on_factorization: int = 0, krylov_max_iterations: int = 30,
+                  prepare_reuse: bool = False) -> str:
+    """How a solve goes: "direct", "reuse" or "krylov" (module docstring, "Solves and
+    factorizations"), given the ``factorization`` at hand and whether the lattice is
+    ``relaxed``.
+
+    ``method``: the one asked for; or, with ``refactor_interval``, the schedule of a caller
+    that keeps a factorization for ``refactor_interval`` solves: "reuse" while it has served
+    fewer (``solves_on_factorization``; where reuse solves are to be prepared, only one that
+    carries their force-velocity matrix), else an exact solve, "krylov" at an interval of 1
+    with a ``krylov_max_iterations`` above 0 and "direct" otherwise. "reuse" without a
+    double-precision factorization and "krylov" on a relaxed wake (relaxed at every
+    factorizing solve) are "direct"."""
+    if refactor_interval is not None:
+        if method is not None:
+            raise TypeError("choose_method takes a method or a schedule (refactor_interval), not both")
+        if refactor_interval < 1:
+            raise ValueError(f"refactor_interval must be >= 1, got {refactor_interval}")
+        if krylov_max_iterations < 0:
+            raise ValueError(f"krylov_max_iterations must be >= 0, got {krylov_max_iterations}")
+        # an LU stored without the matrix is not reused where reuse solves are prepared: it
+        # would cost a Biot-Savart evaluation per solve until the next factorization
+        reuse = (0 < solves_on_factorization < refactor_interval and factorization is not None
+                 and (factorization.velocity is not None or not prepare_reuse))
+        exact = "krylov" if refactor_interval == 1 and krylov_max_iterations > 0 else "direct"
+        method = "reuse" if reuse else exact
+    elif method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if method == "reuse" and (factorization is None or not factorization.double) \
+            or method == "krylov" and relaxed:   # (a single-precision LU only preconditions)
+        return "direct"
+    return method
+
+
 @dataclass(frozen=True)
 class _Geometry:
     grid: np.ndarray            # (ns+1, nc+1, 3)
@@ -272,6 +325,21 @@ class _Geometry:
         """Side-line pieces, bound segments, wake segments and legs of this geometry, built
         on first use (a reuse solve needs none)."""
         return self.filaments_with(self.core, self.wake)
+
+
+@dataclass(frozen=True)
+class _Solution:
+    """What one solve path found: the geometry it solved at, the factorization it used or
+    made, the ring strengths of Eq. 10a, whether it factorized, its GMRES iterations, and the
+    total velocity at the force points where a stored matrix gave it (None: Eq. 10b takes it
+    from Biot–Savart)."""
+
+    geo: _Geometry
+    factorization: Factorization
+    rings: np.ndarray
+    factorized: bool
+    krylov_iterations: int = 0
+    velocity: np.ndarray | None = None
 
 
 class VortexLattice:
@@ -486,8 +554,14 @@ class VortexLattice:
         g = self.grid(positions)
         if self.relaxed:
             c_ref = self.reference(g)["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
-            return self._relax(g, alpha, c_ref, prepare_reuse)[1]
-        return self._factorize(self._geometry(g, alpha), prepare_reuse)
+        return self._factorized(self._geometry(g, alpha), alpha, c_ref, prepare_reuse)[1]
+
+    def _factorized(self, geo: _Geometry, alpha: float, c_ref, prepare_reuse: bool):
+        """The geometry a direct solve solves at and its new :class:`Factorization`: ``geo``
+        itself, or for a relaxed lattice ``geo`` with its relaxed wake (:meth:`_relax`)."""
+        if self.relaxed:
+            return self._relax(geo.grid, alpha, c_ref, prepare_reuse)
+        return geo, self._factorize(geo, prepare_reuse)
 
     def _factorize(self, geo: _Geometry, prepare_reuse: bool, wake_offsets=None, matrix=None,
                    wake_info=(None, 0), single: bool = False) -> Factorization:
@@ -552,7 +626,7 @@ class VortexLattice:
             warnings.warn(f"the relaxed wake did not converge in {self.wake_sweeps} sweeps: its segments "
                           f"are up to {residual:.3g} rad off the local velocity (wake_tolerance "
                           f"{self.wake_tolerance:g}); the results are those of this last wake",
-                          WakeNotConverged, stacklevel=3)
+                          WakeNotConverged, stacklevel=_outside_caller())
         return geo, factorization
 
     def _wake_wash(self, geo: _Geometry, points, normals) -> np.ndarray:
@@ -640,88 +714,102 @@ class VortexLattice:
         """Circulations (Eq. 10a), panel forces and pressures (Eq. 10b) and coefficients.
 
         S_ref, c_ref and moment_point default to :meth:`reference` of these positions; pass
-        the undeformed values when the geometry deforms. ``method`` and ``factorization``
-        (module docstring, "Solves and factorizations"): "direct" factorizes at these
-        positions; "reuse" solves with ``factorization`` (of an earlier, nearby geometry)
-        and this geometry's normals in the right-hand side and bound segments for the
-        forces; "krylov" solves this geometry's system by GMRES preconditioned by
-        ``factorization``, and without one or after ``krylov_max_iterations`` factorizes it
-        in single precision and solves by GMRES on that LU. Without a factorization, or with
-        a single-precision one, "reuse" solves directly. ``prepare_reuse=True`` also
-        stores, with a new factorization, the induced velocity at the force points per unit
-        circulation (3 Np^2 numbers); reuse solves then take the velocity of Eq. 10b from it
-        instead of evaluating Biot–Savart again: an error of the same (first) order in the
-        change of geometry as Biot–Savart's at the new geometry. The result carries the factorization
-        used or made. ``guess``: horseshoe circulations near this solve's (an earlier solve's
-        gamma, scaled by the ratio of the speeds); where its residual is below that of 0 (|b|)
-        a krylov solve's GMRES starts one preconditioned step from it and then needs only the
-        iterations that reduce the residual left there to the tolerance (GMRES on the solve's
-        own LU starts from the first GMRES's best answer); the other methods do not use it.
-
-        A relaxed lattice (``wake="relaxed"``, ``wake_sweeps`` > 0) relaxes its wake in every
-        solve that factorizes (module docstring, "Force-free wake"; c_ref sets the wake's
-        length); a reuse solve keeps the factorization's wake, moved with the trailing edge.
+        the undeformed values when the geometry deforms (c_ref also sets a relaxed wake's
+        length). ``method`` ("direct", "reuse" or "krylov", made "direct" by
+        :func:`choose_method` where this solve cannot take it), ``factorization`` (an
+        earlier solve's), ``prepare_reuse`` (a new factorization also stores the velocity at
+        the force points per unit circulation, for reuse solves), ``krylov_max_iterations``
+        (of GMRES on ``factorization``) and ``guess`` (horseshoe circulations near this
+        solve's, e.g. an earlier solve's gamma scaled by the ratio of the speeds, where a
+        krylov solve's GMRES starts): module docstring, "Solves and factorizations". The
+        result carries the factorization used or made.
         """
         V_inf, rho = _positive("V_inf", V_inf), _positive("rho", rho)
         check_angle(alpha)
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+        method = choose_method(factorization, self.relaxed, method)
         if int(krylov_max_iterations) != krylov_max_iterations or krylov_max_iterations < 1:
             raise ValueError(f"krylov_max_iterations must be a positive integer, got {krylov_max_iterations!r}")
-        if guess is not None:
-            guess = np.asarray(guess, dtype=float)
-            if guess.shape != (self.n_panels,):
-                raise ValueError(f"guess must hold {self.n_panels} circulations, got shape {guess.shape}")
-            if not np.all(np.isfinite(guess)):
-                raise ValueError(f"guess has {np.count_nonzero(~np.isfinite(guess))} non-finite circulations")
-        if method == "reuse" and (factorization is None or not factorization.double) \
-                or method == "krylov" and self.relaxed:   # (a single-precision LU only preconditions)
-            method = "direct"
-        g = self.grid(positions)
-        geo = self._geometry(g, alpha, factorization.wake if method == "reuse" else None)
+        guess = self._checked_guess(guess)
+        geo = self._geometry(positions, alpha, factorization.wake if method == "reuse" else None)
         ref = self.reference(geo.grid) if any(v is None for v in (S_ref, c_ref, moment_point)) else {}
         S_ref = ref["S_ref"] if S_ref is None else _positive("S_ref", S_ref)
         c_ref = ref["c_ref"] if c_ref is None else _positive("c_ref", c_ref)
         moment_point = ref["moment_point"] if moment_point is None else np.asarray(moment_point, float)
         v_inf = V_inf * freestream_direction(alpha)
-        rhs = self._rhs(geo.normals, v_inf)
-        iterations, rings = 0, None
-        if method == "krylov":
-            a = self._ring_influence(geo)
-            converged = False
-            start = None if guess is None else self._rings(guess)
-            if factorization is not None:
-                rings, iterations, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs,
-                                                            KRYLOV_RTOL, int(krylov_max_iterations), start)
-            if not converged and not prepare_reuse:
-                # none yet, or too far from the preconditioner's geometry: factorize here, in
-                # single precision (faster than double, the LU half the size), and solve by
-                # GMRES on that LU
-                factorization = self._factorize(geo, False, matrix=a, single=True)
-                rings, more, converged = krylov.gmres(a.__matmul__, factorization.solve, rhs, KRYLOV_RTOL,
-                                                      SINGLE_LU_ITERATIONS, start if rings is None else rings)
-                iterations, method = iterations + more, "direct"
-            if not converged:     # in double where even that fails, or reuse solves are to be
-                # prepared (they need a double LU); a is overwritten by its LU here, and the
-                # single LU this call made is let go first
-                factorization = None
-                factorization, rings, method = self._factorize(geo, prepare_reuse, matrix=a), None, "direct"
-            del a
-        elif method == "direct":
-            if self.relaxed:
-                geo, factorization = self._relax(g, alpha, c_ref, prepare_reuse)
-                rhs = self._rhs(geo.normals, v_inf)
-            else:
-                factorization = self._factorize(geo, prepare_reuse)
-        if rings is None:
-            rings = factorization.solve(rhs)
-        gamma = self._horseshoes(rings)
+        if method == "reuse":
+            solution = self._solve_reuse(geo, v_inf, factorization)
+        elif method == "krylov":
+            solution = self._solve_krylov(geo, v_inf, factorization, prepare_reuse,
+                                          int(krylov_max_iterations), guess)
+        else:
+            solution = self._solve_direct(geo, v_inf, alpha, c_ref, prepare_reuse)
+        return self._result(solution, V_inf, v_inf, alpha, rho, S_ref, c_ref, moment_point)
 
+    def _checked_guess(self, guess):
+        """``guess`` as an array of this lattice's horseshoe circulations (None: none)."""
+        if guess is None:
+            return None
+        guess = np.asarray(guess, dtype=float)
+        if guess.shape != (self.n_panels,):
+            raise ValueError(f"guess must hold {self.n_panels} circulations, got shape {guess.shape}")
+        if not np.all(np.isfinite(guess)):
+            raise ValueError(f"guess has {np.count_nonzero(~np.isfinite(guess))} non-finite circulations")
+        return guess
+
+    def _solve_direct(self, geo: _Geometry, v_inf, alpha: float, c_ref: float,
+                      prepare_reuse: bool) -> _Solution:
+        """Eq. 10a assembled and factorized at ``geo``, with a relaxed lattice's wake relaxed
+        first (:meth:`_factorized`)."""
+        geo, factorization = self._factorized(geo, alpha, c_ref, prepare_reuse)
+        return _Solution(geo, factorization, factorization.solve(self._rhs(geo.normals, v_inf)), True)
+
+    def _solve_reuse(self, geo: _Geometry, v_inf, factorization: Factorization) -> _Solution:
+        """Eq. 10a by ``factorization`` as it is, with the normals of ``geo`` (which carries
+        the factorization's wake) in the right-hand side; the velocity of Eq. 10b from its
+        force-velocity matrix where it has one."""
+        rings = factorization.solve(self._rhs(geo.normals, v_inf))
+        velocity = (None if factorization.velocity is None
+                    else v_inf + (factorization.velocity @ rings).reshape(3, -1).T)
+        return _Solution(geo, factorization, rings, False, velocity=velocity)
+
+    def _solve_krylov(self, geo: _Geometry, v_inf, factorization: Factorization | None,
+                      prepare_reuse: bool, max_iterations: int, guess) -> _Solution:
+        """Eq. 10a assembled at ``geo`` and solved by GMRES (:mod:`memwing.krylov`) to
+        :data:`KRYLOV_RTOL`, starting from ``guess``: preconditioned by ``factorization`` in
+        at most ``max_iterations``; else (none given, or too far from its geometry) by a
+        single-precision LU of this system in at most :data:`SINGLE_LU_ITERATIONS`, unless
+        ``prepare_reuse`` asks for a double LU; else by a double-precision LU, directly."""
+        a = self._ring_influence(geo)
+        rhs = self._rhs(geo.normals, v_inf)
+
+        def gmres(lu: Factorization, limit: int, start):
+            return krylov.gmres(a.__matmul__, lu.solve, rhs, KRYLOV_RTOL, limit, start)
+
+        rings, iterations = None if guess is None else self._rings(guess), 0
+        if factorization is not None:
+            rings, iterations, converged = gmres(factorization, max_iterations, rings)
+            if converged:
+                return _Solution(geo, factorization, rings, False, iterations)
+        if not prepare_reuse:   # a copy of a in single precision: half the size, faster
+            single = self._factorize(geo, False, matrix=a, single=True)
+            rings, more, converged = gmres(single, SINGLE_LU_ITERATIONS, rings)
+            iterations += more
+            if converged:
+                return _Solution(geo, single, rings, True, iterations)
+            del single          # let it go before a is overwritten by its double LU
+        double = self._factorize(geo, prepare_reuse, matrix=a)
+        return _Solution(geo, double, double.solve(rhs), True, iterations)
+
+    def _result(self, solution: _Solution, V_inf: float, v_inf, alpha: float, rho: float,
+                S_ref: float, c_ref: float, moment_point) -> VortexLatticeResult:
+        """The panel forces and pressures (Eq. 10b) and the coefficients (far field:
+        :meth:`_trefftz`) of a solve path's solution."""
+        geo, factorization = solution.geo, solution.factorization
+        gamma = self._horseshoes(solution.rings)
         bound = (geo.bound_b - geo.bound_a).reshape(-1, 3)
         mid = (0.5 * (geo.bound_a + geo.bound_b)).reshape(-1, 3)
-        if method == "reuse" and factorization.velocity is not None:
-            v = v_inf + (factorization.velocity @ rings).reshape(3, -1).T
-        else:
+        v = solution.velocity
+        if v is None:
             points, own = self._force_points(geo)
             on_across = None if own is None else own[:, 0] * self.ns + own[:, 1]
             v = v_inf + geo.filaments.velocity(points, *self._segment_strengths(gamma, geo.n_wake),
@@ -751,7 +839,8 @@ class VortexLattice:
             wake_residual=factorization.wake_residual if relaxed else None,
             wake_sweeps=factorization.wake_sweeps if relaxed else 0,
             wake_converged=factorization.wake_residual <= self.wake_tolerance if relaxed else None,
-            factorization=factorization, factorized=method == "direct", krylov_iterations=iterations)
+            factorization=factorization, factorized=solution.factorized,
+            krylov_iterations=solution.krylov_iterations)
 
     # ------------------------------------------------------------------ far field
     def _trefftz(self, geo: _Geometry, gamma, v_inf, rho, alpha):
@@ -810,6 +899,15 @@ def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     out = v / np.where(tiny[:, None], 1.0, size)
     out[tiny] = fallback
     return out
+
+
+def _outside_caller() -> int:
+    """The ``stacklevel`` of a warning raised in this module that names the first caller
+    outside it (the user's call of :meth:`VortexLattice.solve` or ``factorize``)."""
+    frame, level = sys._getframe(2), 2
+    while frame is not None and frame.f_code.co_filename == __file__:
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _positive(name, value):
