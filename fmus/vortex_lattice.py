@@ -16,7 +16,9 @@ shape by GMRES preconditioned by the last LU, factorizing (in single precision, 
 that LU) only for the first solve and when GMRES needs more than ``krylov_max_iterations``
 (0: factorize at every exact solve, in double), GMRES starting one preconditioned step from
 the last solve's circulations scaled to the speed; ``krylov_iterations`` and ``factorizations``
-report what each solve did.
+report what each solve did. Which of these a step does is the library's choice
+(memwing.vortex_lattice.choose_method, from ``refactor_interval``, ``krylov_max_iterations``,
+the stored LU and the solves it has served).
 """
 
 import warnings
@@ -111,21 +113,14 @@ class VortexLattice(AeroSlave):
                              if case.moment_point is None else case.moment_point)
 
     def step(self, current_time, step_size):
-        from memwing.vortex_lattice import WakeNotConverged
+        from memwing.vortex_lattice import WakeNotConverged, choose_method
 
-        if self.refactor_interval < 1:
-            raise ValueError(f"refactor_interval must be >= 1, got {self.refactor_interval}")
-        if self.krylov_max_iterations < 0:
-            raise ValueError(f"krylov_max_iterations must be >= 0, got {self.krylov_max_iterations}")
         prepare = self.refactor_interval > 1 and 24 * self.n_panels**2 <= VELOCITY_MATRIX_BYTES
-        # an LU stored without the matrix (the interval was 1 then) is not reused: it would
-        # cost a Biot-Savart evaluation per solve until the next factorization
-        reuse = (0 < self.solves_on_factorization < self.refactor_interval
-                 and (self.factorization.velocity is not None or not prepare))
-        exact = "krylov" if self.refactor_interval == 1 and self.krylov_max_iterations > 0 else "direct"
-        # reuse with a relaxed wake: the stored LU's wake (moved with the trailing edge) is
-        # reused with it, so the approximation stays of first order in the change of shape
-        method = "reuse" if reuse else exact
+        # reuse with a relaxed wake reuses the stored LU's wake too (moved with the trailing edge)
+        method = choose_method(self.factorization, self.model.relaxed,
+                               refactor_interval=self.refactor_interval,
+                               solves_on_factorization=self.solves_on_factorization,
+                               krylov_max_iterations=self.krylov_max_iterations, prepare_reuse=prepare)
         V = self.speed(current_time, step_size)
         start = method == "krylov" and self.gamma_per_speed is not None   # (only GMRES uses it)
         with warnings.catch_warnings(record=True) as caught:
@@ -135,6 +130,7 @@ class VortexLattice(AeroSlave):
                                       S_ref=self.value("S_ref"), c_ref=self.value("c_ref"),
                                       moment_point=self.moment_point, factorization=self.factorization,
                                       method=method, prepare_reuse=prepare,
+                                      # (a limit of 0 chose no krylov solve)
                                       krylov_max_iterations=max(1, self.krylov_max_iterations),
                                       guess=V * self.gamma_per_speed if start else None)
         for w in caught:   # a wake that did not converge goes to the FMU log; others as before
