@@ -83,7 +83,7 @@ def _build_fmu(script: Path, dest: Path, project_files: list[Path]) -> Path:
     # xml.dom.minidom's pretty-printing took 8 of the 13.6 s that the three FMUs of a 50x50
     # lattice took to build (90,000 elements), and serializing the tree twice with a parse
     # between another 4 s at 100x100; here the tree goes through as it is and ElementTree
-    # indents and writes it once.
+    # indents and writes it once, naming the memwing that built it in generationTool.
     fast = contextlib.ExitStack()
     if hasattr(pythonfmu.builder, "parseString") and hasattr(pythonfmu.builder, "tostring"):
         fast.enter_context(mock.patch.object(pythonfmu.builder, "tostring", lambda tree, *args, **kw: tree))
@@ -95,12 +95,18 @@ def _build_fmu(script: Path, dest: Path, project_files: list[Path]) -> Path:
 
 class _PrettyXml:
     """``minidom.parseString(tostring(tree))`` as far as pythonfmu uses it,
-    ``toprettyxml(encoding)``, from the tree itself."""
+    ``toprettyxml(encoding)``, from the tree itself; its ``generationTool`` names memwing's
+    version and git revision before pythonfmu's. (The FMU cache's key is a digest of the
+    sources alone: the same sources at another revision reuse the FMUs built before.)"""
 
     def __init__(self, root: ElementTree.Element):
         self.root = root
 
     def toprettyxml(self, encoding: str = "UTF-8") -> bytes:
+        from orchestrator.version import describe
+
+        tool = self.root.get("generationTool")
+        self.root.set("generationTool", describe() + (f" with {tool}" if tool else ""))
         ElementTree.indent(self.root, space="\t")
         declaration = f'<?xml version="1.0" encoding="{encoding}"?>\n'
         return (declaration + ElementTree.tostring(self.root, encoding="unicode")).encode(encoding)

@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="memwing", description=__doc__, epilog=EXIT_CODES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action=Version, help="print memwing's version (and git revision) and exit")
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a case (a case file or one of the paper's) through the FMUs",
                        formatter_class=Help, epilog=EXIT_CODES)
@@ -61,6 +62,19 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_parser(sub)
     study.add_parser(sub)
     return parser
+
+
+class Version(argparse.Action):
+    """``--version``: the version and git revision, looked up only when asked for."""
+
+    def __init__(self, option_strings, dest, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from .version import describe
+
+        print(describe())
+        parser.exit()
 
 
 def run_single(case, settings, args, out: Path) -> dict:

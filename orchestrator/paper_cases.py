@@ -13,6 +13,7 @@ from memwing import vortex_lattice
 from . import api, report
 from .arguments import case_overrides
 from .progress import Progress
+from .version import provenance
 
 SQUARE_PI1 = (5.0, 10.0, 20.0, 40.0)
 ELLIPTIC_ASPECT_RATIOS = (4.0, 6.0, 8.0)
@@ -76,7 +77,7 @@ def run_elliptic(case, settings, args, out: Path) -> dict:
             "alpha_deg": case.alpha_deg, "nu": case.nu, "CL": sweep[0]["CL"], "CDi": sweep[0]["CDi"],
             "CM_le": sweep[0]["CM_le"], "converged": True, "n_explicit_steps": 0,
             "n_implicit_iterations": 0, "residual_history": [], "n_taut": None, "n_wrinkled": None,
-            "n_slack": None, "wall_time_s": sum(d["wall_time_s"] for d in sweep), "sweep": sweep}
+            "n_slack": None, "wall_time_s": sum(d["wall_time_s"] for d in sweep), **provenance(), "sweep": sweep}
     report.write_json(out / "results.json", data)
     return data
 

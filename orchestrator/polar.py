@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 from . import report
+from .version import provenance
 
 
 def write_polar(study: Study) -> None:
@@ -18,7 +19,7 @@ def write_polar(study: Study) -> None:
         "case": study.base.name, "case_argument": study.case_arg, "mesh": f"{study.base.mesh.nc}x{study.base.mesh.ns}",
         "axes": {a.name: [a.shown(v) for v in a.values] for a in study.axes},
         "set": study.identity["set"], "options": study.identity["options"],
-        "n_points": len(study.points), "columns": columns, "points": [{c: r.get(c) for c in columns} for r in rows]})
+        "n_points": len(study.points), **provenance(), "columns": columns, "points": [{c: r.get(c) for c in columns} for r in rows]})
 
 
 def csv_value(v):

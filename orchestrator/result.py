@@ -18,6 +18,7 @@ from memwing.velocity_stepping import CouplingResult
 
 from . import report
 from .result_set import ResultSet
+from .version import provenance
 
 
 @dataclass(kw_only=True)
@@ -109,7 +110,7 @@ class Result(CouplingResult):
             "bending_stiffness": c.bending_stiffness,
             "boundary_conditions": c.notes, "supports": c.constraints, "rollbacks": self.rollbacks,
             "notes": self.notes, "max_camber_z_over_c": float(np.abs(self.displacement[:, 2]).max() / c.c_ref),
-            "levels": self.levels,
+            "levels": self.levels, **provenance(),
         }
         if self.settings is not None:
             data["options"] = dataclasses.asdict(self.settings)

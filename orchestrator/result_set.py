@@ -180,6 +180,7 @@ class ResultSet:
         """Move the staged files into place, replacing what ``out`` holds; ValueError (the
         files kept beside it) if ``out`` has come to hold something else meanwhile."""
         from .report import write_json
+        from .version import provenance
 
         try:
             results = self.path / "results.json"
@@ -189,7 +190,7 @@ class ResultSet:
                 write_json(results, data)
             files = {p.name: {"bytes": p.stat().st_size, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
                      for p in sorted(self.path.iterdir())}
-            write_json(self.path / MANIFEST, {"run_id": self.run_id, "files": files})
+            write_json(self.path / MANIFEST, {"run_id": self.run_id, **provenance(), "files": files})
             try:
                 check_replaceable(self.out, self.force)
             except ValueError as exc:

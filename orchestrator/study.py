@@ -24,6 +24,7 @@ from .cluster import wait_closed
 from .study_points import Axis
 from .study_store import Study
 from .values import meshes
+from .version import provenance
 
 KEYS = ("CL", "CDi", "CM_le")
 H_DEFINITION = "1/sqrt(nc*ns)"
@@ -150,7 +151,7 @@ def write_tables(study: Study, result: dict) -> None:
     observed_order and gci_fine)."""
     c = study.base
     report.write_json(study.out / "mesh_study.json", {"case": c.name, "case_argument": study.case_arg,
-                                                      "h_definition": H_DEFINITION, **result})
+                                                      "h_definition": H_DEFINITION, **provenance(), **result})
     columns = ["mesh", "nc", "ns", "panels", "h", *KEYS, "converged", "n_implicit_iterations", "wall_time_s",
                "error", "folder"]
     rows = [[("" if m[k] is None else m[k]) for k in columns] for m in result["meshes"]]

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 import orchestrator
-from orchestrator import cli, cluster as dask_cluster, polar as polar_tables, study_points, study_store, values
+from orchestrator import cli, cluster as dask_cluster, polar as polar_tables, study_points, study_store, values, version
 
 ROOT = Path(__file__).resolve().parents[1]
 MESH = ["--mesh", "6x6"]
@@ -66,7 +66,9 @@ def test_points_on_a_dask_cluster_equal_single_runs(cluster, fmu_root, tmp_path)
     rows = polar(out)
     assert [float(r["alpha_deg"]) for r in rows] == [4.0, 8.0, 12.0]
     assert all(r["converged"] == "True" and r["error"] == "" and r["reused"] == "False" for r in rows)
-    table = json.loads((out / "polar.json").read_text())["points"]
+    polar_json = json.loads((out / "polar.json").read_text())
+    assert {k: polar_json[k] for k in ("memwing_version", "git_revision", "git_dirty")} == version.provenance()
+    table = polar_json["points"]
     for row, entry in zip(rows, table):
         folder = out / row["folder"]
         results = json.loads((folder / "results.json").read_text())
@@ -203,6 +205,7 @@ def test_mesh_study_prints_the_order_and_the_gci(cluster, fmu_root, tmp_path, ca
     for text in ("h = 1/sqrt(nc*ns)", "observed order p", "Richardson (h -> 0)", "GCI fine [%]", "4x4", "8x8"):
         assert text in printed
     data = json.loads((out / "mesh_study.json").read_text())
+    assert data["memwing_version"] == version.version()
     assert [m["mesh"] for m in data["meshes"]] == ["4x4", "6x6", "8x8"]
     for key in KEYS:
         e = data["richardson"][key]
