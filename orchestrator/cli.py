@@ -98,7 +98,8 @@ def fail(exc, status: int) -> int:
 
 def print_summary(data, stream=sys.stdout):
     rows = data.get("sweep") or [data]
-    keys = [k for k in ("aspect_ratio", "Pi1", "CL", "CDi", "CM_le", "CL_alpha", "relative_to_helmbold",
+    swept = ("aspect_ratio",) if "sweep" in data else ()     # (every run's results.json has it)
+    keys = [k for k in (*swept, "Pi1", "CL", "CDi", "CM_le", "CL_alpha", "relative_to_helmbold",
                         "k", "converged", "n_implicit_iterations", "n_taut", "n_wrinkled", "n_slack",
                         "wall_time_s") if k in rows[0] and rows[0][k] is not None]
     stream.write("  ".join(f"{k:>12}" for k in keys) + "\n")

@@ -10,7 +10,7 @@ import numpy as np
 
 from memwing import vortex_lattice
 
-from . import api, report
+from . import api, derived, report
 from .arguments import case_overrides
 from .progress import Progress
 from .version import provenance
@@ -65,6 +65,7 @@ def run_elliptic(case, settings, args, out: Path) -> dict:
                       "CL_alpha": result.CL / c.alpha, "CL_alpha_helmbold": helmbold,
                       "CL_alpha_lifting_line": float(vortex_lattice.lifting_line_lift_slope(A)),
                       "relative_to_helmbold": result.CL / c.alpha / helmbold - 1,
+                      "span_efficiency": derived.span_efficiency(result.CL, result.CDi, derived.aspect_ratio(c)),
                       "wall_time_s": sum(result.time_split_s.values())})
     report.write_csv(out / "lift_slope.csv", list(sweep[0]), [list(d.values()) for d in sweep])
     A = np.linspace(3, 9, 100)

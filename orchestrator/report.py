@@ -82,6 +82,12 @@ def write_png(path, fig) -> None:
         f.write(buffer.getvalue())
 
 
+def save(path, fig) -> None:
+    """Write ``fig`` as a PNG (:func:`write_png`) and close it."""
+    write_png(path, fig)
+    pyplot().close(fig)
+
+
 def die_with_parent(parent: int) -> None:
     """Make this process end when its parent ``parent`` does (SIGKILL, a crash): Linux's
     PR_SET_PDEATHSIG; elsewhere nothing. A worker left behind holds its parent's terminal

@@ -16,7 +16,7 @@ from memwing.exchange import COEFFICIENTS
 from memwing.options import Settings
 from memwing.velocity_stepping import CouplingResult
 
-from . import report
+from . import derived, report
 from .result_set import ResultSet
 from .version import provenance
 
@@ -33,6 +33,7 @@ class Result(CouplingResult):
     settings: Settings | None = None
     aero_parameters: dict = field(default_factory=dict)   # the aero FMU's own options set by name
     levels: list = field(default_factory=list)   # the coarser lattices of mesh sequencing (level_summary)
+    rigid: dict | None = None     # a sweep's --rigid: the rigid plate's CL, CDi, CM_le at this point
 
     @classmethod
     def of(cls, coupled: CouplingResult, **more) -> "Result":
@@ -97,6 +98,7 @@ class Result(CouplingResult):
             "case": c.name, "analysis": c.analysis, "mesh": f"{c.mesh.nc}x{c.mesh.ns}",
             "aero_model": self.aero_model, "Pi1": c.Pi1, "Pi2": c.Pi2, "alpha_deg": c.alpha_deg, "nu": c.nu,
             **{k: self.coefficients.get(k) for k in COEFFICIENTS},
+            **derived.run_coefficients(c, self.positions, self.dp, self.coefficients),
             "converged": self.converged, "n_explicit_steps": self.n_explicit_steps,
             "n_implicit_iterations": self.n_implicit_iterations,
             "residual_history": [row["R_U"] for row in self.history if not row["event"]],
@@ -112,6 +114,8 @@ class Result(CouplingResult):
             "notes": self.notes, "max_camber_z_over_c": float(np.abs(self.displacement[:, 2]).max() / c.c_ref),
             "levels": self.levels, **provenance(),
         }
+        if self.rigid is not None:
+            data["rigid"] = self.rigid
         if self.settings is not None:
             data["options"] = dataclasses.asdict(self.settings)
         if c.analysis == "uniform-pressure":

@@ -99,6 +99,18 @@ def product(axes: list[Axis]) -> list[tuple[str, dict, dict]]:
     return combos
 
 
+# what a point's row takes from its results.json (Result.summary)
+SUMMARY_KEYS = ("converged", "CL", "CDi", "CM_le", "span_efficiency", "x_cp_over_c_ref", "n_implicit_iterations",
+                "n_explicit_steps", "rollbacks", "wall_time_s", "mesh", "alpha_deg", "Pi1", "nu")
+
+
+def summary_row(data: dict) -> dict:
+    """A point's row from its summary (results.json): SUMMARY_KEYS, and its rigid plate's CL and
+    CM_le (CL_rigid, CM_le_rigid; None without --rigid)."""
+    rigid = data.get("rigid") or {}
+    return {**{k: data.get(k) for k in SUMMARY_KEYS}, "CL_rigid": rigid.get("CL"), "CM_le_rigid": rigid.get("CM_le")}
+
+
 def error_text(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
@@ -153,6 +165,8 @@ def solve_point(task: dict) -> dict:
         with threadpool_limits(limits=1, user_api="blas"):
             result = api.run_levels(task["case_argument"], task["overrides"], task["case"], task["settings"],
                                     task["aero"], task["fmu_dir"], None, task["aero_parameters"])
+            if task.get("rigid"):
+                rigid_plate(result, task)
         return {"result": result, "row": row}
     except CouplingError as exc:
         row["error"] = error_text(exc)
@@ -162,6 +176,16 @@ def solve_point(task: dict) -> dict:
         row["error"] = error_text(exc)
     row["wall_time_s"] = time.perf_counter() - t0
     return {"row": row}
+
+
+def rigid_plate(result, task: dict) -> None:
+    """The point's planform as a rigid flat plate (analysis "rigid": the aero FMU alone, one
+    solve, at the same alpha and speed): its CL, CDi and CM_le into ``result.rigid``."""
+    t0 = time.perf_counter()
+    case = dataclasses.replace(task["case"], analysis="rigid", bending=False)
+    rigid = api.run_case(case, task["settings"], task["aero"], task["fmu_dir"], None, task["aero_parameters"])
+    result.rigid = {k: rigid.coefficients.get(k) for k in ("CL", "CDi", "CM_le")}
+    result.time_split_s["rigid"] = time.perf_counter() - t0
 
 
 def pythonfmu_first() -> None:
@@ -197,9 +221,7 @@ def write_point(solved: dict, task: dict) -> dict:
                 row["files"] = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir())}
     except Exception as exc:
         row["error"] = f"its result files could not be written: {error_text(exc)}"
-    data = result.summary()
-    row.update({k: data.get(k) for k in ("CL", "CDi", "CM_le", "n_implicit_iterations", "n_explicit_steps",
-                                         "rollbacks", "wall_time_s", "mesh", "alpha_deg", "Pi1", "nu")})
+    row.update(summary_row(result.summary()))
     row["converged"] = bool(result.converged)
     if not result.converged:
         s, last = task["settings"], (result.history[-1] if result.history else {})

@@ -16,11 +16,13 @@ from . import api, report
 from .result_set import FolderLock, ResultSet, inside, remove_stale
 from .cluster import compute, usable_cpus, wait_closed
 from .study_points import (TOKEN_FILE, Axis, Point, error_text, file_digest, product, solve_point, source_digest,
-                           write_point)
+                           summary_row, write_point)
 
 FIRST_COLUMNS = ("alpha_deg", "Pi1", "nu")
-RESULT_COLUMNS = ("converged", "CL", "CDi", "CM_le", "n_implicit_iterations", "n_explicit_steps",
-                  "rollbacks", "wall_time_s", "reused", "run_id", "error", "folder")
+RESULT_COLUMNS = ("converged", "CL", "CDi", "CM_le", "span_efficiency", "x_cp_over_c_ref", "n_implicit_iterations",
+                  "n_explicit_steps", "rollbacks", "wall_time_s", "reused", "run_id", "error", "folder")
+SLOPE_COLUMNS = ("CL_alpha", "CM_alpha", "x_np_over_c_ref")          # a sweep over alpha (orchestrator.polar)
+RIGID_COLUMNS = ("CL_rigid", "CM_le_rigid", "CL_alpha_rigid", "CL_alpha_gain")   # with --rigid
 STATE_FILE = "sweep.json"
 
 
@@ -29,8 +31,9 @@ class Study:
     which to compute, their rows; the folder's sweep.json."""
 
     def __init__(self, out, case_arg, axes: list[Axis], fixed: dict, mesh, given: dict,
-                 aero=None, aero_parameters=None, fmu_dir=None, kind="sweep"):
+                 aero=None, aero_parameters=None, fmu_dir=None, kind="sweep", rigid: bool = False):
         self.out = Path(out).absolute()
+        self.rigid = bool(rigid)     # every point also as a rigid plate (its lift slope, the membrane's gain)
         self.case_arg, self.axes, self.kind, self.mesh, self.fixed = str(case_arg), axes, kind, mesh, fixed
         self.aero = Path(aero).absolute() if aero is not None else None
         self.aero_parameters = dict(aero_parameters or {})
@@ -48,6 +51,9 @@ class Study:
         except (ValueError, TypeError, OSError) as exc:
             raise ValueError(f"{case_arg}: {exc}") from None
         self.base = base
+        if self.rigid and base.analysis == "uniform-pressure":
+            raise ValueError(f"--rigid: {case_arg} is a uniform-pressure case, which has no aero model to "
+                             "compare with a rigid plate")
         self.identity = json.loads(json.dumps({
             "kind": kind, "case": case_summary(base), "set": {k: fixed[k] for k in sorted(fixed)},
             "swept": sorted(swept), "options": dataclasses.asdict(base_settings),
@@ -84,7 +90,8 @@ class Study:
         """What a worker's task needs of point ``p``."""
         return {"name": p.name, "case": p.case, "case_argument": self.case_arg, "overrides": {**self.fixed, **p.overrides},
                 "settings": p.settings, "aero": self.aero, "aero_parameters": self.aero_parameters,
-                "fmu_dir": self.fmu_dir, "out": str(self.out), "token": self.token, "source": self.source}
+                "fmu_dir": self.fmu_dir, "out": str(self.out), "token": self.token, "source": self.source,
+                "rigid": self.rigid}
 
     # the folder
 
@@ -149,10 +156,9 @@ class Study:
             return None
         if not (complete and data.get("converged") and manifest.get("run_id") == data.get("run_id") == entry.get("run_id")):
             return None
-        row = {k: data.get(k) for k in ("converged", "CL", "CDi", "CM_le", "n_implicit_iterations",
-                                        "n_explicit_steps", "rollbacks", "wall_time_s", "mesh",
-                                        "alpha_deg", "Pi1", "nu", "run_id")}
-        return {**row, "error": "", "reused": True}
+        if self.rigid and not data.get("rigid"):      # computed without its rigid plate: again, with it
+            return None
+        return {**summary_row(data), "run_id": data.get("run_id"), "error": "", "reused": True}
 
     def record(self, p: Point, row: dict) -> dict:
         """Keep the row a worker returned: publish the files it carried (from a worker without
@@ -189,7 +195,7 @@ class Study:
         """The table row of ``p``: its axis values, alpha, Pi1 and nu, and its results."""
         c = p.case or self.base
         row = {"alpha_deg": c.alpha_deg, "Pi1": c.Pi1, "nu": c.nu, **p.values, "mesh": f"{c.mesh.nc}x{c.mesh.ns}"}
-        row.update({k: data.get(k) for k in RESULT_COLUMNS})
+        row.update({k: data.get(k) for k in (*RESULT_COLUMNS, "CL_rigid", "CM_le_rigid")})
         row["folder"] = f"points/{p.name}" if data.get("run_id") else ""
         row["error"] = data.get("error") or ""
         row["converged"] = bool(data.get("converged")) and not row["error"]
@@ -199,7 +205,10 @@ class Study:
     def columns(self) -> list[str]:
         names = [a.name for a in self.axes]
         first = [c for c in FIRST_COLUMNS] + [n for n in names if n not in FIRST_COLUMNS]
-        return first + (["mesh"] if "mesh" not in first else []) + list(RESULT_COLUMNS)
+        results = list(RESULT_COLUMNS)
+        at = results.index("x_cp_over_c_ref") + 1
+        results[at:at] = [*(SLOPE_COLUMNS if "alpha_deg" in names else ()), *(RIGID_COLUMNS if self.rigid else ())]
+        return first + (["mesh"] if "mesh" not in first else []) + results
 
     def table(self) -> list[dict]:
         """The rows found so far, in the order of the points."""

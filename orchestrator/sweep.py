@@ -22,7 +22,8 @@ AXIS_FLAGS = {"alpha": "flow.alpha_deg", "Pi1": "flow.Pi1", "nu": "material.nu"}
 SWEEP_DESCRIPTION = """Run the Cartesian product of the values given (--alpha, --Pi1, --nu, --set KEY=V1,V2),
 each point a whole `memwing run` in a Dask worker process, and write DIR/polar.csv,
 DIR/polar.json, the figures CL_alpha.png, drag_polar.png, CM_le_alpha.png and every point's
-result folder DIR/points/NAME. The same command again computes only the points that are
+result folder DIR/points/NAME. Over alpha the polar has the lift and moment slopes and the
+neutral point; --rigid compares every point with the rigid flat plate. The same command again computes only the points that are
 missing or failed. docs/studies.md is the manual."""
 SWEEP_EPILOG = """exit status: 0 every point converged; 2 bad options or input (a bad range, an unknown
 key, DIR holding a sweep of another case or other options); 3 some points did not converge or
@@ -44,6 +45,10 @@ def add_parser(sub) -> None:
                    metavar="KEY=V1,V2", help="a case-file key (flow.V_inf) or short name (E, Pi2, ...) "
                    "with its values (a list, a range A0:A1:DA; each value read as JSON, else text); "
                    "one value sets the key for every point; repeatable")
+    s.add_argument("--rigid", action="store_true",
+                   help="also run every point as a rigid flat plate (analysis rigid: one lattice solve): "
+                        "polar.csv gets CL_rigid, CM_le_rigid, CL_alpha_rigid and the membrane's gain "
+                        "CL_alpha / CL_alpha_rigid, the figures the rigid curves")
     s.add_argument("--mesh", type=MESH, help="panels NCxNS of every point (default: the case's)")
     s.add_argument("--out", type=Path, required=True,
                    help="the sweep's folder: polar.csv, polar.json, figures, points/; give the same "
@@ -122,7 +127,7 @@ def sweep_study(args, given) -> Study:
     if not axes:
         raise ValueError("nothing to sweep: give --alpha, --Pi1, --nu or --set KEY=V1,V2")
     return Study(args.out, args.case, axes, fixed, args.mesh, given, args.aero, dict(args.aero_set),
-                 args.fmu_dir, kind="sweep")
+                 args.fmu_dir, kind="sweep", rigid=args.rigid)
 
 
 def import_pyplot_meanwhile() -> None:

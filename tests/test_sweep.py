@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import orchestrator
@@ -254,3 +255,63 @@ def test_ctrl_c_keeps_the_finished_points_and_a_second_run_computes_the_rest(fmu
         assert again[row["alpha_deg"]]["run_id"] == row["run_id"] and again[row["alpha_deg"]]["reused"] == "True"
     assert sum(r["reused"] == "False" for r in again.values()) == 6 - len(done)
     assert not [p for p in (out / "points").iterdir() if p.name.startswith(".")]   # no staging folder left
+
+
+def test_a_sweep_over_alpha_reports_the_slopes_and_with_rigid_the_plate_and_the_gain(cluster, fmu_root, tmp_path):
+    """polar.csv's CL_alpha, CM_alpha, x_np by central differences; --rigid's plate is the
+    library lattice's on the same nodes, its slope the lattice's linear value but for the
+    O(alpha^2) of its free-stream wake; the gain CL_alpha / CL_alpha_rigid."""
+    import math
+
+    from memwing import cases, vortex_lattice
+    from orchestrator import derived
+
+    out = tmp_path / "rigid"
+    argv = ["sweep", "rectangular", *MESH, "--alpha", "2:10:2", "--rigid", *STEPS, "--out", out, "--fmu-dir", fmu_root,
+            "--scheduler", cluster.scheduler_address]
+    assert status(argv) == 0
+    rows = polar(out)
+    for name in ("span_efficiency", "x_cp_over_c_ref", "CL_alpha", "CM_alpha", "x_np_over_c_ref", "CL_rigid",
+                 "CM_le_rigid", "CL_alpha_rigid", "CL_alpha_gain"):
+        assert name in rows[0], name
+    alpha = np.array([float(r["alpha_deg"]) for r in rows])
+    value = lambda key: np.array([float(r[key]) if r[key] else np.nan for r in rows])  # noqa: E731
+    assert rows[0]["CL_alpha"] == rows[-1]["CL_alpha"] == "" and all(r["CL_alpha"] for r in rows[1:-1])
+    assert np.allclose(value("CL_alpha")[1:-1], derived.slopes(alpha, value("CL"))[1:-1], rtol=1e-12)
+    assert np.allclose(value("x_np_over_c_ref")[1:-1], -(value("CM_alpha") / value("CL_alpha"))[1:-1], rtol=1e-12)
+    case = cases.get("rectangular", nc=6, ns=6)
+    lattice = vortex_lattice.VortexLattice(6, 6)
+    library = [lattice.solve(case.mesh.nodes, 10.0, math.radians(a), S_ref=case.S_ref, c_ref=case.c_ref) for a in alpha]
+    assert np.allclose(value("CL_rigid"), [r.CL for r in library], rtol=1e-10)
+    assert np.allclose(value("CM_le_rigid"), [r.CM_le for r in library], rtol=1e-10)
+    slope = value("CL_alpha_rigid")[1:-1]
+    assert np.allclose(slope, derived.slopes(alpha, [r.CL for r in library])[1:-1], rtol=1e-9)
+    linear = lattice.solve(case.mesh.nodes, 10.0, 1e-4, S_ref=case.S_ref, c_ref=case.c_ref).CL / 1e-4
+    assert np.all(np.abs(slope / linear - 1) < 0.005), (slope, linear)
+    assert np.allclose(value("CL_alpha_gain")[1:-1], value("CL_alpha")[1:-1] / slope, rtol=1e-12)
+    table = json.loads((out / "polar.json").read_text())
+    assert table["points"][2]["CL_alpha_gain"] == pytest.approx(float(rows[2]["CL_alpha_gain"]), rel=1e-12)
+    assert json.loads((out / "points" / "alpha_deg=4" / "results.json").read_text())["rigid"]["CL"] == \
+        pytest.approx(float(rows[1]["CL_rigid"]), rel=1e-15)
+    # again: every point reused, its rigid plate with it
+    assert status(argv) == 0
+    again = polar(out)
+    assert all(r["reused"] == "True" for r in again) and [r["CL_alpha_rigid"] for r in again] == \
+        [r["CL_alpha_rigid"] for r in rows]
+
+
+def test_the_neutral_point_of_a_rigid_plate_sweep_against_aerosandbox(cluster, fmu_root, tmp_path):
+    """`memwing sweep rectangular --set analysis=rigid`: the VortexLattice FMU (legs along the
+    free stream) against AeroSandbox's lattice on the same nodes (legs along +x), within 1 %."""
+    from test_derived import aerosandbox_plate
+
+    from orchestrator import derived
+
+    alphas = [2.0, 4.0, 6.0, 8.0, 10.0]
+    CL, Cm = aerosandbox_plate(alphas, 6, 6)
+    out = tmp_path / "plate"
+    assert status(["sweep", "rectangular", *MESH, "--alpha", "2:10:2", "--set", "analysis=rigid", "--out", out,
+                   "--fmu-dir", fmu_root, "--scheduler", cluster.scheduler_address]) == 0
+    ours = [float(r["x_np_over_c_ref"]) for r in polar(out)[1:-1]]
+    theirs = derived.polar_slopes(alphas, CL, Cm)["x_np_over_c_ref"][1:-1]
+    assert np.all(np.abs(np.array(ours) / theirs - 1) < 0.01), (ours, theirs)
