@@ -20,9 +20,6 @@ from memwing import loads, wrinkle
 
 from .result_set import staging_file
 
-STATE_COLOURS = {wrinkle.TAUT: "k", wrinkle.WRINKLED: "tab:blue", wrinkle.SLACK: "tab:red"}
-
-
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -121,9 +118,10 @@ def pyplot():
 
 
 # -- figure workers -------------------------------------------------------------------
-# Importing matplotlib takes 0.7 s and the five figures of a run about 1.1 s (24 x 24 sail),
-# as long as a quarter of that run's solve. Worker processes started before the solve
-# import it while the solve runs on the other core, and then draw the figures side by side.
+# Importing matplotlib takes 0.7 s and the seven figures of a run about 2.3 s in one process
+# (24 x 24 sail; 1.9 s of reports in two workers), as long as its solve. Worker processes
+# started before the solve import it while the solve runs on the other core, and then draw
+# the figures side by side.
 
 QUIET_TRACKER = "ignore::UserWarning:multiprocessing.resource_tracker"
 _workers = None     # the ProcessPoolExecutor of the open figure_workers block, if any
@@ -297,61 +295,222 @@ def write_wake_vtu(path, wake) -> None:
 
 # -- figures --------------------------------------------------------------------------
 
-def figure_stresses(path, case, gauss, title):
-    """Principal-stress crosses at the Gauss points (paper Figs. 5a, 7a)."""
+def _plan(case, positions, width=6.4):
+    """A figure of one axis for the planform seen from above (x right, y up, x/c_ref and
+    y/c_ref, equal scales), sized to it with room for a colour bar; and the grid's x-y."""
     plt = pyplot()
-    aspect = np.ptp(case.mesh.nodes[:, 1]) / max(np.ptp(case.mesh.nodes[:, 0]), 1e-9)
-    fig, ax = plt.subplots(figsize=(6, min(4.8 * aspect + 1, 12)))
-    c = case.c_ref
-    pos, s = gauss.position.reshape(-1, 3), gauss.principal_stress.reshape(-1, 2)
-    d1 = gauss.direction.reshape(-1, 3)
-    d2 = np.cross(np.tile([0, 0, 1.0], (len(d1), 1)), d1)
-    d2 /= np.maximum(np.linalg.norm(d2, axis=1, keepdims=True), 1e-300)
-    # lengths proportional to the stresses, scaled so the 90th percentile spans most of a
-    # cell; the few larger ones (head, clew) are clipped at two cells
-    cell = c / max(case.mesh.nc, case.mesh.ns)
-    scale = 0.4 * cell / max(np.percentile(s[:, 0], 90), 1e-300)
-    state = gauss.state.ravel()
-    from matplotlib.collections import LineCollection
-
-    for code, colour in STATE_COLOURS.items():   # one collection per state: thousands of lines
-        k = state == code
-        segments = []
-        for d, sv in ((d1, s[:, 0]), (d2, s[:, 1])):
-            length = np.minimum(scale * np.clip(sv[k], 0, None), cell)
-            half = (d[k] * length[:, None])[:, :2]
-            segments.append(np.stack([pos[k, :2] - half, pos[k, :2] + half], axis=1) / c)
-        ax.add_collection(LineCollection(np.concatenate(segments), colors=colour, linewidths=0.6,
-                                         label=f"{wrinkle.STATE_NAMES[code]} ({k.sum()})"))
-    ax.autoscale_view()
+    xy = case.mesh.grid(positions)[..., :2] / case.c_ref
+    aspect = np.ptp(xy[..., 1]) / max(np.ptp(xy[..., 0]), 1e-9)
+    fig, ax = plt.subplots(figsize=(width, float(np.clip(0.75 * (width - 1.4) * aspect + 1.4, 3.5, 11))),
+                           layout="constrained")
     ax.set_aspect("equal")
-    ax.set_xlabel("x / c")
-    ax.set_ylabel("y / c")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
-    write_png(path, fig)
-    plt.close(fig)
+    ax.set_xlabel("x / c_ref")
+    ax.set_ylabel("y / c_ref")
+    return fig, ax, xy
 
 
-def figure_shape(path, case, positions, title):
-    """The equilibrium shape (paper Figs. 5b, 7b)."""
+def pressure_figure(case, positions, dp, title):
+    """dp/q on the deformed planform seen from above, with its colour bar (a square-root
+    scale; the leading edge's peak beyond the 98th percentile clipped) and the regions of
+    dp < 0 outlined."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import PowerNorm
+
+    plt = pyplot()
+    fig, ax, xy = _plan(case, positions)
+    load = np.asarray(dp).reshape(case.mesh.ns, case.mesh.nc) / case.q
+    top = max(float(np.percentile(load, 98)), 1e-12)
+    norm = PowerNorm(0.5, min(0.0, float(load.min())), top)     # the 1/sqrt(x) of the leading edge spread out
+    mesh = ax.pcolormesh(xy[..., 0], xy[..., 1], load, cmap="viridis", norm=norm, shading="flat", rasterized=True)
+    _colour_bar(fig, ax, mesh, f"dp / q  (largest {load.max():.3g}, smallest {load.min():.3g})",
+                "max" if load.max() > top else "neither")
+    if (load < 0).any():
+        ax.add_collection(LineCollection(_outline(xy, load < 0), colors="w", linewidths=1.4, linestyles="--"))
+        _legend_below(fig, [plt.Line2D([], [], color="w", ls="--", lw=1.4, label=f"dp < 0 ({(load < 0).sum()} panels)")],
+                      face="0.6")
+    ax.set_title(title, fontsize=10)
+    return fig
+
+
+def _colour_bar(fig, ax, mappable, label, extend="neither"):
+    """A slim colour bar beside ``ax``; a logarithmic one labelled at 1, 2, 5 times powers of ten."""
+    from matplotlib import ticker
+    from matplotlib.colors import LogNorm
+
+    bar = fig.colorbar(mappable, ax=ax, fraction=0.05, shrink=0.85, aspect=30, pad=0.03, extend=extend, label=label)
+    if isinstance(mappable.norm, LogNorm):
+        bar.ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+        bar.ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        bar.ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+    return bar
+
+
+def _legend_below(fig, handles, face="white"):
+    """The legend under the axes, outside them (no data hidden)."""
+    fig.legend(handles=handles, loc="outside lower center", fontsize=7, ncols=min(len(handles), 2), facecolor=face)
+
+
+def figure_pressure(path, case, positions, dp, title):
+    save(path, pressure_figure(case, positions, dp, title))
+
+
+def _outline(xy, flags) -> np.ndarray:
+    """The edges (n, 2, 2) that bound the panels where ``flags`` (ns, nc) is set: between a
+    flagged panel and an unflagged one or the planform's edge."""
+    f = np.pad(flags, 1)
+    across = f[1:-1, 1:] != f[1:-1, :-1]                 # (ns, nc+1): node columns i
+    along = f[1:, 1:-1] != f[:-1, 1:-1]                  # (ns+1, nc): node rows j
+    columns = np.stack([xy[:-1, :], xy[1:, :]], axis=2)[across]
+    rows = np.stack([xy[:, :-1], xy[:, 1:]], axis=2)[along]
+    return np.concatenate([columns, rows]).reshape(-1, 2, 2)
+
+
+def _quads(xy, flags) -> np.ndarray:
+    """The corners (n, 4, 2) of the panels where ``flags`` (ns, nc) is set."""
+    corners = np.stack([xy[:-1, :-1], xy[:-1, 1:], xy[1:, 1:], xy[1:, :-1]], axis=2)     # (ns, nc, 4, 2)
+    return corners[flags]
+
+
+def _glyph_sites(xy, n=16) -> tuple[np.ndarray, float]:
+    """The points (m, 2) of a square lattice, ``n`` spacings along the planform's longer side,
+    that lie inside it (x/c_ref, y/c_ref), and the spacing."""
+    from matplotlib.path import Path as Outline
+
+    border = np.concatenate([xy[0, :], xy[:, -1], xy[-1, ::-1], xy[::-1, 0]])
+    low, high = border.min(axis=0), border.max(axis=0)
+    h = max(high - low) / n
+    gx, gy = np.meshgrid(*(np.arange(lo + h / 2, hi, h) for lo, hi in zip(low, high)))
+    sites = np.column_stack([gx.ravel(), gy.ravel()])
+    return sites[Outline(border).contains_points(sites)], h
+
+
+def _glyphs(xy, gauss, c_ref) -> np.ndarray:
+    """Principal-direction crosses (n, 2, 2) on a coarse lattice: a bar of one spacing along
+    sigma1 at the nearest Gauss point, and across it a bar of sigma2/sigma1 of that length
+    (none where wrinkled, a full cross where the stress is biaxial and equal)."""
+    from scipy.spatial import cKDTree
+
+    sites, h = _glyph_sites(xy)
+    points = gauss.position.reshape(-1, 3)[:, :2] / c_ref
+    nearest = cKDTree(points).query(sites)[1]
+    s = gauss.principal_stress.reshape(-1, 2)[nearest]
+    d1 = gauss.direction.reshape(-1, 3)[nearest, :2]
+    d1 /= np.maximum(np.linalg.norm(d1, axis=1, keepdims=True), 1e-300)
+    d2 = np.column_stack([-d1[:, 1], d1[:, 0]])
+    ratio = np.clip(s[:, 1] / np.where(s[:, 0] > 0, s[:, 0], np.inf), 0, 1)
+    half = 0.4 * h * np.stack([d1 * (s[:, :1] > 0), d2 * ratio[:, None]])           # (2, n, 2)
+    return np.concatenate([np.stack([sites - a, sites + a], axis=1) for a in half])
+
+
+def _stress_scale(values):
+    """Unit, factor and norm of a colour scale of stresses: logarithmic from the smallest
+    positive one (at least a thousandth of the largest) where they span more than a decade,
+    else linear from 0."""
+    from matplotlib.colors import LogNorm, Normalize
+
+    top = max(float(np.max(values)), 1e-300)
+    unit, factor = next((u, f) for u, f in (("MPa", 1e6), ("kPa", 1e3), ("Pa", 1.0)) if top >= f or f == 1)
+    positive = values[values > 0]
+    bottom = max(float(positive.min()) if positive.size else top, top / 1e3)
+    if top / bottom > 10:
+        return unit, factor, LogNorm(bottom / factor, top / factor)
+    return unit, factor, Normalize(0.0, top / factor)
+
+
+def stresses_figure(case, positions, gauss, title):
+    """The largest principal stress per element as a colour map with its scale, the wrinkled
+    and slack regions outlined (elements with most Gauss points so) and principal-direction
+    crosses on a lattice as coarse at any mesh (paper Figs. 5a, 7a)."""
+    from matplotlib import patheffects
+    from matplotlib.collections import LineCollection, PolyCollection
+    from matplotlib.patches import Patch
+
+    plt = pyplot()
+    fig, ax, xy = _plan(case, positions)
+    ns, nc = case.mesh.ns, case.mesh.nc
+    sigma1 = gauss.principal_stress[..., 0].mean(axis=1).reshape(ns, nc)
+    unit, factor, norm = _stress_scale(sigma1)
+    cmap = plt.get_cmap("YlGnBu").with_extremes(under="0.85", bad="0.85")
+    mesh = ax.pcolormesh(xy[..., 0], xy[..., 1], sigma1 / factor, cmap=cmap, norm=norm, shading="flat", rasterized=True)
+    _colour_bar(fig, ax, mesh, f"largest principal stress sigma1 (PK2) [{unit}]",
+                "min" if sigma1.min() / factor < norm.vmin else "neither")      # slack: below the scale, grey
+    halo = [patheffects.withStroke(linewidth=2.2, foreground="white")]
+    ax.add_collection(LineCollection(_glyphs(xy, gauss, case.c_ref), colors="k", linewidths=0.9, path_effects=halo))
+    handles = [plt.Line2D([], [], color="k", marker="+", ms=9, ls="none", label="sigma1 direction (cross bar: sigma2 / sigma1)")]
+    counts = np.bincount(gauss.state.ravel(), minlength=3)      # (in the title)
+    for code, colour, style, hatch in ((wrinkle.WRINKLED, "tab:red", "-", "//"), (wrinkle.SLACK, "magenta", "--", "\\\\")):
+        flags = ((gauss.state == code).sum(axis=1) > gauss.state.shape[1] / 2).reshape(ns, nc)
+        if flags.any():
+            ax.add_collection(PolyCollection(_quads(xy, flags), facecolors="none", edgecolors=colour, linewidths=0,
+                                             hatch=hatch, alpha=0.6))
+            ax.add_collection(LineCollection(_outline(xy, flags), colors=colour, linewidths=1.6, linestyles=style))
+            handles.append(Patch(facecolor="white", edgecolor=colour, hatch=hatch, ls=style, lw=1.6,
+                                 label=f"{wrinkle.STATE_NAMES[code]}: {flags.sum()} elements (most Gauss points)"))
+    _legend_below(fig, handles)
+    ax.autoscale_view()
+    ax.set_title(f"{title}\nGauss points taut / wrinkled / slack: {' / '.join(map(str, counts))}", fontsize=10)
+    return fig
+
+
+def figure_stresses(path, case, positions, gauss, title):
+    save(path, stresses_figure(case, positions, gauss, title))
+
+
+def shape_figure(case, positions, title):
+    """The equilibrium shape, coloured by z/c_ref with its colour bar (paper Figs. 5b, 7b)."""
     plt = pyplot()
     g = case.mesh.grid(positions) / case.c_ref
-    fig = plt.figure(figsize=(7, 6))
+    fig = plt.figure(figsize=(7.6, 6), layout="constrained")
     ax = fig.add_subplot(projection="3d")
-    ax.plot_surface(g[..., 0], g[..., 1], g[..., 2], cmap="viridis", edgecolor="k", lw=0.2, alpha=0.9)
-    ax.set_xlabel("x / c")
-    ax.set_ylabel("y / c")
-    ax.set_zlabel("z / c")
+    surface = ax.plot_surface(g[..., 0], g[..., 1], g[..., 2], cmap="viridis", edgecolor="k", lw=0.2, alpha=0.9)
+    fig.colorbar(surface, ax=ax, shrink=0.6, pad=0.1, label="z / c_ref")
+    ax.set_xlabel("x / c_ref")
+    ax.set_ylabel("y / c_ref")
+    ax.set_zlabel("z / c_ref")
     ranges = np.ptp(g.reshape(-1, 3), axis=0)
     aspect = np.maximum(ranges, 0.3 * ranges.max())
     exaggeration = aspect[2] / max(ranges[2], 1e-12)
     ax.set_box_aspect(aspect)
     ax.locator_params(axis="z", nbins=4)
     ax.view_init(elev=25, azim=-120)
-    ax.set_title(title + (f"\n(z exaggerated {exaggeration:.1f}x)" if exaggeration > 1.05 else ""))
-    write_png(path, fig)
-    plt.close(fig)
+    ax.set_title(title + (f"\n(z exaggerated {exaggeration:.1f}x)" if exaggeration > 1.05 else ""), fontsize=10)
+    return fig
+
+
+def figure_shape(path, case, positions, title):
+    save(path, shape_figure(case, positions, title))
+
+
+def spanwise_figure(case, positions, dp, title, CL=None):
+    """Section lift c cl / c_ref and cl against eta, each with the elliptic loading of the
+    same lift (the strips' own, from the aero model's pressures; ``CL``: the aero model's
+    own, named beside it) for comparison."""
+    plt = pyplot()
+    s = loads.spanwise(positions, case.mesh.nc, case.mesh.ns, dp, case.alpha, case.q, case.c_ref)
+    shape = lambda eta: np.sqrt(np.clip(1 - (2 * eta - 1) ** 2, 0, None))  # noqa: E731
+    scale = np.sum(s["ccl_cref"] * s["width"]) / np.sum(shape(s["eta"]) * s["width"])   # the same lift
+    strips = np.sum(s["ccl_cref"] * s["width"]) * case.c_ref / case.S_ref
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.4, 6.4), sharex=True, layout="constrained")
+    eta = np.linspace(0, 1, 201)
+    top.plot(s["eta"], s["ccl_cref"], "o-", ms=3, color="k", label="memwing (the strips' pressure force)")
+    own = f" (the aero model's CL {CL:.4g})" if CL is not None else ""
+    top.plot(eta, scale * shape(eta), "--", color="tab:orange", label=f"elliptic loading of the same lift, CL {strips:.4g}{own}")
+    top.set_ylabel("c cl / c_ref")
+    elliptic_cl = scale * shape(s["eta"]) * case.c_ref / np.where(s["chord"] > 0, s["chord"], np.nan)
+    bottom.plot(s["eta"], s["cl"], "o-", ms=3, color="k", label="memwing")
+    bottom.plot(s["eta"], elliptic_cl, "--", color="tab:orange", label="elliptic loading")
+    bottom.set_ylim(min(0.0, 1.1 * s["cl"].min()), 1.3 * max(s["cl"].max(), 1e-12))
+    bottom.set_ylabel("section cl")
+    bottom.set_xlabel("eta (fraction of the leading edge from its first station)")
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    top.set_title(title, fontsize=10)
+    return fig
+
+
+def figure_spanwise(path, case, positions, dp, title, CL=None):
+    save(path, spanwise_figure(case, positions, dp, title, CL))
 
 
 def figure_chordwise(path, case, positions, dp, stations, title):
@@ -371,12 +530,17 @@ def figure_chordwise(path, case, positions, dp, stations, title):
 
 
 def figure_convergence(path, history, title):
+    save(path, convergence_figure(history, title))
+
+
+def convergence_figure(history, title):
     """The convergence path of the velocity stepping (paper Fig. 6b), with the explicit
     step sizes, the implicit phases (shaded), the rollbacks (red), the ramps taken again
     (purple) and, with mesh sequencing, where each lattice starts (green)."""
     plt = pyplot()
     n = np.arange(1, len(history) + 1)
-    fig, (ax, ax_dv, ax3) = plt.subplots(3, 1, figsize=(7, 8), sharex=True, height_ratios=[2, 1, 1])
+    fig, (ax, ax_dv, ax3) = plt.subplots(3, 1, figsize=(7, 8), sharex=True, height_ratios=[2, 1, 1],
+                                         layout="constrained")
     events = [(k + 1, r["event"]) for k, r in enumerate(history) if r.get("event")]
     rolled = [k for k, e in events if e.startswith("rollback")]
     ramps = [k for k, e in events if not e.startswith("rollback")]
@@ -406,7 +570,8 @@ def figure_convergence(path, history, title):
     if "CL" in history[0]:
         ax2 = ax.twinx()
         ax2.plot(n[done], [history[k]["CL"] for k in done], "tab:orange", lw=1)
-        ax2.set_ylabel("C_L", color="tab:orange")
+        ax2.set_ylabel("CL (orange)", color="tab:orange", rotation=270, va="bottom")
+        ax2.tick_params(axis="y", colors="tab:orange")
     explicit = [k for k in done if history[k]["phase"] == "explicit"]
     V = np.array([history[k]["V_inf"] for k in explicit])
     V_end = V.max(initial=0.0) or 1.0
@@ -416,16 +581,15 @@ def figure_convergence(path, history, title):
         ax_dv.set_yscale("log")
     ax_dv.set_ylim(bottom=0 if ax_dv.get_yscale() == "linear" else None)
     ax_dv.set_ylabel("step in V^2 / V_final^2")
-    ax_dv.set_title(f"{len(rolled)} rollback(s) (red)" + (f", {len(ramps)} ramp(s) again (purple)" if ramps else ""),
-                    fontsize=8, loc="right")
+    ax_dv.set_title((f"{len(rolled)} rollback(s) (red)" if rolled else "no rollbacks")
+                    + (f", {len(ramps)} ramp(s) again (purple)" if ramps else ""), fontsize=8, loc="right")
     for key, colour in (("n_taut", "k"), ("n_wrinkled", "tab:blue"), ("n_slack", "tab:red")):
         ax3.plot(n[done], [history[k][key] for k in done], color=colour, label=key[2:])
     ax3.set_xlabel("exchange (velocity step, then implicit iteration)")
     ax3.set_ylabel("Gauss points")
     ax3.legend(fontsize=8)
     ax.set_title(title)
-    write_png(path, fig)
-    plt.close(fig)
+    return fig
 
 
 def figure_sections(path, case, positions, stations, title):

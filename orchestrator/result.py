@@ -156,11 +156,16 @@ class Result(CouplingResult):
             stations = (0.1, 0.3, 0.5, 0.7, 0.9)
             report.draw(report.figure_chordwise, folder / "chordwise_loading.png", c, self.positions, self.dp,
                         stations, "chordwise loading: " + title)
+            report.draw(report.figure_spanwise, folder / "spanwise.png", c, self.positions, self.dp,
+                        "spanwise loading: " + title, self.CL)
+            report.draw(report.figure_pressure, folder / "pressure.png", c, self.positions, self.dp,
+                        "pressure on the deformed planform: " + title)
         wake = self.relaxed_wake()
         if wake is not None:
             report.write_wake_vtu(folder / "wake.vtu", wake)
         if self.gauss is not None:
-            report.draw(report.figure_stresses, folder / "stresses.png", c, self.gauss, "principal stresses: " + title)
+            report.draw(report.figure_stresses, folder / "stresses.png", c, self.positions, self.gauss,
+                        "principal stresses: " + title)
             report.draw(report.figure_shape, folder / "shape.png", c, self.positions, "equilibrium shape: " + title)
             if c.analysis == "aeroelastic":
                 report.draw(report.figure_sections, folder / "sections.png", c, self.positions,

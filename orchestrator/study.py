@@ -165,33 +165,43 @@ def write_tables(study: Study, result: dict) -> None:
 
 
 def figure(path, name, result) -> None:
+    """mesh_study.png (:func:`mesh_study_figure`)."""
+    report.save(path, mesh_study_figure(name, result))
+
+
+def mesh_study_figure(name, result):
     """Each coefficient against h, with the extrapolated value at h = 0 and the GCI band of the
-    finest mesh."""
+    finest mesh; the values in each panel's title, one legend below the panels."""
     plt = report.pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.4), layout="constrained")
     analysis = result["richardson"] or {}
+    largest = max([m["h"] for m in result["meshes"] if m["converged"]] or [1.0])
     for ax, key in zip(axes, KEYS):
         done = [m for m in result["meshes"] if m["converged"] and m[key] is not None]
         ax.plot([m["h"] for m in done], [m[key] for m in done], "o-", color="k", ms=5, label="meshes")
-        for m in done:
-            ax.annotate(m["mesh"], (m["h"], m[key]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        for k, m in enumerate(done):      # mesh names above and below the curve in turn
+            ax.annotate(m["mesh"], (m["h"], m[key]), textcoords="offset points", xytext=(0, 7 if k % 2 else -12),
+                        ha="center", fontsize=7)
         e = analysis.get(key) or {}
+        title = key
         if "extrapolated" in e:
-            ax.plot([0.0], [e["extrapolated"]], "*", color="tab:red", ms=12,
-                    label=f"Richardson {e['extrapolated']:.6g} (p = {e['order']:.2f})")
+            ax.plot([0.0], [e["extrapolated"]], "*", color="tab:red", ms=12, label="Richardson extrapolation (h = 0)")
             ax.axhline(e["extrapolated"], color="tab:red", ls="--", lw=0.8)
-            finest = done[-1]
-            band = e["gci_fine"] * abs(finest[key])
-            ax.errorbar([finest["h"]], [finest[key]], yerr=[band], color="tab:blue", capsize=4, lw=1.5,
-                        label=f"GCI fine {e['gci_fine_percent']:.3g} %")
-        ax.set_xlim(left=-0.05 * max([m["h"] for m in done] or [1.0]))
+            band = e["gci_fine"] * abs(done[-1][key])
+            ax.errorbar([done[-1]["h"]], [done[-1][key]], yerr=[band], color="tab:blue", capsize=4, lw=1.5,
+                        label="GCI band of the finest mesh")
+            title = f"{key}: extrapolated {e['extrapolated']:.6g} (p = {e['order']:.2f}), GCI {e['gci_fine_percent']:.3g} %"
+        elif "error" in e:
+            title = f"{key}: {e['error']}"
+        ax.set_title(title, fontsize=9)
+        ax.set_xlim(-0.06 * largest, 1.1 * largest)
+        ax.margins(y=0.12)
         ax.set_xlabel(f"h = {H_DEFINITION}")
         ax.set_ylabel(key)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    fig.legend(handles=axes[0].get_legend_handles_labels()[0], loc="outside lower center", ncols=3, fontsize=8)
     fig.suptitle(f"mesh study: {name}")
-    report.write_png(path, fig)
-    plt.close(fig)
+    return fig
 
 
 def run_mesh_study(study: Study, workers: int, scheduler: str | None) -> int:
