@@ -118,7 +118,8 @@ def _panel(ax, groups, x, series, ylabel, marks) -> tuple[int, int]:
         handles += [plt.Line2D([], [], ls=style[1:], marker=style[0], color="0.35", ms=4, label=what)
                     for _, style, what in series]
     if counts[0]:
-        handles.append(plt.Line2D([], [], ls="none", marker="o", mfc="none", mec="tab:red", ms=8, label="not converged"))
+        handles.append(plt.Line2D([], [], ls="none", marker="o", mfc="none", mec="tab:red", ms=8,
+                                  label="not converged"))
     if counts[1] and x != "CDi":
         handles.append(plt.Line2D([], [], ls="none", marker="x", color="tab:red", ms=8, label="failed"))
     if handles:

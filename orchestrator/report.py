@@ -326,8 +326,8 @@ def pressure_figure(case, positions, dp, title):
                 "max" if load.max() > top else "neither")
     if (load < 0).any():
         ax.add_collection(LineCollection(_outline(xy, load < 0), colors="w", linewidths=1.4, linestyles="--"))
-        _legend_below(fig, [plt.Line2D([], [], color="w", ls="--", lw=1.4, label=f"dp < 0 ({(load < 0).sum()} panels)")],
-                      face="0.6")
+        negative = plt.Line2D([], [], color="w", ls="--", lw=1.4, label=f"dp < 0 ({(load < 0).sum()} panels)")
+        _legend_below(fig, [negative], face="0.6")
     ax.set_title(title, fontsize=10)
     return fig
 
@@ -436,9 +436,11 @@ def stresses_figure(case, positions, gauss, title):
                 "min" if sigma1.min() / factor < norm.vmin else "neither")      # slack: below the scale, grey
     halo = [patheffects.withStroke(linewidth=2.2, foreground="white")]
     ax.add_collection(LineCollection(_glyphs(xy, gauss, case.c_ref), colors="k", linewidths=0.9, path_effects=halo))
-    handles = [plt.Line2D([], [], color="k", marker="+", ms=9, ls="none", label="sigma1 direction (cross bar: sigma2 / sigma1)")]
+    handles = [plt.Line2D([], [], color="k", marker="+", ms=9, ls="none",
+                          label="sigma1 direction (cross bar: sigma2 / sigma1)")]
     counts = np.bincount(gauss.state.ravel(), minlength=3)      # (in the title)
-    for code, colour, style, hatch in ((wrinkle.WRINKLED, "tab:red", "-", "//"), (wrinkle.SLACK, "magenta", "--", "\\\\")):
+    regions = ((wrinkle.WRINKLED, "tab:red", "-", "//"), (wrinkle.SLACK, "magenta", "--", "\\\\"))
+    for code, colour, style, hatch in regions:
         flags = ((gauss.state == code).sum(axis=1) > gauss.state.shape[1] / 2).reshape(ns, nc)
         if flags.any():
             ax.add_collection(PolyCollection(_quads(xy, flags), facecolors="none", edgecolors=colour, linewidths=0,
@@ -494,7 +496,8 @@ def spanwise_figure(case, positions, dp, title, CL=None):
     eta = np.linspace(0, 1, 201)
     top.plot(s["eta"], s["ccl_cref"], "o-", ms=3, color="k", label="memwing (the strips' pressure force)")
     own = f" (the aero model's CL {CL:.4g})" if CL is not None else ""
-    top.plot(eta, scale * shape(eta), "--", color="tab:orange", label=f"elliptic loading of the same lift, CL {strips:.4g}{own}")
+    top.plot(eta, scale * shape(eta), "--", color="tab:orange",
+             label=f"elliptic loading of the same lift, CL {strips:.4g}{own}")
     top.set_ylabel("c cl / c_ref")
     elliptic_cl = scale * shape(s["eta"]) * case.c_ref / np.where(s["chord"] > 0, s["chord"], np.nan)
     bottom.plot(s["eta"], s["cl"], "o-", ms=3, color="k", label="memwing")

@@ -190,7 +190,8 @@ def mesh_study_figure(name, result):
             band = e["gci_fine"] * abs(done[-1][key])
             ax.errorbar([done[-1]["h"]], [done[-1][key]], yerr=[band], color="tab:blue", capsize=4, lw=1.5,
                         label="GCI band of the finest mesh")
-            title = f"{key}: extrapolated {e['extrapolated']:.6g} (p = {e['order']:.2f}), GCI {e['gci_fine_percent']:.3g} %"
+            title = (f"{key}: extrapolated {e['extrapolated']:.6g} (p = {e['order']:.2f}), "
+                     f"GCI {e['gci_fine_percent']:.3g} %")
         elif "error" in e:
             title = f"{key}: {e['error']}"
         ax.set_title(title, fontsize=9)
