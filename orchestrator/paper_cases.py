@@ -10,9 +10,10 @@ import numpy as np
 
 from memwing import vortex_lattice
 
-from . import api, report
+from . import api, derived, report
 from .arguments import case_overrides
 from .progress import Progress
+from .version import provenance
 
 SQUARE_PI1 = (5.0, 10.0, 20.0, 40.0)
 ELLIPTIC_ASPECT_RATIOS = (4.0, 6.0, 8.0)
@@ -64,6 +65,7 @@ def run_elliptic(case, settings, args, out: Path) -> dict:
                       "CL_alpha": result.CL / c.alpha, "CL_alpha_helmbold": helmbold,
                       "CL_alpha_lifting_line": float(vortex_lattice.lifting_line_lift_slope(A)),
                       "relative_to_helmbold": result.CL / c.alpha / helmbold - 1,
+                      "span_efficiency": derived.span_efficiency(result.CL, result.CDi, derived.aspect_ratio(c)),
                       "wall_time_s": sum(result.time_split_s.values())})
     report.write_csv(out / "lift_slope.csv", list(sweep[0]), [list(d.values()) for d in sweep])
     A = np.linspace(3, 9, 100)
@@ -76,7 +78,7 @@ def run_elliptic(case, settings, args, out: Path) -> dict:
             "alpha_deg": case.alpha_deg, "nu": case.nu, "CL": sweep[0]["CL"], "CDi": sweep[0]["CDi"],
             "CM_le": sweep[0]["CM_le"], "converged": True, "n_explicit_steps": 0,
             "n_implicit_iterations": 0, "residual_history": [], "n_taut": None, "n_wrinkled": None,
-            "n_slack": None, "wall_time_s": sum(d["wall_time_s"] for d in sweep), "sweep": sweep}
+            "n_slack": None, "wall_time_s": sum(d["wall_time_s"] for d in sweep), **provenance(), "sweep": sweep}
     report.write_json(out / "results.json", data)
     return data
 

@@ -16,8 +16,9 @@ from memwing.exchange import COEFFICIENTS
 from memwing.options import Settings
 from memwing.velocity_stepping import CouplingResult
 
-from . import report
+from . import derived, report
 from .result_set import ResultSet
+from .version import provenance
 
 
 @dataclass(kw_only=True)
@@ -32,6 +33,7 @@ class Result(CouplingResult):
     settings: Settings | None = None
     aero_parameters: dict = field(default_factory=dict)   # the aero FMU's own options set by name
     levels: list = field(default_factory=list)   # the coarser lattices of mesh sequencing (level_summary)
+    rigid: dict | None = None     # a sweep's --rigid: the rigid plate's CL, CDi, CM_le at this point
 
     @classmethod
     def of(cls, coupled: CouplingResult, **more) -> "Result":
@@ -96,6 +98,7 @@ class Result(CouplingResult):
             "case": c.name, "analysis": c.analysis, "mesh": f"{c.mesh.nc}x{c.mesh.ns}",
             "aero_model": self.aero_model, "Pi1": c.Pi1, "Pi2": c.Pi2, "alpha_deg": c.alpha_deg, "nu": c.nu,
             **{k: self.coefficients.get(k) for k in COEFFICIENTS},
+            **derived.run_coefficients(c, self.positions, self.dp, self.coefficients),
             "converged": self.converged, "n_explicit_steps": self.n_explicit_steps,
             "n_implicit_iterations": self.n_implicit_iterations,
             "residual_history": [row["R_U"] for row in self.history if not row["event"]],
@@ -109,8 +112,10 @@ class Result(CouplingResult):
             "bending_stiffness": c.bending_stiffness,
             "boundary_conditions": c.notes, "supports": c.constraints, "rollbacks": self.rollbacks,
             "notes": self.notes, "max_camber_z_over_c": float(np.abs(self.displacement[:, 2]).max() / c.c_ref),
-            "levels": self.levels,
+            "levels": self.levels, **provenance(),
         }
+        if self.rigid is not None:
+            data["rigid"] = self.rigid
         if self.settings is not None:
             data["options"] = dataclasses.asdict(self.settings)
         if c.analysis == "uniform-pressure":
@@ -151,11 +156,16 @@ class Result(CouplingResult):
             stations = (0.1, 0.3, 0.5, 0.7, 0.9)
             report.draw(report.figure_chordwise, folder / "chordwise_loading.png", c, self.positions, self.dp,
                         stations, "chordwise loading: " + title)
+            report.draw(report.figure_spanwise, folder / "spanwise.png", c, self.positions, self.dp,
+                        "spanwise loading: " + title, self.CL)
+            report.draw(report.figure_pressure, folder / "pressure.png", c, self.positions, self.dp,
+                        "pressure on the deformed planform: " + title)
         wake = self.relaxed_wake()
         if wake is not None:
             report.write_wake_vtu(folder / "wake.vtu", wake)
         if self.gauss is not None:
-            report.draw(report.figure_stresses, folder / "stresses.png", c, self.gauss, "principal stresses: " + title)
+            report.draw(report.figure_stresses, folder / "stresses.png", c, self.positions, self.gauss,
+                        "principal stresses: " + title)
             report.draw(report.figure_shape, folder / "shape.png", c, self.positions, "equilibrium shape: " + title)
             if c.analysis == "aeroelastic":
                 report.draw(report.figure_sections, folder / "sections.png", c, self.positions,
